@@ -1,0 +1,232 @@
+"""Typed configuration models for every YAML section.
+
+Every model forbids unknown keys and accepts only finite numbers; units are carried
+in field names (``_mm``, ``_kpa``, ``_mpa``, ``_deg``, ``_s``). YAML is parsed once at
+the edge (:func:`load_config`) and model objects are passed down, never dicts.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from pathlib import Path
+from typing import Annotated, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from softnav.errors import ConfigError
+
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+Positive = Annotated[float, Field(gt=0, allow_inf_nan=False)]
+NonNeg = Annotated[float, Field(ge=0, allow_inf_nan=False)]
+PosInt = Annotated[int, Field(gt=0)]
+Vec3 = tuple[Finite, Finite, Finite]
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+
+class Geometry(_Model):
+    """Cross-section and length of the N-chamber actuator (robot frame: base at z=0, axis +z)."""
+
+    n_chambers: Annotated[int, Field(ge=2, le=8)] = 3
+    outer_radius_mm: Positive
+    chamber_inner_radius_mm: Positive
+    chamber_outer_radius_mm: Positive
+    pitch_radius_mm: Positive
+    length_mm: Positive
+    tip_cap_mm: Positive
+
+
+class Divisions(_Model):
+    """Element divisions. ``chamber_segments`` is the number of element edges around each
+    chamber circle and must be a multiple of 8 (four blocks of equal count, the one
+    facing the axis with an even count so that the axis is a node)."""
+
+    chamber_segments: PosInt = 8
+    wall_layers: PosInt = 1
+    web_layers: PosInt = 1
+    core_layers: PosInt = 1
+    axial_layers: PosInt = 17
+    cap_layers: PosInt = 4
+
+    @model_validator(mode="after")
+    def _segments(self) -> "Divisions":
+        if self.chamber_segments % 8:
+            raise ValueError(
+                f"chamber_segments = {self.chamber_segments}: must be a multiple of 8"
+            )
+        return self
+
+
+class Material(_Model):
+    """Nearly incompressible Neo-Hookean silicone, psi = mu/2 (I1_bar - 3) + K/2 (J - 1)^2."""
+
+    shear_modulus_mpa: Positive
+    bulk_modulus_mpa: Positive
+    density_kg_m3: NonNeg = 1070.0
+
+
+class Wrapping(_Model):
+    """Kevlar strain wrapping, one helix around each chamber at its outer radius."""
+
+    fibre_modulus_mpa: Positive = 70_000.0
+    fibre_diameter_mm: Positive = 0.25
+    wrap_pitch_mm: Positive = 1.0
+
+
+class Robot(_Model):
+    geometry: Geometry
+    divisions: Divisions = Divisions()
+    material: Material
+    wrapping: Wrapping = Wrapping()
+    u_max_kpa: Positive
+    min_wall_mm: Positive = 0.5
+
+    @model_validator(mode="after")
+    def _geometry(self) -> "Robot":
+        check_geometry(self.geometry, self.min_wall_mm)
+        return self
+
+
+def check_geometry(g: Geometry, min_wall_mm: float) -> None:
+    """Raise ValueError naming the key and value when the cross-section cannot be built."""
+    ri, ro, rp, R = (
+        g.chamber_inner_radius_mm,
+        g.chamber_outer_radius_mm,
+        g.pitch_radius_mm,
+        g.outer_radius_mm,
+    )
+    if ri >= ro:
+        raise ValueError(
+            f"geometry.chamber_inner_radius_mm = {ri}: must be below chamber_outer_radius_mm = {ro}"
+        )
+    if ro - ri < min_wall_mm:
+        raise ValueError(
+            f"geometry.chamber_outer_radius_mm = {ro}: chamber wall {ro - ri:.3g} mm thinner than min_wall_mm = {min_wall_mm}"
+        )
+    skin = R - (rp + ro)
+    if skin < min_wall_mm:
+        raise ValueError(
+            f"geometry.outer_radius_mm = {R}: chamber crosses or nearly touches the outer wall "
+            f"(skin {skin:.3g} mm, pitch_radius_mm + chamber_outer_radius_mm = {rp + ro}, min_wall_mm = {min_wall_mm})"
+        )
+    core = rp - ro
+    if core < min_wall_mm:
+        raise ValueError(
+            f"geometry.pitch_radius_mm = {rp}: chambers reach the axis (core web {core:.3g} mm < min_wall_mm = {min_wall_mm})"
+        )
+    gap = 2 * rp * math.sin(math.pi / g.n_chambers) - 2 * ro
+    if gap < min_wall_mm:
+        raise ValueError(
+            f"geometry.pitch_radius_mm = {rp}: neighbouring chambers overlap or touch "
+            f"(gap {gap:.3g} mm < min_wall_mm = {min_wall_mm})"
+        )
+    if g.tip_cap_mm >= g.length_mm:
+        raise ValueError(
+            f"geometry.tip_cap_mm = {g.tip_cap_mm}: must be shorter than length_mm = {g.length_mm}"
+        )
+    if g.tip_cap_mm < min_wall_mm:
+        raise ValueError(f"geometry.tip_cap_mm = {g.tip_cap_mm}: thinner than min_wall_mm = {min_wall_mm}")
+
+
+class Solver(_Model):
+    """Newton-Raphson with load increments and cut-back (see softnav.fem.solve)."""
+
+    gravity_direction: Vec3 = (0.0, 0.0, -1.0)
+    gravity_m_s2: NonNeg = 9.81
+    increments: PosInt = 8
+    max_increments: PosInt = 256
+    max_newton: PosInt = 25
+    tol_force: Positive = 1e-8
+    tol_displacement_mm: Positive = 1e-6
+
+
+class Sweep(_Model):
+    """The pressure grid: ``chambers`` are swept over ``points_per_axis`` values each from 0
+    to ``upper_kpa`` (default u_max); ``spacing`` 'uniform' or 'cosine' (denser near the ends)
+    or an explicit list of ``levels_kpa``. Rotational symmetry fills the other chambers."""
+
+    chambers: tuple[int, ...] = (0, 1)
+    points_per_axis: Annotated[int, Field(ge=2)] = 31
+    upper_kpa: Positive | None = None
+    spacing: Literal["uniform", "cosine"] = "uniform"
+    levels_kpa: tuple[NonNeg, ...] | None = None
+    store_displacements: bool = False
+    symmetry_copies: bool = True
+
+
+class Config(_Model):
+    name: str
+    robot: Robot
+    solver: Solver = Solver()
+    sweep: Sweep = Sweep()
+
+
+def _format_error(path: Path, err: ValidationError) -> str:
+    e = err.errors()[0]
+    loc = ".".join(str(p) for p in e["loc"])
+    msg = e["msg"].removeprefix("Value error, ")
+    val = e.get("input")
+    if isinstance(val, (dict, list)) or val is None:
+        return f"{path}: {loc}: {msg}"
+    return f"{path}: {loc} = {val!r}: {msg}"
+
+
+class _UniqueKeyLoader(yaml.SafeLoader):
+    pass
+
+
+def _construct_mapping(loader, node, deep=False):
+    seen = set()
+    for key_node, _ in node.value:
+        key = loader.construct_object(key_node, deep=deep)
+        if key in seen:
+            raise ConfigError(f"duplicate key {key!r} at line {key_node.start_mark.line + 1}")
+        seen.add(key)
+    return loader.construct_mapping(node, deep=deep)
+
+
+_UniqueKeyLoader.add_constructor(
+    yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _construct_mapping
+)
+
+
+def read_yaml(path: str | Path) -> dict:
+    """Parse a YAML mapping, refusing duplicate keys; errors name the file."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read ({exc.strerror})") from None
+    try:
+        data = yaml.load(text, Loader=_UniqueKeyLoader)
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: {exc}") from None
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" line {mark.line + 1}" if mark else ""
+        raise ConfigError(f"{path}:{where}: malformed YAML ({getattr(exc, 'problem', exc)})") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: expected a mapping at the top level")
+    return data
+
+
+def load_config(path: str | Path) -> Config:
+    """Read and validate a softnav config file; raise ConfigError with one line on bad input."""
+    path = Path(path)
+    data = read_yaml(path)
+    data.setdefault("name", path.stem)
+    try:
+        return Config.model_validate(data)
+    except ValidationError as err:
+        raise ConfigError(_format_error(path, err)) from None
+
+
+def section_hash(model: BaseModel) -> str:
+    """sha256 of a model's normalised JSON (sorted keys), the cache key of a stage."""
+    blob = json.dumps(model.model_dump(mode="json"), sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(blob.encode()).hexdigest()

@@ -1,0 +1,111 @@
+"""Pure, vectorised element kernels written here (the solid itself comes from felupe).
+
+Units: mm, N, MPa (= N/mm^2). All functions take arrays and return element vectors /
+matrices; assembly into the global system is done by :mod:`softnav.fem.model`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+_G = 1 / np.sqrt(3.0)
+_QUAD_GAUSS = np.array([[-_G, -_G], [_G, -_G], [_G, _G], [-_G, _G]])
+_QUAD_NODES = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]], float)
+
+
+def truss_force_stiffness(x: np.ndarray, X: np.ndarray, EA: np.ndarray):
+    """Linear elastic truss (Biot strain, geometrically exact), as felupe's TrussBody.
+
+    x, X : (t, 2, 3) float deformed and reference end points; EA : (t,) float.
+    Returns r : (t, 6) internal force and K : (t, 6, 6) tangent.
+    N = EA (l/L - 1), r = N [-n, n], K_EE = EA/L n n^T + N/l (I - n n^T).
+    """
+    dx, dX = x[:, 1] - x[:, 0], X[:, 1] - X[:, 0]
+    l, L = np.linalg.norm(dx, axis=1), np.linalg.norm(dX, axis=1)
+    n = dx / l[:, None]
+    N = EA * (l / L - 1)
+    r = np.concatenate([-N[:, None] * n, N[:, None] * n], axis=1)
+    nn = n[:, :, None] * n[:, None, :]
+    kee = (EA / L)[:, None, None] * nn + (N / l)[:, None, None] * (np.eye(3) - nn)
+    K = np.block([[kee, -kee], [-kee, kee]])
+    return r, K
+
+
+def _quad_shape(q):
+    xi, eta = q
+    N = 0.25 * (1 + _QUAD_NODES[:, 0] * xi) * (1 + _QUAD_NODES[:, 1] * eta)
+    dxi = 0.25 * _QUAD_NODES[:, 0] * (1 + _QUAD_NODES[:, 1] * eta)
+    deta = 0.25 * _QUAD_NODES[:, 1] * (1 + _QUAD_NODES[:, 0] * xi)
+    return N, dxi, deta
+
+
+def _skew(v):
+    """(..., 3) -> (..., 3, 3) with skew(v) @ w = v x w."""
+    z = np.zeros(v.shape[:-1])
+    return np.stack(
+        [
+            np.stack([z, -v[..., 2], v[..., 1]], -1),
+            np.stack([v[..., 2], z, -v[..., 0]], -1),
+            np.stack([-v[..., 1], v[..., 0], z], -1),
+        ],
+        -2,
+    )
+
+
+def follower_pressure(x: np.ndarray):
+    """Load of a unit follower pressure on bilinear quad faces and its configuration derivative.
+
+    x : (f, 4, 3) float deformed face nodes, ordered so that the right-hand normal points
+    out of the solid. The traction of a pressure p is t = -p n da (Nanson, deformed area).
+    Returns f : (f, 12) the nodal load per unit pressure, f_a = -int N_a (x_xi x x_eta) dxi deta,
+    and Kp : (f, 12, 12) = d f / d x (not symmetric element-wise).
+    """
+    f = np.zeros((len(x), 4, 3))
+    K = np.zeros((len(x), 4, 3, 4, 3))
+    for q in _QUAD_GAUSS:
+        N, dxi, deta = _quad_shape(q)
+        a = np.einsum("b,fbi->fi", dxi, x)  # x_xi
+        b = np.einsum("b,fbi->fi", deta, x)  # x_eta
+        nda = np.cross(a, b)
+        f -= N[None, :, None] * nda[:, None, :]
+        # d(a x b)/dx_c = dxi_c * (-skew(b)) + deta_c * skew(a)
+        Sa, Sb = _skew(a), _skew(b)
+        dn = -dxi[None, :, None, None] * Sb[:, None] + deta[None, :, None, None] * Sa[:, None]  # (f, c, i, j)
+        K -= N[None, :, None, None, None] * dn.transpose(0, 2, 1, 3)[:, None]  # (f, a, i, c, j)
+    return f.reshape(len(x), 12), K.reshape(len(x), 12, 12)
+
+
+def hex_body_force(X: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Consistent nodal loads of a constant body force b (force per reference volume).
+
+    X : (h, 8, 3) float; b : (3,) float (N/mm^3). Returns (h, 8, 3) float.
+    """
+    xi = np.array(
+        [[-1, -1, -1], [1, -1, -1], [1, 1, -1], [-1, 1, -1], [-1, -1, 1], [1, -1, 1], [1, 1, 1], [-1, 1, 1]], float
+    )
+    out = np.zeros(X.shape[:2])
+    for q in xi * _G:
+        N = 0.125 * np.prod(1 + xi * q, axis=1)
+        dN = 0.125 * np.stack(
+            [
+                xi[:, 0] * (1 + xi[:, 1] * q[1]) * (1 + xi[:, 2] * q[2]),
+                xi[:, 1] * (1 + xi[:, 0] * q[0]) * (1 + xi[:, 2] * q[2]),
+                xi[:, 2] * (1 + xi[:, 0] * q[0]) * (1 + xi[:, 1] * q[1]),
+            ],
+            axis=1,
+        )
+        detJ = np.linalg.det(np.einsum("hai,aj->hij", X, dN))
+        out += detJ[:, None] * N[None, :]
+    return out[:, :, None] * np.asarray(b, float)[None, None, :]
+
+
+def kabsch(X: np.ndarray, x: np.ndarray):
+    """Best-fit rotation R and translation of point set X onto x (least squares).
+
+    X, x : (n, 3) float. Returns R : (3, 3) proper rotation, c : (3,) centroid of x.
+    """
+    Xc, xc = X - X.mean(0), x - x.mean(0)
+    U, _, Vt = np.linalg.svd(Xc.T @ xc)
+    d = np.sign(np.linalg.det(Vt.T @ U.T))
+    R = Vt.T @ np.diag([1.0, 1.0, d]) @ U.T
+    return R, x.mean(0)

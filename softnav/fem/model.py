@@ -1,0 +1,155 @@
+"""The robot's FEM model: felupe's mixed u/p hexahedra + trusses + follower pressure + gravity.
+
+Physics choices (and why):
+
+* Solid: felupe ``SolidBodyNearlyIncompressible`` with the isochoric ``NeoHooke(mu)``:
+  psi = mu/2 (I1_bar - 3) + K/2 (J_bar - 1)^2 with a cell-wise constant pressure and
+  dilatation (Hu-Washizu u/p/J, statically condensed: the Q1/P0 "hybrid" hexahedron,
+  the analogue of Abaqus C3D8H used by the paper). A pure displacement Q1 hex locks at
+  K/mu = 500; the mixed element does not (verified by the tube test against the exact
+  incompressible solution). Reference: felupe docs, "SolidBodyNearlyIncompressible";
+  Simo, Taylor & Pister (1985), CMAME 51.
+* Trusses: geometrically exact linear elastic bars (Biot strain), sharing the solid's nodes.
+* Chamber pressure: a follower load on the deformed chamber walls (t = -p n da) with its
+  consistent (non-symmetric) load stiffness.
+* Gravity: a dead body load rho * g on the reference volume.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+
+from softnav.config import Robot, Solver
+from softnav.fem import kernels
+from softnav.mesh.build import Mesh
+
+
+def _dofs(conn: np.ndarray) -> np.ndarray:
+    """(e, k) node ids -> (e, 3k) dof ids (point-major, as felupe)."""
+    return (3 * conn[:, :, None] + np.arange(3)).reshape(len(conn), -1)
+
+
+def _coo(dofs: np.ndarray, Ke: np.ndarray, n: int) -> sp.csr_matrix:
+    k = dofs.shape[1]
+    rows = np.repeat(dofs, k, axis=1).ravel()
+    cols = np.tile(dofs, (1, k)).ravel()
+    return sp.csr_matrix((Ke.ravel(), (rows, cols)), shape=(n, n))
+
+
+@dataclass
+class Model:
+    """Assembled pieces of the FEM model. Holds felupe objects; numerics live in kernels."""
+
+    mesh: Mesh
+    robot: Robot
+    solver: Solver
+    field: object
+    solid: object
+
+    @classmethod
+    def build(cls, mesh: Mesh, robot: Robot, solver: Solver) -> "Model":
+        import felupe as fem
+
+        fmesh = fem.Mesh(mesh.points.copy(), mesh.hexes.copy(), "hexahedron")
+        region = fem.RegionHexahedron(fmesh)
+        field = fem.FieldContainer([fem.Field(region, dim=3)])
+        m = robot.material
+        solid = fem.SolidBodyNearlyIncompressible(
+            fem.NeoHooke(mu=m.shear_modulus_mpa), field, bulk=m.bulk_modulus_mpa
+        )
+        model = cls(mesh, robot, solver, field, solid)
+        model._prepare()
+        return model
+
+    def _prepare(self):
+        mesh, m, w = self.mesh, self.robot.material, self.robot.wrapping
+        self.ndof = 3 * len(mesh.points)
+        fixed = np.zeros(self.ndof, bool)
+        fixed[_dofs(mesh.base_nodes[:, None]).ravel()] = True
+        self.active = np.flatnonzero(~fixed)
+        self.truss_dofs = _dofs(mesh.trusses)
+        self.truss_EA = w.fibre_modulus_mpa * mesh.truss_area_mm2
+        self.face_dofs = [_dofs(f) for f in mesh.pressure_faces]
+        g = np.asarray(self.solver.gravity_direction, float)
+        g = g / np.linalg.norm(g) if np.linalg.norm(g) > 0 else g
+        rho_g = m.density_kg_m3 * self.solver.gravity_m_s2 * 1e-9  # N/mm^3
+        fe = kernels.hex_body_force(mesh.points[mesh.hexes], rho_g * g)
+        self.f_gravity = np.bincount(_dofs(mesh.hexes).ravel(), fe.ravel(), minlength=self.ndof)
+
+    # ------------------------------------------------------------------ state
+    @property
+    def u(self) -> np.ndarray:
+        """(n, 3) float nodal displacements (a view of the felupe field)."""
+        return self.field[0].values
+
+    def checkpoint(self):
+        return self.u.copy(), self.solid.checkpoint()
+
+    def restore(self, ck):
+        self.u[:] = ck[0]
+        self.solid.restore(ck[1])
+
+    # ------------------------------------------------------------------ assembly
+    def _positions(self, K: sp.csr_matrix, dofs: np.ndarray) -> np.ndarray:
+        """Positions in K.data of the (e, k, k) element entries (all inside the hex pattern:
+        trusses join nodes of one hex, pressure faces are hex faces)."""
+        keys = self._keys
+        k = dofs.shape[1]
+        q = (np.repeat(dofs, k, axis=1) * self.ndof + np.tile(dofs, (1, k))).ravel()
+        pos = np.searchsorted(keys, q)
+        if not np.array_equal(keys[np.minimum(pos, len(keys) - 1)], q):
+            raise RuntimeError("element entry outside the solid's sparsity pattern")
+        return pos
+
+    def _pattern(self, K: sp.csr_matrix):
+        K.sort_indices()
+        rows = np.repeat(np.arange(self.ndof), np.diff(K.indptr))
+        self._keys = rows.astype(np.int64) * self.ndof + K.indices
+        self._nnz = K.nnz
+        self._pos_truss = self._positions(K, self.truss_dofs)
+        self._pos_faces = [self._positions(K, d) for d in self.face_dofs]
+        fixed = np.ones(self.ndof, bool)
+        fixed[self.active] = False
+        self._fixed = fixed
+        self._bc_offdiag = (fixed[rows] | fixed[K.indices]) & (rows != K.indices)
+        self._bc_diag = fixed[rows] & (rows == K.indices)
+
+    def pressure_loads(self, x: np.ndarray):
+        """Per chamber: (load vector per unit pressure (ndof,), element derivatives (f, 12, 12))."""
+        out = []
+        for faces, dofs in zip(self.mesh.pressure_faces, self.face_dofs):
+            fe, Ke = kernels.follower_pressure(x[faces])
+            out.append((np.bincount(dofs.ravel(), fe.ravel(), minlength=self.ndof), Ke))
+        return out
+
+    def residual_tangent(self, p_mpa: np.ndarray, gscale: float):
+        """Residual r = f_int - f_ext and tangent K = dr/du at the current state.
+
+        p_mpa : (N,) chamber pressures in MPa; gscale: gravity load factor. The clamped dofs
+        are eliminated by identity rows/columns (r = 0 there), so K keeps one fixed pattern.
+        Returns r (ndof,), K (ndof, ndof) CSR, and the unit-pressure loads (list of (ndof,)).
+        """
+        X = self.mesh.points
+        x = X + self.u
+        r = np.asarray(self.solid.assemble.vector(self.field).toarray()).ravel()
+        K = self.solid.assemble.matrix().tocsr()
+        if getattr(self, "_nnz", None) != K.nnz:
+            self._pattern(K)
+        K.sort_indices()
+        data = K.data
+        rt, Kt = kernels.truss_force_stiffness(x[self.mesh.trusses], X[self.mesh.trusses], self.truss_EA)
+        r += np.bincount(self.truss_dofs.ravel(), rt.ravel(), minlength=self.ndof)
+        data += np.bincount(self._pos_truss, Kt.ravel(), minlength=len(data))
+        loads = self.pressure_loads(x)
+        for pk, (fk, Ke), pos in zip(p_mpa, loads, self._pos_faces):
+            if pk != 0.0:
+                r -= pk * fk
+                data -= pk * np.bincount(pos, Ke.ravel(), minlength=len(data))
+        r -= gscale * self.f_gravity
+        r[self._fixed] = 0.0
+        data[self._bc_offdiag] = 0.0
+        data[self._bc_diag] = 1.0
+        return r, K, [fk for fk, _ in loads]

@@ -1,0 +1,175 @@
+"""Quasi-static Newton-Raphson with load increments, automatic cut-back, tip pose and
+exact pose sensitivities.
+
+Convergence (tolerances in ``Solver``): an increment converges when the residual norm on
+the free dofs is below ``tol_force`` (N) times max(1, |f_ext|) AND the last Newton
+correction is below ``tol_displacement_mm``. With the defaults (1e-8, 1e-6 mm) the tip
+position is converged far below the 0.01 mm the sweep needs. A diverging or stalling
+increment is undone and halved; a point that still fails is returned with
+``converged=False`` and its residual, never as a result.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from softnav.fem.kernels import kabsch
+from softnav.fem.linsolve import DirectSolver
+from softnav.fem.model import Model
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class TipPose:
+    """position_mm : (3,); axis : (3,) unit; rotation : (3, 3); angles in degrees."""
+
+    position_mm: np.ndarray
+    axis: np.ndarray
+    rotation: np.ndarray
+    bending_deg: float
+    steering_deg: float
+
+
+@dataclass
+class SolveResult:
+    pressure_kpa: np.ndarray
+    converged: bool
+    newton_iterations: int
+    increments: int
+    residual: float
+    seconds: float
+    pose: TipPose | None = None
+    dpos_du: np.ndarray | None = None  # (3, N) mm/kPa
+    daxis_du: np.ndarray | None = None  # (3, N) 1/kPa
+    timing: dict = field(default_factory=dict)
+    message: str = ""
+
+
+def tip_pose(model: Model, u: np.ndarray | None = None) -> TipPose:
+    """Tip frame from the best-fit rotation of the tip face nodes (Kabsch)."""
+    X = model.mesh.points[model.mesh.tip_nodes]
+    u = model.u if u is None else u
+    R, c = kabsch(X, X + u[model.mesh.tip_nodes])
+    axis = R[:, 2]
+    bend = math.degrees(math.acos(float(np.clip(axis[2], -1.0, 1.0))))
+    steer = math.degrees(math.atan2(axis[1], axis[0])) if math.hypot(axis[0], axis[1]) > 1e-12 else 0.0
+    return TipPose(c, axis, R, bend, steer)
+
+
+class Newton:
+    """Solves the model for a pressure vector, from the model's current state."""
+
+    def __init__(self, model: Model, backend: str | None = None):
+        self.model = model
+        self.backend = backend
+        self.timing = {"assembly_s": 0.0, "factorisation_s": 0.0, "solve_s": 0.0}
+        self.p_kpa = np.zeros(model.mesh.n_chambers)  # load state of the current solution
+        self.gscale = 0.0
+        self.linear = DirectSolver(backend)
+
+    def _iterate(self, p_mpa, gscale):
+        m, s = self.model, self.model.solver
+        fext = np.linalg.norm(np.asarray(p_mpa)) + gscale
+        for it in range(1, s.max_newton + 1):
+            t0 = time.perf_counter()
+            r, K, _ = m.residual_tangent(p_mpa, gscale)
+            t1 = time.perf_counter()
+            rn = float(np.linalg.norm(r))
+            if not np.isfinite(rn):
+                return False, it, rn
+            self.linear.factorize(K)
+            t2 = time.perf_counter()
+            du = -self.linear.solve(r)
+            t3 = time.perf_counter()
+            self.timing["assembly_s"] += t1 - t0
+            self.timing["factorisation_s"] += t2 - t1
+            self.timing["solve_s"] += t3 - t2
+            un = float(np.linalg.norm(du))
+            if not np.isfinite(un) or un > 1e3 * m.robot.geometry.length_mm:
+                return False, it, rn
+            m.u.ravel()[:] += du
+            if un < s.tol_displacement_mm and rn < s.tol_force * max(1.0, fext * 1e3):
+                return True, it, rn
+        r, _, _ = m.residual_tangent(p_mpa, gscale)
+        return False, s.max_newton, float(np.linalg.norm(r))
+
+    def solve(self, p_kpa, increments: int | None = None, with_sensitivity: bool = False) -> SolveResult:
+        """Load from the current state (self.p_kpa, self.gscale) to p_kpa with full gravity."""
+        m, s = self.model, self.model.solver
+        t0 = time.perf_counter()
+        p_target = np.asarray(p_kpa, float)
+        p_start, g_start = self.p_kpa.copy(), self.gscale
+        n_inc = increments or s.increments
+        lam, dlam = 0.0, 1.0 / n_inc
+        total_it, n_done, residual = 0, 0, 0.0
+        while lam < 1.0 - 1e-12:
+            dlam = min(dlam, 1.0 - lam)
+            ck = m.checkpoint()
+            lam_try = lam + dlam
+            p = (p_start + lam_try * (p_target - p_start)) * 1e-3
+            g = g_start + lam_try * (1.0 - g_start)
+            ok, it, residual = self._iterate(p, g)
+            total_it += it
+            if ok:
+                lam, n_done = lam_try, n_done + 1
+                if it <= 4:
+                    dlam *= 1.5
+            else:
+                m.restore(ck)
+                dlam *= 0.5
+                log.debug("cut-back at lambda=%.4f to dlam=%.3g (residual %.3g)", lam, dlam, residual)
+                if dlam < 1.0 / s.max_increments:
+                    self.p_kpa = p_start + lam * (p_target - p_start)
+                    self.gscale = g_start + lam * (1.0 - g_start)
+                    return SolveResult(
+                        p_target, False, total_it, n_done, residual, time.perf_counter() - t0,
+                        message=f"did not converge: stalled at load factor {lam:.4f}",
+                        timing=dict(self.timing),
+                    )
+        self.p_kpa, self.gscale = p_target.copy(), 1.0
+        res = SolveResult(
+            p_target, True, total_it, n_done, residual, 0.0, pose=tip_pose(m), timing=dict(self.timing)
+        )
+        if with_sensitivity:
+            res.dpos_du, res.daxis_du = self.sensitivity()
+        res.seconds = time.perf_counter() - t0
+        return res
+
+    def sensitivity(self):
+        """Exact d(tip position)/du and d(tip axis)/du (per kPa) at the converged state.
+
+        K du/dp_k = f_k (the chamber's unit-pressure follower load): one factorisation of
+        the converged tangent and one back-substitution per chamber. The pose derivative
+        of the Kabsch fit is taken by a central difference of the (cheap, smooth) fit
+        along the linearised displacement, step 1e-3 kPa.
+        """
+        m = self.model
+        r, K, loads = m.residual_tangent(self.p_kpa * 1e-3, self.gscale)
+        self.linear.factorize(K)
+        N = len(loads)
+        dpos, dax = np.zeros((3, N)), np.zeros((3, N))
+        h = 1e-3
+        for k, fk in enumerate(loads):
+            fk = fk.copy()
+            fk[m._fixed] = 0.0
+            du = (self.linear.solve(fk) * 1e-3).reshape(-1, 3)  # per kPa
+            pp, pm = tip_pose(m, m.u + h * du), tip_pose(m, m.u - h * du)
+            dpos[:, k] = (pp.position_mm - pm.position_mm) / (2 * h)
+            dax[:, k] = (pp.axis - pm.axis) / (2 * h)
+        return dpos, dax
+
+
+def solve_from_rest(model: Model, p_kpa, increments: int | None = None, with_sensitivity=False) -> SolveResult:
+    """Solve one pressure vector from the undeformed state (gravity and pressure ramped together)."""
+    model.u[:] = 0.0
+    import felupe as fem
+
+    model.solid.results.state = type(model.solid.results.state)(model.field)
+    model.solid.results.kinematics = model.solid._extract(model.field)
+    return Newton(model).solve(p_kpa, increments=increments, with_sensitivity=with_sensitivity)

@@ -1,0 +1,378 @@
+"""Parametric all-hexahedral mesh of an N-chamber fluidic actuator, plus wrapping trusses.
+
+Construction (pure, no files):
+
+1. One cross-section sector of angle 2*pi/N, centred on chamber 0 at (pitch_radius, 0), is
+   meshed with quadrilaterals by transfinite (Coons) interpolation of five blocks:
+   the chamber wall ring (chamber inner -> outer radius, polar around the chamber centre),
+   and four web blocks between the ring and the sector boundary: *outer* (facing the skin,
+   ring angles -90..90 deg), *upper*/*lower* (facing the sector's radial lines, 90..135 deg)
+   and *inner* (facing the axis, 135..225 deg, ending on the two radial lines through the
+   axis point, which is therefore a node). The plug that closes each chamber in the tip
+   cap is a rotated square with a ring of quads out to the chamber inner circle.
+   The sector is mirror-symmetric about its own axis, so its two radial edges carry
+   identical node distributions and rotated copies conform.
+2. The sector is rotated by k*2*pi/N (k = 1..N-1) and coincident nodes are merged, which
+   makes the mesh exactly N-fold symmetric (node k-sector = R_k @ node 0-sector, to round-off).
+3. The section is extruded: ``axial_layers`` hexahedron layers along the chambers (plug
+   quads left out: the chambers are open at the base) and ``cap_layers`` in the tip cap
+   (plug quads included: the chambers are closed). Unused plug nodes are dropped.
+
+Trusses (Kevlar wrapping): the paper wraps each chamber in a single helix. On the mesh it
+is discretised as a helix of one turn per axial element layer through the nodes of the
+chamber's outer circle: in each layer, ``chamber_segments - 1`` chords along the circle and
+one chord that climbs to the next layer, so ``chamber_segments * axial_layers`` trusses per
+chamber (8 * 17 * 3 = 408 for the paper config). Each truss stands for the windings of the
+real helix it replaces: area = fibre area * layer height / wrap pitch, so the hoop
+stiffness per unit length equals the real winding's.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from softnav.config import Robot
+
+#: cell part codes (cell data ``part`` in mesh.vtu)
+PART_WEB, PART_WALL, PART_PLUG = 0, 1, 2
+PART_NAMES = {PART_WEB: "web", PART_WALL: "chamber_wall", PART_PLUG: "cap_plug"}
+
+
+@dataclass(frozen=True)
+class Mesh:
+    """Hex + truss mesh with tagged regions (robot frame: base z=0, axis +z, mm).
+
+    points : (n, 3) float; hexes : (h, 8) int (VTK order, positive Jacobian);
+    hex_part, hex_sector, hex_layer : (h,) int; trusses : (t, 2) int;
+    truss_chamber : (t,) int; truss_area_mm2 : (t,) float; base_nodes, tip_nodes : (k,) int;
+    pressure_faces : list of (f_k, 4) int, chamber k's wall faces, ordered so that the
+    right-hand normal points out of the solid (into the fluid).
+    """
+
+    points: np.ndarray
+    hexes: np.ndarray
+    hex_part: np.ndarray
+    hex_sector: np.ndarray
+    hex_layer: np.ndarray
+    trusses: np.ndarray
+    truss_chamber: np.ndarray
+    truss_area_mm2: np.ndarray
+    base_nodes: np.ndarray
+    tip_nodes: np.ndarray
+    pressure_faces: list[np.ndarray]
+    n_chambers: int
+    info: dict = field(default_factory=dict)
+
+
+# ----------------------------------------------------------------------------- 2-D blocks
+def _line(a, b, n):
+    t = np.linspace(0.0, 1.0, n + 1)[:, None]
+    return (1 - t) * np.asarray(a, float) + t * np.asarray(b, float)
+
+
+def _arc(center, radius, phi0, phi1, n):
+    phi = np.linspace(phi0, phi1, n + 1)
+    return np.asarray(center, float) + radius * np.c_[np.cos(phi), np.sin(phi)]
+
+
+def coons(bottom, top, left, right):
+    """Transfinite interpolation of a quad patch.
+
+    bottom, top : (m+1, 2) float, from left to right; left, right : (n+1, 2) float, from
+    bottom to top. Returns (m+1, n+1, 2) grid points.
+    """
+    m, n = len(bottom) - 1, len(left) - 1
+    s = np.linspace(0, 1, m + 1)[:, None, None]
+    t = np.linspace(0, 1, n + 1)[None, :, None]
+    B, T = bottom[:, None, :], top[:, None, :]
+    L, R = left[None, :, :], right[None, :, :]
+    c00, c10, c01, c11 = bottom[0], bottom[-1], top[0], top[-1]
+    return (
+        (1 - t) * B + t * T + (1 - s) * L + s * R
+        - ((1 - s) * (1 - t) * c00 + s * (1 - t) * c10 + (1 - s) * t * c01 + s * t * c11)
+    )
+
+
+class _Section:
+    """Collects 2-D points and quads of blocks, merging coincident points."""
+
+    def __init__(self, scale: float):
+        self.points: list[np.ndarray] = []
+        self.quads: list[np.ndarray] = []
+        self.part: list[int] = []
+        self.plug: list[bool] = []
+        self._tol = 1e-9 * scale
+        self._index: dict[tuple[int, int], int] = {}
+
+    def _id(self, p) -> int:
+        key = (int(round(p[0] / self._tol)), int(round(p[1] / self._tol)))
+        for dx in (0, -1, 1):
+            for dy in (0, -1, 1):
+                k = (key[0] + dx, key[1] + dy)
+                if k in self._index:
+                    return self._index[k]
+        self._index[key] = len(self.points)
+        self.points.append(np.asarray(p, float))
+        return self._index[key]
+
+    def add_grid(self, grid, part, plug=False):
+        ids = np.array([[self._id(p) for p in row] for row in grid])
+        for i in range(ids.shape[0] - 1):
+            for j in range(ids.shape[1] - 1):
+                q = [ids[i, j], ids[i + 1, j], ids[i + 1, j + 1], ids[i, j + 1]]
+                self.quads.append(np.array(q))
+                self.part.append(part)
+                self.plug.append(plug)
+        return ids
+
+
+def _sector(robot: Robot):
+    """Quads of sector 0 (chamber centred on +x). Returns points, quads, part, plug flags,
+    the chamber-inner-circle node ids (in angular order) and the outer-circle ids."""
+    g, d = robot.geometry, robot.divisions
+    N, ns = g.n_chambers, d.chamber_segments
+    ri, ro, rp, R = g.chamber_inner_radius_mm, g.chamber_outer_radius_mm, g.pitch_radius_mm, g.outer_radius_mm
+    beta = math.pi / N
+    c = np.array([rp, 0.0])
+    sec = _Section(R)
+    phi = 2 * math.pi * np.arange(ns + 1) / ns - math.pi  # ring node angles, from -180 deg
+    # chamber wall ring: polar grid (tangential x radial)
+    ring = np.stack(
+        [c + r * np.c_[np.cos(phi), np.sin(phi)] for r in np.linspace(ri, ro, d.wall_layers + 1)],
+        axis=1,
+    )
+    ring[-1] = ring[0]  # close the circle exactly
+    ring_ids = sec.add_grid(ring, PART_WALL)
+    inner_ids, outer_ids = ring_ids[:-1, 0], ring_ids[:-1, -1]
+    # corner points on the sector boundary
+    A, B = R * np.array([math.cos(-beta), math.sin(-beta)]), R * np.array([math.cos(beta), math.sin(beta)])
+    # M2: where the ray from the chamber centre at 135 deg meets the radial line at +beta
+    u = np.array([math.cos(0.75 * math.pi), math.sin(0.75 * math.pi)])
+    e = np.array([math.cos(beta), math.sin(beta)])
+    rho_t = np.linalg.solve(np.c_[e, -u], c)  # rho*e = c + t*u
+    rho_m, t_m = rho_t
+    if not (t_m > ro and 0 < rho_m < R):
+        raise ValueError(
+            f"geometry.pitch_radius_mm = {rp}: no room for the web between chamber and axis"
+        )
+    M2, M1 = rho_m * e, rho_m * np.array([e[0], -e[1]])
+    nr, q8 = d.web_layers, ns // 8
+    circ = lambda a0, a1, n: _arc(c, ro, a0, a1, n)  # noqa: E731
+    h = math.pi / 2
+    # outer block: ring -90..90 deg  <->  outer arc A -> B
+    blocks = [
+        (circ(-h, h, 4 * q8), _arc((0, 0), R, -beta, beta, 4 * q8)),  # outer: faces the skin
+        (circ(h, 1.5 * h, q8), _line(B, M2, q8)),  # upper: faces the radial line at +beta
+        (circ(1.5 * h, 2.5 * h, 2 * q8), np.vstack([_line(M2, (0, 0), q8), _line((0, 0), M1, q8)[1:]])),
+        (circ(2.5 * h, 3 * h, q8), _line(M1, A, q8)),  # lower: mirror of upper
+    ]
+    for bottom, top in blocks:
+        left = _line(bottom[0], top[0], nr)
+        right = _line(bottom[-1], top[-1], nr)
+        sec.add_grid(coons(bottom, top, left, right), PART_WEB)
+    # plug: rotated square (corners at 45+90k deg) and a ring out to the inner circle
+    s = 0.45 * ri
+    corners = [c + s * np.array([math.cos(a), math.sin(a)]) for a in (-0.75 * math.pi, -0.25 * math.pi, 0.25 * math.pi, 0.75 * math.pi)]
+    m = ns // 4
+    sq = coons(_line(corners[0], corners[1], m), _line(corners[3], corners[2], m), _line(corners[0], corners[3], m), _line(corners[1], corners[2], m))
+    sec.add_grid(sq, PART_PLUG, plug=True)
+    sq_edge = [sq[:, 0], sq[-1, :], sq[::-1, -1], sq[0, ::-1]]  # CCW perimeter, from corner 0
+    for k in range(4):
+        a0 = -0.75 * math.pi + k * h
+        arc = _arc(c, ri, a0, a0 + h, m)
+        left = _line(sq_edge[k][0], arc[0], d.core_layers)
+        right = _line(sq_edge[k][-1], arc[-1], d.core_layers)
+        sec.add_grid(coons(sq_edge[k], arc, left, right), PART_PLUG, plug=True)
+    pts = np.array(sec.points)
+    quads = np.array(sec.quads)
+    # orient quads counter-clockwise
+    a = pts[quads]
+    area2 = np.sum(a[:, :, 0] * np.roll(a[:, :, 1], -1, 1) - np.roll(a[:, :, 0], -1, 1) * a[:, :, 1], axis=1)
+    quads[area2 < 0] = quads[area2 < 0][:, ::-1]
+    return pts, quads, np.array(sec.part), np.array(sec.plug), inner_ids, outer_ids
+
+
+def _rot2(angle):
+    c, s = math.cos(angle), math.sin(angle)
+    return np.array([[c, -s], [s, c]])
+
+
+def _section(robot: Robot):
+    """Full cross-section: sector rotated N times and merged."""
+    N = robot.geometry.n_chambers
+    pts0, quads0, part0, plug0, inner0, outer0 = _sector(robot)
+    n0 = len(pts0)
+    all_pts = np.vstack([pts0 @ _rot2(2 * math.pi * k / N).T for k in range(N)])
+    tol = 1e-9 * robot.geometry.outer_radius_mm
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(all_pts)
+    pairs = tree.query_pairs(tol, output_type="ndarray")
+    rep = np.arange(len(all_pts))
+    for i, j in sorted(map(tuple, np.sort(pairs, axis=1))):  # union towards the smallest id
+        ri, rj = rep[i], rep[j]
+        while rep[ri] != ri:
+            ri = rep[ri]
+        while rep[rj] != rj:
+            rj = rep[rj]
+        rep[max(ri, rj)] = min(ri, rj)
+    for i in range(len(rep)):
+        while rep[rep[i]] != rep[i]:
+            rep[i] = rep[rep[i]]
+        rep[i] = rep[rep[i]]
+    uniq, new = np.unique(rep, return_inverse=True)
+    pts = all_pts[uniq]
+    quads = np.vstack([new[quads0 + k * n0] for k in range(N)])
+    sector = np.repeat(np.arange(N), len(quads0))
+    inner = [new[inner0 + k * n0] for k in range(N)]
+    outer = [new[outer0 + k * n0] for k in range(N)]
+    return pts, quads, np.tile(part0, N), np.tile(plug0, N), sector, inner, outer
+
+
+# ----------------------------------------------------------------------------- extrusion
+def build_mesh(robot: Robot) -> Mesh:
+    """Build the hex + truss mesh of ``robot`` (see the module docstring)."""
+    g, d, w = robot.geometry, robot.divisions, robot.wrapping
+    pts2, quads, part, plug, sector, inner, outer = _section(robot)
+    na, nc = d.axial_layers, d.cap_layers
+    zc = g.length_mm - g.tip_cap_mm
+    z = np.concatenate([np.linspace(0, zc, na + 1), np.linspace(zc, g.length_mm, nc + 1)[1:]])
+    n2 = len(pts2)
+    points = np.column_stack([np.tile(pts2, (len(z), 1)), np.repeat(z, n2)])
+    node = lambda ids, layer: ids + layer * n2  # noqa: E731
+    hexes, hpart, hsec, hlayer = [], [], [], []
+    for j in range(na + nc):
+        sel = np.ones(len(quads), bool) if j >= na else ~plug
+        q = quads[sel]
+        hexes.append(np.hstack([node(q, j), node(q, j + 1)]))
+        hpart.append(part[sel])
+        hsec.append(sector[sel])
+        hlayer.append(np.full(sel.sum(), j))
+    hexes = np.vstack(hexes)
+    # chamber wall faces (outward normal of the solid points into the fluid)
+    faces = []
+    plug_q = quads[plug]
+    for k in range(g.n_chambers):
+        ids = inner[k]
+        lat = []
+        for j in range(na):
+            a, b = ids, np.roll(ids, -1)  # CCW around the chamber centre
+            # solid lies outside the circle: normal toward the centre for order (b, a) bottom
+            lat.append(np.c_[node(a, j), node(a, j + 1), node(b, j + 1), node(b, j)])
+        plugk = plug_q[sector[plug] == k]
+        cap = node(plugk, na)[:, ::-1]  # bottom of the plug, normal -z (into the chamber)
+        faces.append(np.vstack(lat + [cap]))
+    # trusses: discrete helix, one turn per axial layer, on each chamber's outer circle
+    area = math.pi * w.fibre_diameter_mm**2 / 4 * (zc / na) / w.wrap_pitch_mm
+    trusses, tch = [], []
+    for k in range(g.n_chambers):
+        ids = outer[k]
+        for j in range(na):
+            a = node(ids, j)
+            b = np.r_[node(ids[1:], j), node(ids[:1], j + 1)]
+            trusses.append(np.c_[a, b])
+            tch.append(np.full(len(ids), k))
+    trusses = np.vstack(trusses)
+    tch = np.concatenate(tch)
+    base = np.arange(n2)
+    tip = node(np.arange(n2), na + nc)
+    mesh = _compact(points, hexes, trusses, faces, base, tip)
+    points, hexes, trusses, faces, base, tip = mesh
+    return Mesh(
+        points=points,
+        hexes=hexes,
+        hex_part=np.concatenate(hpart),
+        hex_sector=np.concatenate(hsec),
+        hex_layer=np.concatenate(hlayer),
+        trusses=trusses,
+        truss_chamber=tch,
+        truss_area_mm2=np.full(len(trusses), area),
+        base_nodes=base,
+        tip_nodes=tip,
+        pressure_faces=faces,
+        n_chambers=g.n_chambers,
+        info={"cap_z_mm": zc, "section_nodes": n2},
+    )
+
+
+def _compact(points, hexes, trusses, faces, base, tip):
+    """Drop nodes used by no element (the plug nodes below the cap) and renumber."""
+    used = np.zeros(len(points), bool)
+    used[hexes.ravel()] = True
+    used[trusses.ravel()] = True
+    new = np.cumsum(used) - 1
+    keep = lambda ids: new[ids[used[ids]]]  # noqa: E731
+    return (
+        points[used],
+        new[hexes],
+        new[trusses],
+        [new[f] for f in faces],
+        keep(base),
+        keep(tip),
+    )
+
+
+# ----------------------------------------------------------------------------- quality
+_CORNER_EDGES = np.array(
+    [[1, 3, 4], [2, 0, 5], [3, 1, 6], [0, 2, 7], [7, 5, 0], [4, 6, 1], [5, 7, 2], [6, 4, 3]]
+)
+
+
+def scaled_jacobian(points: np.ndarray, hexes: np.ndarray) -> np.ndarray:
+    """Minimum corner scaled Jacobian of each hex (1 for a cube, <= 0 inverted). (h,) float."""
+    x = points[hexes]  # (h, 8, 3)
+    out = np.full(len(hexes), np.inf)
+    for i, (a, b, cc) in enumerate(_CORNER_EDGES):
+        e1, e2, e3 = x[:, a] - x[:, i], x[:, b] - x[:, i], x[:, cc] - x[:, i]
+        det = np.einsum("ij,ij->i", np.cross(e1, e2), e3)
+        norm = np.linalg.norm(e1, axis=1) * np.linalg.norm(e2, axis=1) * np.linalg.norm(e3, axis=1)
+        out = np.minimum(out, det / norm)
+    return out
+
+
+def hex_volumes(points: np.ndarray, hexes: np.ndarray) -> np.ndarray:
+    """Volume of each trilinear hex by 2x2x2 Gauss quadrature. (h,) float."""
+    g = 1 / math.sqrt(3)
+    xi = np.array([[-1, -1, -1], [1, -1, -1], [1, 1, -1], [-1, 1, -1], [-1, -1, 1], [1, -1, 1], [1, 1, 1], [-1, 1, 1]], float)
+    x = points[hexes]
+    vol = np.zeros(len(hexes))
+    for q in xi * g:
+        dN = 0.125 * np.stack(
+            [
+                xi[:, 0] * (1 + xi[:, 1] * q[1]) * (1 + xi[:, 2] * q[2]),
+                xi[:, 1] * (1 + xi[:, 0] * q[0]) * (1 + xi[:, 2] * q[2]),
+                xi[:, 2] * (1 + xi[:, 0] * q[0]) * (1 + xi[:, 1] * q[1]),
+            ],
+            axis=1,
+        )  # (8, 3)
+        J = np.einsum("hai,aj->hij", x, dN)
+        vol += np.linalg.det(J)
+    return vol
+
+
+def exact_volume(robot: Robot) -> float:
+    """Volume of the exact geometry (cylinder minus N open chambers), mm^3."""
+    g = robot.geometry
+    return math.pi * g.outer_radius_mm**2 * g.length_mm - g.n_chambers * math.pi * g.chamber_inner_radius_mm**2 * (
+        g.length_mm - g.tip_cap_mm
+    )
+
+
+def summary(mesh: Mesh, robot: Robot) -> dict:
+    """Counts and quality figures of a mesh (JSON-able)."""
+    sj = scaled_jacobian(mesh.points, mesh.hexes)
+    vol = float(hex_volumes(mesh.points, mesh.hexes).sum())
+    exact = exact_volume(robot)
+    return {
+        "nodes": int(len(mesh.points)),
+        "hexahedra": int(len(mesh.hexes)),
+        "trusses": int(len(mesh.trusses)),
+        "pressure_faces_per_chamber": [int(len(f)) for f in mesh.pressure_faces],
+        "min_scaled_jacobian": float(sj.min()),
+        "volume_mm3": vol,
+        "exact_volume_mm3": exact,
+        "volume_error": (vol - exact) / exact,
+    }
