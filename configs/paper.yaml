@@ -9,7 +9,7 @@ robot:
     chamber_outer_radius_mm: 4.0     # paper: 8 mm outer diameter
     pitch_radius_mm: 5.5             # chosen: 1.5 mm web to the axis, 1.5 mm between chambers
     outer_radius_mm: 11.0            # chosen: 1.5 mm secondary moulding skin
-    length_mm: 60.0                  # chosen (docs/model.md)
+    length_mm: 120.0                 # chosen: ~94 deg bending at u_max (docs/model.md)
     tip_cap_mm: 6.0
   divisions:
     chamber_segments: 8
@@ -26,4 +26,4 @@ robot:
     fibre_modulus_mpa: 70000.0       # Kevlar 29
     fibre_diameter_mm: 0.25
     wrap_pitch_mm: 1.0
-  u_max_kpa: 60.0
+  u_max_kpa: 55.0                  # chosen: below the ~64 kPa limit point of single-chamber inflation

@@ -136,7 +136,7 @@ def check_geometry(g: Geometry, min_wall_mm: float) -> None:
 class Solver(_Model):
     """Newton-Raphson with load increments and cut-back (see softnav.fem.solve)."""
 
-    gravity_direction: Vec3 = (0.0, 0.0, -1.0)
+    gravity_direction: Vec3 = (0.0, 0.0, -1.0)  # robot frame: base at the bottom, pointing up
     gravity_m_s2: NonNeg = 9.81
     increments: PosInt = 8
     max_increments: PosInt = 256

@@ -29,7 +29,7 @@ from softnav.mesh.build import Mesh
 
 def _dofs(conn: np.ndarray) -> np.ndarray:
     """(e, k) node ids -> (e, 3k) dof ids (point-major, as felupe)."""
-    return (3 * conn[:, :, None] + np.arange(3)).reshape(len(conn), -1)
+    return (3 * conn[:, :, None] + np.arange(3)).reshape(len(conn), 3 * conn.shape[1])
 
 
 def _coo(dofs: np.ndarray, Ke: np.ndarray, n: int) -> sp.csr_matrix:
@@ -50,7 +50,8 @@ class Model:
     solid: object
 
     @classmethod
-    def build(cls, mesh: Mesh, robot: Robot, solver: Solver) -> "Model":
+    def build(cls, mesh: Mesh, robot: Robot, solver: Solver, fixed_dofs: np.ndarray | None = None) -> "Model":
+        """``fixed_dofs`` (ndof,) bool overrides the default clamp (all dofs of the base nodes)."""
         import felupe as fem
 
         fmesh = fem.Mesh(mesh.points.copy(), mesh.hexes.copy(), "hexahedron")
@@ -61,14 +62,18 @@ class Model:
             fem.NeoHooke(mu=m.shear_modulus_mpa), field, bulk=m.bulk_modulus_mpa
         )
         model = cls(mesh, robot, solver, field, solid)
-        model._prepare()
+        model._prepare(fixed_dofs)
         return model
 
-    def _prepare(self):
+    def _prepare(self, fixed_dofs=None):
         mesh, m, w = self.mesh, self.robot.material, self.robot.wrapping
         self.ndof = 3 * len(mesh.points)
-        fixed = np.zeros(self.ndof, bool)
-        fixed[_dofs(mesh.base_nodes[:, None]).ravel()] = True
+        self.size_mm = float(np.ptp(mesh.points, axis=0).max())
+        if fixed_dofs is None:
+            fixed = np.zeros(self.ndof, bool)
+            fixed[_dofs(mesh.base_nodes[:, None]).ravel()] = True
+        else:
+            fixed = np.asarray(fixed_dofs, bool)
         self.active = np.flatnonzero(~fixed)
         self.truss_dofs = _dofs(mesh.trusses)
         self.truss_EA = w.fibre_modulus_mpa * mesh.truss_area_mm2
@@ -98,7 +103,9 @@ class Model:
         trusses join nodes of one hex, pressure faces are hex faces)."""
         keys = self._keys
         k = dofs.shape[1]
-        q = (np.repeat(dofs, k, axis=1) * self.ndof + np.tile(dofs, (1, k))).ravel()
+        q = (np.repeat(dofs, k, axis=1).astype(np.int64) * self.ndof + np.tile(dofs, (1, k))).ravel()
+        if q.size == 0:
+            return q
         pos = np.searchsorted(keys, q)
         if not np.array_equal(keys[np.minimum(pos, len(keys) - 1)], q):
             raise RuntimeError("element entry outside the solid's sparsity pattern")
@@ -140,9 +147,10 @@ class Model:
             self._pattern(K)
         K.sort_indices()
         data = K.data
-        rt, Kt = kernels.truss_force_stiffness(x[self.mesh.trusses], X[self.mesh.trusses], self.truss_EA)
-        r += np.bincount(self.truss_dofs.ravel(), rt.ravel(), minlength=self.ndof)
-        data += np.bincount(self._pos_truss, Kt.ravel(), minlength=len(data))
+        if len(self.mesh.trusses):
+            rt, Kt = kernels.truss_force_stiffness(x[self.mesh.trusses], X[self.mesh.trusses], self.truss_EA)
+            r += np.bincount(self.truss_dofs.ravel(), rt.ravel(), minlength=self.ndof)
+            data += np.bincount(self._pos_truss, Kt.ravel(), minlength=len(data))
         loads = self.pressure_loads(x)
         for pk, (fk, Ke), pos in zip(p_mpa, loads, self._pos_faces):
             if pk != 0.0:

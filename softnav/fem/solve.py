@@ -91,7 +91,7 @@ class Newton:
             self.timing["factorisation_s"] += t2 - t1
             self.timing["solve_s"] += t3 - t2
             un = float(np.linalg.norm(du))
-            if not np.isfinite(un) or un > 1e3 * m.robot.geometry.length_mm:
+            if not np.isfinite(un) or un > 1e3 * m.size_mm:
                 return False, it, rn
             m.u.ravel()[:] += du
             if un < s.tol_displacement_mm and rn < s.tol_force * max(1.0, fext * 1e3):

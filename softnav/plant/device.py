@@ -412,8 +412,8 @@ class PumpDevice(_FramedDevice):
             max_step = self.params.max_piston_rate_mm3_s * dt
             self._volumes = step_toward(self._volumes, np.asarray(target, dtype=float), max_step)
             self._sense()
+            self._record()  # the reading that may trip is kept, then the vent's row
             self._check_sensors()
-            self._record()
 
     # ---- internals
     def _boot(self) -> None:
@@ -455,8 +455,9 @@ class PumpDevice(_FramedDevice):
                 self._latch(P.FaultCode.WATCHDOG, f"no heartbeat for {silent:.4f} s")
 
     def _latch(self, fault: P.FaultCode, detail: str) -> None:
-        if self._fault == P.FaultCode.NONE:
-            self._fault = fault
+        if self._fault != P.FaultCode.NONE and not self._armed:
+            return  # already latched and vented: the first fault stands
+        self._fault = fault
         self._hello = False
         log.warning("pump fault %s: %s", fault.name, detail)
         self._event("alarm", f"{fault.name}: {detail}")

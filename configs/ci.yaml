@@ -1,0 +1,23 @@
+# Small, fast variant of configs/paper.yaml for CI and the tests: same cross-section and
+# material, a shorter body with fewer element layers, a 5 x 5 grid and a short path.
+name: ci
+robot:
+  geometry:
+    n_chambers: 3
+    chamber_inner_radius_mm: 2.0
+    chamber_outer_radius_mm: 4.0
+    pitch_radius_mm: 5.5
+    outer_radius_mm: 11.0
+    length_mm: 60.0
+    tip_cap_mm: 6.0
+  divisions:
+    chamber_segments: 8
+    axial_layers: 8
+    cap_layers: 2
+  material:
+    shear_modulus_mpa: 0.038
+    bulk_modulus_mpa: 19.0
+    density_kg_m3: 1070.0
+  u_max_kpa: 55.0
+sweep:
+  points_per_axis: 5

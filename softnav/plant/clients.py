@@ -1,0 +1,288 @@
+"""Host side of the link: request/reply with retries, reset detection, safe failure.
+
+Each request gets a new sequence number; a retry resends the identical frame
+(same sequence number), so a device that did receive the first copy answers
+the duplicate from its reply cache without applying it twice. A reply counts
+only if it carries the request's address and sequence number and the expected
+message id (or ERROR); anything else on the line is discarded.
+
+The clients are not thread-safe: one control loop owns them. They send no
+heartbeats on their own; the control loop must, so that the pump's watchdog
+vents when the loop itself stalls.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import serial
+
+from . import protocol as P
+from .link import Link
+
+__all__ = [
+    "DeviceError",
+    "LinkError",
+    "DeviceResetError",
+    "DeviceRefusedError",
+    "ClientStats",
+    "PumpClient",
+    "TrackerClient",
+]
+
+log = logging.getLogger(__name__)
+
+
+class DeviceError(Exception):
+    """Base of the errors a device client raises."""
+
+
+class LinkError(DeviceError):
+    """No valid reply after all retries (the pump client has tried to vent)."""
+
+
+class DeviceResetError(DeviceError):
+    """The device's boot id changed: it rebooted; call ``hello()`` again deliberately."""
+
+
+class DeviceRefusedError(DeviceError):
+    """The device answered ERROR; the request had no effect."""
+
+    def __init__(self, code: int, msg_id: int) -> None:
+        self.code = code
+        self.msg_id = msg_id
+        try:
+            name = P.ErrorCode(code).name
+        except ValueError:
+            name = f"code {code}"
+        super().__init__(f"device refused message 0x{msg_id:02X}: {name}")
+
+
+@dataclass
+class ClientStats:
+    """Counters of one client."""
+
+    requests: int = 0
+    attempts: int = 0
+    timeouts: int = 0
+    discarded: int = 0
+    link_errors: int = 0
+
+
+class _Client:
+    """Request/reply over a Link with ``retries`` resends of ``timeout_s`` each."""
+
+    kind: P.DeviceKind
+
+    def __init__(self, link: Link, address: int, retries: int = 3, timeout_s: float = 0.05,
+                 seq_start: int = 0) -> None:
+        if retries < 0 or not timeout_s > 0:
+            raise ValueError(f"need retries >= 0 and timeout_s > 0, got {retries}, {timeout_s}")
+        self.link = link
+        self.address = address
+        self.retries = int(retries)
+        self.timeout_s = float(timeout_s)
+        self.stats = ClientStats()
+        self.boot_id: int | None = None
+        self.info: P.HelloReply | None = None
+        self._seq = seq_start & 0xFFFF
+        self._parser = P.FrameParser()
+        link.timeout = min(0.005, self.timeout_s / 5)
+
+    # ---- handshake shared by both devices
+    def hello(self) -> P.HelloReply:
+        """Handshake: learn the boot id, chamber count and limits. Starts a new session."""
+        reply = self._exchange(P.Hello(), check_boot=False)
+        if reply.version != P.PROTOCOL_VERSION:
+            raise DeviceError(f"device speaks protocol {reply.version}, host {P.PROTOCOL_VERSION}")
+        if reply.kind != self.kind:
+            raise DeviceError(f"address 0x{self.address:02X} is a {reply.kind}, expected {self.kind.name}")
+        if self.boot_id is not None and reply.boot_id != self.boot_id:
+            log.warning("device 0x%02X rebooted (boot id %d -> %d); new session",
+                        self.address, self.boot_id, reply.boot_id)
+        self.boot_id = reply.boot_id
+        self.info = reply
+        self._parser = P.FrameParser(P.reply_payload_bound(reply.n_chambers))
+        return reply
+
+    def heartbeat(self) -> None:
+        """Tell the device the host is alive (refreshes the pump watchdog)."""
+        self._exchange(P.Heartbeat())
+
+    # ---- request/reply
+    def _exchange(self, message: P.Message, check_boot: bool = True) -> P.Message:
+        seq = self._next_seq()
+        data = P.encode_frame(P.make_frame(self.address, seq, message))
+        expected = {P.REPLY_TO[message.MSG_ID], P.MsgId.ERROR}
+        self.stats.requests += 1
+        for attempt in range(1 + self.retries):
+            reply = self._attempt(data, seq, expected)
+            if reply is not None:
+                break
+            self.stats.timeouts += 1
+            log.debug("no reply to 0x%02X seq %d (attempt %d)", message.MSG_ID, seq, attempt + 1)
+        else:
+            self.stats.link_errors += 1
+            raise LinkError(f"no reply from device 0x{self.address:02X} to message "
+                            f"0x{message.MSG_ID:02X} after {1 + self.retries} attempts")
+        if check_boot:
+            self._check_boot(reply)
+        if isinstance(reply, P.Error):
+            raise DeviceRefusedError(reply.code, reply.msg_id)
+        if isinstance(reply, P.Ack) and reply.msg_id != message.MSG_ID:
+            raise DeviceError(f"ACK for 0x{reply.msg_id:02X}, sent 0x{message.MSG_ID:02X}")
+        return reply
+
+    def _attempt(self, data: bytes, seq: int, expected: set[int]) -> P.Message | None:
+        self._parser.reset()
+        self.stats.attempts += 1
+        try:
+            self.link.reset_input_buffer()
+            self.link.write(data)
+        except (serial.SerialException, OSError) as exc:  # SerialTimeoutException included
+            log.debug("write failed: %s", exc)
+            return None
+        deadline = time.monotonic() + self.timeout_s
+        while time.monotonic() < deadline:
+            reply = self._match(self._parser.feed(self._read()), seq, expected)
+            if reply is not None:
+                return reply
+        return self._match(self._parser.flush(), seq, expected)
+
+    def _read(self) -> bytes:
+        try:
+            return self.link.read(max(1, self.link.in_waiting))
+        except (serial.SerialException, OSError) as exc:
+            log.debug("read failed: %s", exc)
+            time.sleep(self.link.timeout or 0.001)
+            return b""
+
+    def _match(self, frames: list[P.Frame], seq: int, expected: set[int]) -> P.Message | None:
+        for frame in frames:
+            if frame.addr != self.address or frame.seq != seq or frame.msg_id not in expected:
+                self.stats.discarded += 1
+                continue
+            try:
+                return frame.message()
+            except P.ProtocolError as exc:
+                self.stats.discarded += 1
+                log.debug("undecodable reply discarded: %s", exc)
+        return None
+
+    def _check_boot(self, reply: P.Message) -> None:
+        boot_id = getattr(reply, "boot_id", None)
+        if boot_id is None:
+            return
+        if self.boot_id is None:
+            return  # no session yet (e.g. a vent before hello): nothing to compare
+        if boot_id != self.boot_id:
+            raise DeviceResetError(f"device 0x{self.address:02X} rebooted: boot id "
+                                   f"{self.boot_id} -> {boot_id}")
+
+    def _next_seq(self) -> int:
+        seq = self._seq
+        self._seq = (self._seq + 1) & 0xFFFF
+        return seq
+
+
+class PumpClient(_Client):
+    """Host handle of the pump.
+
+    Parameters
+    ----------
+    link : Link
+        Open port (``open_link(...)``).
+    retries : int
+        Resends after the first attempt (``1 + retries`` attempts in all).
+    timeout_s : float
+        Wait for a reply per attempt.
+    u_max_kpa : float, optional
+        Host-side limit; the effective limit is the smaller of it and the device's.
+    address : int
+    """
+
+    kind = P.DeviceKind.PUMP
+
+    def __init__(self, link: Link, retries: int = 3, timeout_s: float = 0.05,
+                 u_max_kpa: float | None = None, address: int = P.PUMP_ADDRESS) -> None:
+        super().__init__(link, address, retries, timeout_s)
+        self.host_u_max_kpa = u_max_kpa
+
+    @property
+    def n_chambers(self) -> int:
+        return self._session().n_chambers
+
+    @property
+    def u_max_kpa(self) -> float:
+        """The setpoint limit the host enforces before sending."""
+        device = self._session().u_max_kpa
+        return device if self.host_u_max_kpa is None else min(device, self.host_u_max_kpa)
+
+    def arm(self) -> None:
+        """Enable actuation at 0 kPa (clears a latched fault after ``hello()``)."""
+        self._safe(P.Arm())
+
+    def vent(self) -> None:
+        """Disarm and vent all chambers to 0 kPa."""
+        self._exchange(P.Vent())
+
+    def set_pressure(self, u) -> None:
+        """Command absolute chamber pressures.
+
+        Parameters
+        ----------
+        u : (n,) float
+            Setpoints in kPa, each finite and within ``[0, u_max_kpa]``
+            (checked here, before anything is sent; ValueError otherwise).
+        """
+        u = np.asarray(u, dtype=np.float64)
+        if u.shape != (self.n_chambers,):
+            raise ValueError(f"u must have shape ({self.n_chambers},), got {u.shape}")
+        limit = self.u_max_kpa
+        if not (np.all(np.isfinite(u)) and np.all(u >= 0.0) and np.all(u <= limit)):
+            raise ValueError(f"setpoints {u.tolist()} outside [0, {limit}] kPa")
+        self._safe(P.SetPressure(u))
+
+    def heartbeat(self) -> None:
+        self._safe(P.Heartbeat())
+
+    def state(self) -> P.State:
+        """Measured pressures, setpoints, volumes, armed flag, fault code, boot id."""
+        return self._safe(P.GetState())
+
+    def _session(self) -> P.HelloReply:
+        if self.info is None:
+            raise DeviceError("call hello() first")
+        return self.info
+
+    def _safe(self, message: P.Message) -> P.Message:
+        """Exchange; on a link failure try to vent before re-raising."""
+        try:
+            return self._exchange(message)
+        except LinkError:
+            self._try_vent()
+            raise
+
+    def _try_vent(self) -> None:
+        try:
+            self._exchange(P.Vent())
+            log.warning("link failure: pump vented")
+        except DeviceError as exc:
+            log.error("link failure: vent not confirmed (%s); relying on the device watchdog", exc)
+
+
+class TrackerClient(_Client):
+    """Host handle of the EM tracker (same retry and discard rules as the pump)."""
+
+    kind = P.DeviceKind.TRACKER
+
+    def __init__(self, link: Link, retries: int = 3, timeout_s: float = 0.05,
+                 address: int = P.TRACKER_ADDRESS) -> None:
+        super().__init__(link, address, retries, timeout_s)
+
+    def pose(self) -> P.Pose:
+        """One tip pose reading: position (3,) mm, axis (3,), tracker timestamp s."""
+        return self._exchange(P.GetPose())

@@ -1,0 +1,197 @@
+"""Byte links: a real serial port, a pty and ``loop://`` behind one interface.
+
+The host opens any of them with :func:`open_link` (pyserial's ``serial_for_url``:
+``/dev/ttyUSB0``, ``/dev/pts/7``, ``loop://``, ``socket://host:port``, ...). The
+simulated device side of a pty is the master file descriptor, wrapped by
+:class:`FdLink` so that it reads and writes like a pyserial port. Both are
+context managers.
+"""
+
+from __future__ import annotations
+
+import errno
+import fcntl
+import logging
+import os
+import select
+import struct
+import termios
+import time
+import tty
+from typing import Protocol, runtime_checkable
+
+import serial
+
+__all__ = ["Link", "open_link", "FdLink", "PtyPair", "DEFAULT_BAUDRATE"]
+
+log = logging.getLogger(__name__)
+
+DEFAULT_BAUDRATE = 115_200
+
+
+@runtime_checkable
+class Link(Protocol):
+    """The part of pyserial's ``SerialBase`` the clients and the server use.
+
+    ``read(size)`` returns after ``size`` bytes or ``timeout`` seconds, whichever
+    comes first (so ``read(max(1, link.in_waiting))`` waits for at least one byte).
+    """
+
+    timeout: float | None
+
+    @property
+    def in_waiting(self) -> int: ...
+
+    def read(self, size: int = 1) -> bytes: ...
+
+    def write(self, data: bytes) -> int | None: ...
+
+    def reset_input_buffer(self) -> None: ...
+
+    def close(self) -> None: ...
+
+
+def open_link(url: str, baudrate: int = DEFAULT_BAUDRATE, timeout: float = 0.005,
+              write_timeout: float | None = 0.1) -> serial.SerialBase:
+    """Open a serial port, a pty slave or a pyserial URL such as ``loop://``.
+
+    Parameters
+    ----------
+    url : str
+        Device path or pyserial URL.
+    baudrate : int
+        Ignored by ptys and ``loop://``.
+    timeout : float
+        Read timeout in seconds (a short poll interval; clients keep their own deadlines).
+    write_timeout : float or None
+        A write that cannot complete in this time raises ``serial.SerialTimeoutException``.
+
+    Returns
+    -------
+    link : serial.SerialBase
+        An open port; use it as a context manager to close it.
+    """
+    link = serial.serial_for_url(url, baudrate=baudrate, timeout=timeout,
+                                 write_timeout=write_timeout)
+    log.debug("opened link %s", url)
+    return link
+
+
+class FdLink:
+    """A raw file descriptor (e.g. a pty master) with pyserial's read semantics.
+
+    Writes never block: bytes that do not fit in the kernel buffer are dropped
+    (and counted), as a UART transmitter with nobody listening would lose them.
+
+    Parameters
+    ----------
+    fd : int
+        Open descriptor; set to non-blocking here.
+    timeout : float or None
+        Read timeout in seconds (None: block until ``size`` bytes).
+    own : bool
+        Close ``fd`` in :meth:`close`.
+    """
+
+    def __init__(self, fd: int, timeout: float | None = 0.005, own: bool = False) -> None:
+        self.fd = fd
+        self.timeout = timeout
+        self.own = own
+        self.dropped_bytes = 0
+        os.set_blocking(fd, False)
+
+    @property
+    def in_waiting(self) -> int:
+        buf = fcntl.ioctl(self.fd, termios.FIONREAD, b"\0\0\0\0")
+        return struct.unpack("i", buf)[0]
+
+    def read(self, size: int = 1) -> bytes:
+        """Up to ``size`` bytes, returning early only on timeout."""
+        out = bytearray()
+        deadline = None if self.timeout is None else time.monotonic() + self.timeout
+        while len(out) < size:
+            wait = None if deadline is None else max(0.0, deadline - time.monotonic())
+            ready, _, _ = select.select([self.fd], [], [], wait)
+            if ready:
+                out += self._read_some(size - len(out))
+            elif deadline is not None:
+                break
+        return bytes(out)
+
+    def _read_some(self, size: int) -> bytes:
+        try:
+            return os.read(self.fd, size)
+        except BlockingIOError:
+            return b""
+        except OSError as exc:
+            if exc.errno == errno.EIO:  # pty: no slave open at the moment
+                time.sleep(0.001)
+                return b""
+            raise
+
+    def write(self, data: bytes) -> int:
+        """Write what fits now; return the number of bytes written."""
+        view = memoryview(data)
+        written = 0
+        while written < len(view):
+            try:
+                written += os.write(self.fd, view[written:])
+            except (BlockingIOError, InterruptedError):
+                break
+        if written < len(view):
+            self.dropped_bytes += len(view) - written
+            log.debug("dropped %d bytes: output buffer full", len(view) - written)
+        return written
+
+    def reset_input_buffer(self) -> None:
+        while self._read_some(4096):
+            pass
+
+    def close(self) -> None:
+        if self.own and self.fd >= 0:
+            os.close(self.fd)
+            self.fd = -1
+
+    def __enter__(self) -> "FdLink":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+class PtyPair:
+    """A pseudo-terminal in raw mode: the device side keeps the master, a host opens the slave.
+
+    The slave descriptor stays open for the pair's lifetime, so the master reads
+    nothing (instead of failing) while no host has the slave open.
+
+    Attributes
+    ----------
+    master, slave : int
+        File descriptors.
+    slave_path : str
+        ``/dev/pts/N``, for :func:`open_link` or any serial terminal.
+    """
+
+    def __init__(self) -> None:
+        self.master, self.slave = os.openpty()
+        tty.setraw(self.slave)
+        self.slave_path = os.ttyname(self.slave)
+        log.debug("pty pair %s", self.slave_path)
+
+    def master_link(self, timeout: float | None = 0.005) -> FdLink:
+        """An FdLink on the master (closed by the pair, not by the link)."""
+        return FdLink(self.master, timeout=timeout, own=False)
+
+    def close(self) -> None:
+        for name in ("master", "slave"):
+            fd = getattr(self, name)
+            if fd >= 0:
+                os.close(fd)
+                setattr(self, name, -1)
+
+    def __enter__(self) -> "PtyPair":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

@@ -1,0 +1,180 @@
+"""Device side of the link: parse frames, dispatch by address, tick in real time.
+
+:class:`DeviceServer` runs one thread that reads the line, hands each valid
+frame to the logical device whose address it carries (pump ``0x01``, tracker
+``0x02``; frames to other addresses get no reply), writes the replies and
+ticks every device's dynamics and watchdog on the monotonic clock.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import threading
+import time
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+
+import serial
+
+from . import protocol as P
+from .device import Device
+from .link import DEFAULT_BAUDRATE, Link, PtyPair, open_link
+
+__all__ = ["DeviceServer", "ServerStats", "serve_pty", "serve_port"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class ServerStats:
+    """Counters of the server loop."""
+
+    frames: int = 0
+    replies: int = 0
+    unknown_address: int = 0
+    ticks: int = 0
+    max_tick_gap_s: float = 0.0
+
+
+def _as_devices(devices: Device | Iterable[Device]) -> dict[int, Device]:
+    items = [devices] if isinstance(devices, Device) else list(devices)
+    table: dict[int, Device] = {}
+    for device in items:
+        if device.address in table:
+            raise ValueError(f"two devices share address 0x{device.address:02X}")
+        table[device.address] = device
+    if not table:
+        raise ValueError("DeviceServer needs at least one device")
+    return table
+
+
+class DeviceServer:
+    """Serve one or more logical devices on a byte link, in a background thread.
+
+    Parameters
+    ----------
+    devices : Device or iterable of Device
+        Each answers to its own ``address``.
+    link : Link
+        The device end of the line (pty master ``FdLink``, a serial port, ...).
+        Its read timeout should be short (the loop sets it to ``tick_s / 2``).
+    tick_s : float
+        Period of the device ticks (dynamics, watchdog, trips).
+    idle_flush_s : float
+        After this long without a byte, a held partial frame is declared
+        truncated and rescanned (see ``FrameParser.flush``).
+    clock : callable
+        Monotonic seconds.
+    """
+
+    def __init__(self, devices: Device | Iterable[Device], link: Link, tick_s: float = 0.002,
+                 idle_flush_s: float = 0.02, clock=time.monotonic) -> None:
+        if not tick_s > 0:
+            raise ValueError(f"tick_s must be > 0, got {tick_s}")
+        self.devices = _as_devices(devices)
+        self.link = link
+        self.tick_s = float(tick_s)
+        self.idle_flush_s = float(idle_flush_s)
+        self.stats = ServerStats()
+        self.error: BaseException | None = None
+        self._clock = clock
+        bound = P.request_payload_bound(max(d.n_chambers for d in self.devices.values()))
+        self.parser = P.FrameParser(max_payload=bound)
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    # ---- lifecycle
+    def start(self) -> "DeviceServer":
+        if self._thread is not None:
+            raise RuntimeError("server already started")
+        self.link.timeout = self.tick_s / 2
+        self._thread = threading.Thread(target=self._run, name="softnav-device-server", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self, timeout: float = 2.0) -> None:
+        """Stop the loop; raise RuntimeError if the loop had died of an error."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout)
+            self._thread = None
+        if self.error is not None:
+            raise RuntimeError("device server loop failed") from self.error
+
+    @property
+    def running(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    def __enter__(self) -> "DeviceServer":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    # ---- loop
+    def _run(self) -> None:
+        try:
+            last_tick = last_byte = self._clock()
+            while not self._stop.is_set():
+                last_byte = self._receive(last_byte)
+                last_tick = self._maybe_tick(last_tick)
+        except (OSError, serial.SerialException, ValueError) as exc:
+            self.error = exc
+            log.exception("device server loop stopped")
+
+    def _receive(self, last_byte: float) -> float:
+        data = self.link.read(max(1, self.link.in_waiting))
+        now = self._clock()
+        if data:
+            self._dispatch(self.parser.feed(data))
+            return now
+        if self.parser.pending and now - last_byte > self.idle_flush_s:
+            self._dispatch(self.parser.flush())
+        return last_byte
+
+    def _maybe_tick(self, last_tick: float) -> float:
+        now = self._clock()
+        dt = now - last_tick
+        if dt < self.tick_s:
+            return last_tick
+        for device in self.devices.values():
+            device.tick(dt)
+        self.stats.ticks += 1
+        self.stats.max_tick_gap_s = max(self.stats.max_tick_gap_s, dt)
+        return now
+
+    def _dispatch(self, frames: list[P.Frame]) -> None:
+        for frame in frames:
+            self.stats.frames += 1
+            device = self.devices.get(frame.addr)
+            if device is None:
+                self.stats.unknown_address += 1
+                log.debug("frame for unknown address 0x%02X ignored", frame.addr)
+                continue
+            reply = device.handle(frame)
+            if reply is not None:
+                self.link.write(P.encode_frame(reply))
+                self.stats.replies += 1
+
+
+@contextlib.contextmanager
+def serve_pty(devices: Device | Iterable[Device], tick_s: float = 0.002
+              ) -> Iterator[tuple[str, DeviceServer]]:
+    """Serve ``devices`` on a fresh pty; yield ``(slave_path, server)``.
+
+    A host connects with ``open_link(slave_path)``.
+    """
+    with PtyPair() as pty:
+        server = DeviceServer(devices, pty.master_link(), tick_s=tick_s)
+        with server:
+            yield pty.slave_path, server
+
+
+@contextlib.contextmanager
+def serve_port(path: str, devices: Device | Iterable[Device], baudrate: int = DEFAULT_BAUDRATE,
+               tick_s: float = 0.002) -> Iterator[DeviceServer]:
+    """Serve ``devices`` on a serial port or pyserial URL (e.g. one end of a null-modem pair)."""
+    with open_link(path, baudrate=baudrate, timeout=tick_s / 2) as link:
+        with DeviceServer(devices, link, tick_s=tick_s) as server:
+            yield server

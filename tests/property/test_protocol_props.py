@@ -1,0 +1,152 @@
+"""Hypothesis: message round trips, and the parser against any byte stream."""
+
+from __future__ import annotations
+
+import numpy as np
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from softnav.plant import protocol as P
+from softnav.plant.device import LinearPlant, PumpDevice, PumpParams
+
+u8 = st.integers(0, 0xFF)
+u16 = st.integers(0, 0xFFFF)
+u32 = st.integers(0, 0xFFFFFFFF)
+any_float = st.floats(allow_nan=True, allow_infinity=True, width=64)
+chambers = st.integers(1, P.MAX_CHAMBERS)
+
+
+def vec(n):
+    return st.lists(any_float, min_size=n, max_size=n)
+
+
+@st.composite
+def states(draw):
+    n = draw(chambers)
+    return P.State(draw(u32), draw(st.booleans()), draw(u8), draw(vec(n)), draw(vec(n)),
+                   draw(vec(n)))
+
+
+messages = st.one_of(
+    st.builds(P.Hello, u8),
+    st.builds(P.HelloReply, u8, u32, u8, any_float, u8),
+    st.just(P.Arm()), st.just(P.Vent()), st.just(P.Heartbeat()),
+    st.just(P.GetState()), st.just(P.GetPose()),
+    chambers.flatmap(lambda n: st.builds(P.SetPressure, vec(n))),
+    states(),
+    st.builds(P.Pose, vec(3), vec(3), any_float),
+    st.builds(P.Ack, u8, u32),
+    st.builds(P.Error, u8, u8, u32),
+)
+
+frames = st.builds(lambda addr, seq, msg: P.make_frame(addr, seq, msg), u8, u16, messages)
+
+
+@given(st.binary(max_size=64), st.binary(max_size=64))
+def test_crc_continues_across_chunks(a, b):
+    assert P.crc16_modbus(a + b) == P.crc16_modbus(b, P.crc16_modbus(a))
+
+
+@given(messages)
+def test_message_round_trip(message):
+    msg_id, payload = P.encode_message(message)
+    decoded = P.decode_message(msg_id, payload)
+    assert decoded == message
+    assert decoded.pack() == payload  # bit-exact, NaN payloads included
+
+
+@given(frames)
+def test_frame_round_trip(frame):
+    assert P.decode_frame(P.encode_frame(frame)) == frame
+
+
+@given(st.integers(0, 255), st.binary(max_size=300))
+def test_decode_message_raises_only_protocol_error(msg_id, payload):
+    try:
+        P.decode_message(msg_id, payload)
+    except P.ProtocolError:
+        pass
+
+
+def reference_parse(stream: bytes, max_payload: int) -> list[P.Frame]:
+    """The parser's rule on a whole, finished stream: greedy, one byte at a time."""
+    out, i = [], 0
+    while i < len(stream):
+        if stream[i] == P.START_BYTE and i + 1 < len(stream):
+            n = stream[i + 1]
+            end = i + P.FRAME_OVERHEAD + n
+            if n <= max_payload and end <= len(stream):
+                body = stream[i + 1:end - 2]
+                if P.crc16_modbus(body) == int.from_bytes(stream[end - 2:end], "little"):
+                    out.append(P.Frame(stream[i + 2], int.from_bytes(stream[i + 3:i + 5], "little"),
+                                       stream[i + 5], bytes(stream[i + 6:end - 2])))
+                    i = end
+                    continue
+        i += 1
+    return out
+
+
+def feed_in_pieces(stream: bytes, cuts: list[int], max_payload: int) -> list[P.Frame]:
+    parser = P.FrameParser(max_payload)
+    out, last = [], 0
+    for cut in sorted(set(c % (len(stream) + 1) for c in cuts)) + [len(stream)]:
+        out += parser.feed(stream[last:cut])
+        last = cut
+    return out + parser.flush()
+
+
+def valid_frame_bytes():
+    return frames.map(P.encode_frame)
+
+
+def corrupted_frame_bytes():
+    """A valid frame truncated, or with one bit flipped (never a valid frame itself)."""
+    def damage(data, how, where, bit):
+        where %= len(data)
+        if how == "truncate":
+            return data[:max(1, where)]
+        flipped = bytearray(data)
+        flipped[where] ^= 1 << bit
+        return bytes(flipped)
+    return st.builds(damage, valid_frame_bytes(), st.sampled_from(["truncate", "flip"]),
+                     st.integers(0, 10_000), st.integers(0, 7))
+
+
+garbage_no_start = st.binary(max_size=40).map(lambda b: b.replace(bytes([P.START_BYTE]), b"\x00"))
+
+
+@settings(max_examples=300, suppress_health_check=[HealthCheck.too_slow])
+@given(st.lists(st.one_of(valid_frame_bytes(), st.binary(max_size=40), corrupted_frame_bytes()),
+                max_size=12),
+       st.lists(st.integers(0, 10_000), max_size=20),
+       st.sampled_from([P.MAX_PAYLOAD, 64, 24]))
+def test_parser_matches_reference_on_any_stream(pieces, cuts, max_payload):
+    stream = b"".join(pieces)
+    assert feed_in_pieces(stream, cuts, max_payload) == reference_parse(stream, max_payload)
+
+
+# CRC-16 accepts a random candidate with probability 2**-16; derandomize keeps this exact
+# test from failing on such a coincidence once in a few thousand runs.
+@settings(max_examples=300, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
+@given(st.lists(st.tuples(st.one_of(garbage_no_start, corrupted_frame_bytes()), frames),
+                max_size=10),
+       garbage_no_start,
+       st.lists(st.integers(0, 10_000), max_size=20))
+def test_parser_returns_exactly_the_valid_frames(pairs, tail, cuts):
+    stream = b"".join(junk + P.encode_frame(frame) for junk, frame in pairs) + tail
+    assert feed_in_pieces(stream, cuts, P.MAX_PAYLOAD) == [frame for _, frame in pairs]
+
+
+@settings(max_examples=200)
+@given(st.lists(st.lists(st.one_of(st.floats(-50, 200), any_float),
+                         min_size=3, max_size=3), max_size=30))
+def test_device_never_accepts_a_setpoint_outside_limits(setpoints):
+    pump = PumpDevice(3, 100.0, LinearPlant(), PumpParams(), clock=lambda: 0.0)
+    pump.handle(P.make_frame(pump.address, 0, P.Hello()))
+    pump.handle(P.make_frame(pump.address, 1, P.Arm()))
+    for seq, u in enumerate(setpoints, start=2):
+        pump.handle(P.make_frame(pump.address, seq, P.SetPressure(u)))
+        pump.tick(0.01)
+    history = pump.history()
+    for values in (history.command_kpa, history.setpoint_kpa, history.pressure_kpa):
+        assert np.all(np.isfinite(values)) and np.all(values >= 0) and np.all(values <= 100.0)

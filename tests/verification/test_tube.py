@@ -1,0 +1,79 @@
+"""Thick-walled incompressible Neo-Hookean tube under internal pressure (plane strain).
+
+Closed form (Ogden, Non-linear elastic deformations, sec. 5.3; derived from the radial
+equilibrium with lambda = r/R and r^2 - R^2 = const):
+    p = mu [ ln(lambda_a / lambda_b) + (lambda_b^-2 - lambda_a^-2) / 2 ],
+    lambda_b^2 = 1 + (lambda_a^2 - 1) A^2 / B^2.
+The FE model (felupe mixed u/p hexahedra + this package's follower pressure) is loaded with
+the pressure for lambda_a = 1.8 and must reproduce the inner stretch within 1.5 %.
+"""
+
+import math
+
+import numpy as np
+import pytest
+
+from softnav.config import Material, Robot, Solver
+from softnav.fem.model import Model
+from softnav.fem.solve import Newton
+from softnav.mesh.build import Mesh
+
+A, B, MU = 1.0, 2.0, 0.04
+
+
+def exact_pressure(lam_a):
+    lam_b = math.sqrt(1 + (lam_a**2 - 1) * A**2 / B**2)
+    return MU * (math.log(lam_a / lam_b) + (lam_b**-2 - lam_a**-2) / 2)
+
+
+def tube_mesh(nr=8, nt=16):
+    r = A * (B / A) ** np.linspace(0, 1, nr + 1)  # geometric grading toward the bore
+    t = np.linspace(0, math.pi / 2, nt + 1)
+    R, T = np.meshgrid(r, t, indexing="ij")
+    p2 = np.c_[(R * np.cos(T)).ravel(), (R * np.sin(T)).ravel()]
+    idx = np.arange(len(p2)).reshape(nr + 1, nt + 1)
+    quads = np.array([[idx[i, j], idx[i + 1, j], idx[i + 1, j + 1], idx[i, j + 1]] for i in range(nr) for j in range(nt)])
+    h = 0.1
+    pts = np.vstack([np.c_[p2, np.zeros(len(p2))], np.c_[p2, np.full(len(p2), h)]])
+    n = len(p2)
+    hexes = np.hstack([quads, quads + n])
+    inner = idx[0]
+    a, b = inner[:-1], inner[1:]
+    faces = np.c_[a, a + n, b + n, b]  # normal toward the axis (into the bore)
+    z = np.zeros(len(hexes), int)
+    return Mesh(
+        points=pts, hexes=hexes, hex_part=z, hex_sector=z, hex_layer=z,
+        trusses=np.zeros((0, 2), int), truss_chamber=np.zeros(0, int), truss_area_mm2=np.zeros(0),
+        base_nodes=np.zeros(0, int), tip_nodes=np.arange(len(pts)), pressure_faces=[faces], n_chambers=1,
+    )
+
+
+def robot_stub():
+    return Robot.model_construct(
+        material=Material(shear_modulus_mpa=MU, bulk_modulus_mpa=5000 * MU, density_kg_m3=0.0),
+        wrapping=Robot.model_fields["wrapping"].default,
+        geometry=None,
+        u_max_kpa=1e9,
+    )
+
+
+@pytest.mark.parametrize("lam_a", [1.3, 1.8])
+def test_tube_inflation_matches_closed_form(lam_a):
+    mesh = tube_mesh()
+    X = mesh.points
+    fixed = np.zeros((len(X), 3), bool)
+    fixed[:, 2] = True  # plane strain
+    fixed[np.isclose(X[:, 0], 0, atol=1e-12), 0] = True  # symmetry x = 0
+    fixed[np.isclose(X[:, 1], 0, atol=1e-12), 1] = True  # symmetry y = 0
+    model = Model.build(mesh, robot_stub(), Solver(gravity_m_s2=0.0, increments=10), fixed_dofs=fixed.ravel())
+    p_kpa = exact_pressure(lam_a) * 1e3
+    res = Newton(model).solve([p_kpa])
+    assert res.converged
+    inner = np.isclose(np.hypot(X[:, 0], X[:, 1]), A)
+    x = X + model.u
+    lam_fe = np.hypot(x[inner, 0], x[inner, 1]).mean() / A
+    assert abs(lam_fe - lam_a) / (lam_a - 1) < 0.015
+    # incompressibility: the deformed annulus keeps its area
+    outer = np.isclose(np.hypot(X[:, 0], X[:, 1]), B)
+    b = np.hypot(x[outer, 0], x[outer, 1]).mean()
+    assert b**2 - B**2 == pytest.approx(lam_fe**2 * A**2 - A**2, rel=0.02)
