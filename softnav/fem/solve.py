@@ -74,30 +74,36 @@ class Newton:
         self.linear = DirectSolver(backend)
 
     def _iterate(self, p_mpa, gscale):
+        """Newton iterations at a fixed load. Convergence is checked on the residual of the
+        updated state, so the tangent assembled there is the converged tangent (kept in
+        ``self.converged_system`` for the sensitivities)."""
         m, s = self.model, self.model.solver
         fext = np.linalg.norm(np.asarray(p_mpa)) + gscale
-        for it in range(1, s.max_newton + 1):
+        un = np.inf
+        for it in range(s.max_newton + 1):
             t0 = time.perf_counter()
-            r, K, _ = m.residual_tangent(p_mpa, gscale)
+            r, K, loads = m.residual_tangent(p_mpa, gscale)
             t1 = time.perf_counter()
+            self.timing["assembly_s"] += t1 - t0
             rn = float(np.linalg.norm(r))
             if not np.isfinite(rn):
+                return False, it, rn
+            if un < s.tol_displacement_mm and rn < s.tol_force * max(1.0, fext * 1e3):
+                self.converged_system = (K, loads)
+                return True, it, rn
+            if it == s.max_newton:
                 return False, it, rn
             self.linear.factorize(K)
             t2 = time.perf_counter()
             du = -self.linear.solve(r)
             t3 = time.perf_counter()
-            self.timing["assembly_s"] += t1 - t0
             self.timing["factorisation_s"] += t2 - t1
             self.timing["solve_s"] += t3 - t2
             un = float(np.linalg.norm(du))
             if not np.isfinite(un) or un > 1e3 * m.size_mm:
-                return False, it, rn
+                return False, it + 1, rn
             m.u.ravel()[:] += du
-            if un < s.tol_displacement_mm and rn < s.tol_force * max(1.0, fext * 1e3):
-                return True, it, rn
-        r, _, _ = m.residual_tangent(p_mpa, gscale)
-        return False, s.max_newton, float(np.linalg.norm(r))
+        return False, s.max_newton, rn
 
     def solve(self, p_kpa, increments: int | None = None, with_sensitivity: bool = False) -> SolveResult:
         """Load from the current state (self.p_kpa, self.gscale) to p_kpa with full gravity."""
@@ -144,24 +150,27 @@ class Newton:
     def sensitivity(self):
         """Exact d(tip position)/du and d(tip axis)/du (per kPa) at the converged state.
 
-        K du/dp_k = f_k (the chamber's unit-pressure follower load): one factorisation of
-        the converged tangent and one back-substitution per chamber. The pose derivative
-        of the Kabsch fit is taken by a central difference of the (cheap, smooth) fit
-        along the linearised displacement, step 1e-3 kPa.
+        K dU/dp_k = f_k (the chamber's unit-pressure follower load), with K the converged
+        tangent: one factorisation and one back-substitution per chamber. The pose
+        derivative of the Kabsch fit is a central difference of the (cheap, smooth) fit
+        along the linearised displacement, step 1e-3 kPa. Also returns dU/du (ndof, N)
+        per kPa, the tangent predictor for continuation.
         """
         m = self.model
-        r, K, loads = m.residual_tangent(self.p_kpa * 1e-3, self.gscale)
+        K, loads = self.converged_system
         self.linear.factorize(K)
-        N = len(loads)
+        F = np.column_stack(loads)
+        F[m._fixed] = 0.0
+        dU = self.linear.solve(F) * 1e-3  # (ndof, N) per kPa
+        N = F.shape[1]
         dpos, dax = np.zeros((3, N)), np.zeros((3, N))
         h = 1e-3
-        for k, fk in enumerate(loads):
-            fk = fk.copy()
-            fk[m._fixed] = 0.0
-            du = (self.linear.solve(fk) * 1e-3).reshape(-1, 3)  # per kPa
+        for k in range(N):
+            du = dU[:, k].reshape(-1, 3)
             pp, pm = tip_pose(m, m.u + h * du), tip_pose(m, m.u - h * du)
             dpos[:, k] = (pp.position_mm - pm.position_mm) / (2 * h)
             dax[:, k] = (pp.axis - pm.axis) / (2 * h)
+        self.dU_dp = dU
         return dpos, dax
 
 

@@ -54,12 +54,15 @@ class RayHits:
         Ray parameter ``t`` of the hit along the *unit* direction (mm), NaN on a miss.
     normal : (n, 3) float
         Outward unit surface normal at the hit, NaN on a miss.
+    face : (n,) int
+        Mesh triangle hit; -1 on a miss and for analytic surfaces.
     """
 
     points: np.ndarray
     hit: np.ndarray
     distance: np.ndarray
     normal: np.ndarray
+    face: np.ndarray
 
 
 @runtime_checkable
@@ -195,7 +198,8 @@ class Sphere:
         t = ray_sphere_distance(o, d, self.center_mm, self.radius_mm)
         points = o + t[:, None] * d
         normal = (points - self.center_mm) / self.radius_mm
-        return RayHits(points=points, hit=np.isfinite(t), distance=t, normal=normal)
+        face = np.full(t.shape, -1, dtype=np.int64)
+        return RayHits(points=points, hit=np.isfinite(t), distance=t, normal=normal, face=face)
 
     def first_hit(self, origins: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """First intersection of each ray with S (paper eq. 3).
@@ -438,7 +442,7 @@ class MeshCavity:
         hit = face >= 0
         normal = np.full_like(o, np.nan)
         normal[hit] = self.face_normals[face[hit]]
-        return RayHits(points=o + t[:, None] * d, hit=hit, distance=t, normal=normal)
+        return RayHits(points=o + t[:, None] * d, hit=hit, distance=t, normal=normal, face=face)
 
     def first_hit(self, origins: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """First intersection of each ray with S (paper eq. 3); see :meth:`Sphere.first_hit`."""

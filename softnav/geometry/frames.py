@@ -181,3 +181,52 @@ def pcc_pose_from_pressure(
     beta = -b / (1.0 + nonlinearity * np.linalg.norm(b, axis=1, keepdims=True) / np.pi)
     length = length_mm + elongation_mm_per_kpa * u.mean(axis=1)
     return constant_curvature_tip(beta, length)
+
+
+def paper_grid_pressures(n_per_axis: int = 31, u_max_kpa: float = 60.0, n_chambers: int = 3) -> np.ndarray:
+    """The paper's sampling: an ``n x n`` grid over two neighbouring chambers, the others at 0,
+    repeated for each of the N rotations (M = N * n^2; 3 * 961 for the paper's robot).
+
+    Returns
+    -------
+    pressure_kpa : (N * n_per_axis**2, N) float
+    """
+    g = np.linspace(0.0, u_max_kpa, n_per_axis)
+    a, b = (x.ravel() for x in np.meshgrid(g, g, indexing="ij"))
+    blocks = []
+    for k in range(n_chambers):
+        block = np.zeros((a.size, n_chambers))
+        block[:, k], block[:, (k + 1) % n_chambers] = a, b
+        blocks.append(block)
+    return np.vstack(blocks)
+
+
+def pcc_sweep(pressure_kpa: np.ndarray, step_kpa: float = 1e-4, **model) -> tuple[np.ndarray, ...]:
+    """Poses of :func:`pcc_pose_from_pressure` and their sensitivities (central differences).
+
+    Parameters
+    ----------
+    pressure_kpa : (M, N) float
+    step_kpa : float
+        Difference step (truncation error ~ step^2, about 1e-8 relative).
+    **model
+        Keyword arguments of :func:`pcc_pose_from_pressure`.
+
+    Returns
+    -------
+    position : (M, 3) float
+    axis : (M, 3) float
+    dpos_du : (M, 3, N) float
+    daxis_du : (M, 3, N) float
+    """
+    u = np.asarray(pressure_kpa, dtype=float)
+    position, axis = pcc_pose_from_pressure(u, **model)
+    dpos, daxis = np.empty(u.shape[:1] + (3, u.shape[1])), np.empty(u.shape[:1] + (3, u.shape[1]))
+    for k in range(u.shape[1]):
+        e = np.zeros(u.shape[1])
+        e[k] = step_kpa
+        p_plus, n_plus = pcc_pose_from_pressure(u + e, **model)
+        p_minus, n_minus = pcc_pose_from_pressure(u - e, **model)
+        dpos[:, :, k] = (p_plus - p_minus) / (2.0 * step_kpa)
+        daxis[:, :, k] = (n_plus - n_minus) / (2.0 * step_kpa)
+    return position, axis, dpos, daxis

@@ -297,7 +297,14 @@ def polyline_on_surface(
     -------
     on_surface : (m, 3) float
     """
-    on_s = project_from_origin(points, cavity, origin)
+    pts = as_points(points)
+    # Densify first (pieces of spacing / 20), so that the projected polyline follows S
+    # between the given vertices instead of cutting chords through it.
+    dense = [pts[:1]]
+    for a, b in zip(pts[:-1], pts[1:]):
+        n = max(1, int(np.ceil(20.0 * np.linalg.norm(b - a) / spacing_mm)))
+        dense.append(a + np.outer(np.arange(1, n + 1) / n, b - a))
+    on_s = project_from_origin(np.vstack(dense), cavity, origin)
     return project_from_origin(resample_by_arc_length(on_s, spacing_mm), cavity, origin)
 
 

@@ -128,11 +128,14 @@ def test_pump_and_tracker_share_one_line():
 
 # ----------------------------------------------------------------- fault injection
 
+# Per-byte rates. A STATE reply is 87 bytes, so "noisy" damages ~3 % of them (retries
+# recover), "harsh" ~23 % and "storm" ~93 % (four losses in a row become likely: LinkError).
 FAULT_CASES = {
     "clean": FaultRates(),
-    "noisy": FaultRates(flip=2e-3, drop=2e-3, duplicate=2e-3, delay=2e-3, max_delay_s=0.01),
-    "harsh": FaultRates(flip=1e-2, drop=1e-2, duplicate=1e-2, delay=5e-3, max_delay_s=0.02),
-    "cut": FaultRates(flip=1e-3, drop=1e-3, cut_after_s=0.25),
+    "noisy": FaultRates(flip=1e-4, drop=1e-4, duplicate=1e-4, delay=1e-3, max_delay_s=0.01),
+    "harsh": FaultRates(flip=1e-3, drop=1e-3, duplicate=1e-3, delay=2e-3, max_delay_s=0.02),
+    "storm": FaultRates(flip=1e-2, drop=1e-2, duplicate=1e-2, delay=5e-3, max_delay_s=0.02),
+    "cut": FaultRates(flip=1e-4, drop=1e-4, cut_after_s=0.25),
 }
 N_LOOPS = 200
 
@@ -193,6 +196,8 @@ def test_fault_injection_loop_is_safe(case):
         assert done == N_LOOPS and not state.armed
     if case == "clean":
         assert outcome == "completed" and client.stats.timeouts == 0
+    if case == "noisy":  # retries absorb sparse faults (4 losses in a row: p ~ 1e-6)
+        assert outcome == "completed" and client.stats.timeouts > 0
     if case == "cut":
         assert outcome in ("link_error", "refused")
     _assert_never_outside_limits(pump)
