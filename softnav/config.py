@@ -159,11 +159,97 @@ class Sweep(_Model):
     symmetry_copies: bool = True
 
 
+class Cavity(_Model):
+    """The cavity surface S in the robot base frame (mm): a sphere (the paper: 30 cm
+    diameter) or a closed triangle mesh file (STL/OBJ/PLY, relative paths are relative
+    to the config file)."""
+
+    shape: Literal["sphere", "mesh"] = "sphere"
+    diameter_mm: Positive = 300.0
+    center_mm: Vec3 = (0.0, 0.0, 100.0)
+    mesh_file: str | None = None
+
+    @model_validator(mode="after")
+    def _mesh(self) -> "Cavity":
+        if self.shape == "mesh" and not self.mesh_file:
+            raise ValueError("cavity.shape = 'mesh' needs cavity.mesh_file")
+        return self
+
+
+class Controller(_Model):
+    """Kinematic FOV neighbours, Jacobian and QP inverse kinematics (softnav.control);
+    field meanings in softnav.control.controller.ControllerParams."""
+
+    fov_half_angle_deg: Positive = 10.0
+    fov_widen_factor: Annotated[float, Field(ge=1.0, allow_inf_nan=False)] = 1.5
+    fov_max_deg: Positive = 30.0
+    h_min: PosInt | None = None
+    pressure_radius_kpa: Positive | None = None
+    weighting: str = "none"
+    weight_scale: Positive | None = None
+    qp_lambda: Positive = 1.0
+    qp_w: NonNeg = 0.1
+    du_max_kpa: Positive | None = 5.0
+    gain: Positive = 0.5
+    step_cap: Positive = 0.05
+    jacobian: Literal["fitted", "analytic"] = "fitted"
+    sensitivity_k: PosInt = 4
+
+
+class Trajectory(_Model):
+    """Target path on S: the paper's figure-eight, a helix, or a CSV polyline (mm)."""
+
+    kind: Literal["figure_eight", "helix", "csv"] = "figure_eight"
+    center_direction: Vec3 = (0.0, 0.0, 1.0)
+    size_deg: Positive | None = 40.0
+    size_mm: Positive | None = None
+    shape: Literal["gerono", "bernoulli"] = "gerono"
+    points_per_loop: PosInt = 400
+    loops: PosInt = 2
+    helix_start_deg: NonNeg = 5.0
+    helix_end_deg: Positive = 35.0
+    helix_turns: Positive = 3.0
+    csv_file: str | None = None
+    spacing_mm: Positive = 2.0
+
+
+class Plant(_Model):
+    """The simulated robot: its own robot parameters (model mismatch against the
+    controller's model), hysteresis, pump dynamics and EM tracker noise. All seeded."""
+
+    shear_modulus_scale: Positive = 1.1
+    chamber_offset_mm: Finite = 0.0
+    points_per_axis: Annotated[int, Field(ge=2)] | None = None
+    hysteresis_kpa: NonNeg = 0.5
+    watchdog_s: Positive = 0.2
+    trip_factor: Positive = 1.1
+    max_piston_rate_mm3_s: Positive = 500.0
+    sensor_noise_kpa: NonNeg = 0.05
+    position_noise_mm: NonNeg = 0.5
+    axis_noise_deg: NonNeg = 0.3
+    seed: int = 0
+
+
+class Track(_Model):
+    """The closed loop: rate, duration and link retry policy."""
+
+    rate_hz: Positive = 20.0
+    max_steps: PosInt | None = None
+    retries: Annotated[int, Field(ge=0)] = 3
+    timeout_s: Positive = 0.05
+    realtime: bool = True
+
+
 class Config(_Model):
     name: str
     robot: Robot
     solver: Solver = Solver()
     sweep: Sweep = Sweep()
+    cavity: Cavity = Cavity()
+    controller: Controller = Controller()
+    trajectory: Trajectory = Trajectory()
+    plant: Plant = Plant()
+    track: Track = Track()
 
 
 def _format_error(path: Path, err: ValidationError) -> str:

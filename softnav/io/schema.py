@@ -118,3 +118,77 @@ class Stamp:
     config_sha256: str
     softnav_version: str
     schema_version: int
+
+
+# ----------------------------------------------------------------------------- sweep.h5
+
+#: Per-sample datasets of /samples, with dtype and trailing shape ("N" = chambers).
+SWEEP_FIELDS = {
+    "pressure_kpa": ("f8", ("N",)),
+    "tip_position_mm": ("f8", (3,)),
+    "tip_axis": ("f8", (3,)),
+    "tip_rotation": ("f8", (3, 3)),
+    "bending_deg": ("f8", ()),
+    "steering_deg": ("f8", ()),
+    "chamber_volume_mm3": ("f8", ("N",)),
+    "dpos_du": ("f8", (3, "N")),
+    "daxis_du": ("f8", (3, "N")),
+    "converged": ("bool", ()),
+    "derived": ("bool", ()),
+    "source_index": ("i8", ()),
+    "rotation_steps": ("i4", ()),
+    "newton_iterations": ("i4", ()),
+    "residual": ("f8", ()),
+    "solve_seconds": ("f8", ()),
+}
+
+
+@dataclass
+class SweepData:
+    """Everything in sweep.h5 (see the module docstring). ``samples`` maps each name of
+    SWEEP_FIELDS to an (M, ...) array; ``displacement_mm`` (M_solved, n, 3) or None,
+    rows aligned with the solved (non-derived) samples; ``attrs`` the file attributes."""
+
+    samples: dict
+    attrs: dict
+    displacement_mm: np.ndarray | None = None
+
+    @property
+    def n_samples(self) -> int:
+        return int(self.samples["pressure_kpa"].shape[0])
+
+
+def write_sweep(path: str | Path, data: SweepData) -> None:
+    """Write sweep.h5 atomically (temporary sibling + rename). Chunked datasets carry
+    fletcher32 checksums so that a damaged file is detected on read."""
+    import h5py
+
+    path = Path(path)
+    tmp = atomic_path(path)
+    attrs = dict(data.attrs)
+    with h5py.File(tmp, "w") as f:
+        _stamp(f, "sweep", attrs.pop("config_sha256"), **attrs)
+        g = f.create_group("samples")
+        for name, (dtype, _) in SWEEP_FIELDS.items():
+            arr = np.asarray(data.samples[name], dtype=dtype)
+            g.create_dataset(name, data=arr, chunks=True if arr.size else None,
+                             fletcher32=bool(arr.size), shuffle=bool(arr.size))
+        if data.displacement_mm is not None:
+            d = np.asarray(data.displacement_mm, dtype="f4")
+            g.create_dataset("displacement_mm", data=d, chunks=(1,) + d.shape[1:], compression="gzip",
+                             compression_opts=4, shuffle=True, fletcher32=True)
+    os.replace(tmp, path)
+
+
+def read_sweep(path: str | Path, displacements: bool = False) -> SweepData:
+    """Read sweep.h5; a checksum failure or truncation is an InputError naming the file."""
+    path = Path(path)
+    with open_checked(path, "sweep") as f:
+        try:
+            g = f["samples"]
+            samples = {name: g[name][()] for name in SWEEP_FIELDS}
+            disp = g["displacement_mm"][()] if displacements and "displacement_mm" in g else None
+        except (OSError, KeyError) as exc:
+            raise InputError(f"{path}: damaged or incomplete sweep file ({exc})") from None
+        attrs = {k: (v.item() if hasattr(v, "item") and np.ndim(v) == 0 else v) for k, v in f.attrs.items()}
+    return SweepData(samples=samples, attrs=attrs, displacement_mm=disp)
