@@ -215,10 +215,15 @@ class Trajectory(_Model):
 
 class Plant(_Model):
     """The simulated robot: its own robot parameters (model mismatch against the
-    controller's model), hysteresis, pump dynamics and EM tracker noise. All seeded."""
+    controller's model), hysteresis, pump dynamics and EM tracker noise. All seeded.
+
+    The truth sweep is run for ``softnav.plant.fem_plant.plant_config(cfg)``: the robot with
+    its shear modulus scaled by ``shear_modulus_scale`` and, if set, ``points_per_axis``
+    grid points per chamber. ``hysteresis_kpa`` is the full width of the play band between
+    chamber pressure and body pose; noise values are standard deviations (RMS for the
+    tracker: 3-D position error and axis angle)."""
 
     shear_modulus_scale: Positive = 1.1
-    chamber_offset_mm: Finite = 0.0
     points_per_axis: Annotated[int, Field(ge=2)] | None = None
     hysteresis_kpa: NonNeg = 0.5
     watchdog_s: Positive = 0.2
@@ -231,12 +236,14 @@ class Plant(_Model):
 
 
 class Track(_Model):
-    """The closed loop: rate, duration and link retry policy."""
+    """The closed loop: rate, duration and link retry policy. Keep
+    ``timeout_s * (1 + retries)`` below ``plant.watchdog_s`` so that a retried setpoint
+    still arrives before the device's watchdog vents."""
 
     rate_hz: Positive = 20.0
     max_steps: PosInt | None = None
     retries: Annotated[int, Field(ge=0)] = 3
-    timeout_s: Positive = 0.05
+    timeout_s: Positive = 0.04
     realtime: bool = True
 
 
@@ -250,6 +257,18 @@ class Config(_Model):
     trajectory: Trajectory = Trajectory()
     plant: Plant = Plant()
     track: Track = Track()
+
+    @model_validator(mode="after")
+    def _sweep_within_limits(self) -> "Config":
+        umax, s = self.robot.u_max_kpa, self.sweep
+        if s.upper_kpa is not None and s.upper_kpa > umax:
+            raise ValueError(f"sweep.upper_kpa = {s.upper_kpa}: above robot.u_max_kpa = {umax}")
+        if s.levels_kpa is not None and max(s.levels_kpa) > umax:
+            raise ValueError(f"sweep.levels_kpa: {max(s.levels_kpa)} kPa is above robot.u_max_kpa = {umax}")
+        n = self.robot.geometry.n_chambers
+        if len(s.chambers) != 2 or len(set(s.chambers)) != 2 or not all(0 <= c < n for c in s.chambers):
+            raise ValueError(f"sweep.chambers = {list(s.chambers)}: need two different chambers in 0..{n - 1}")
+        return self
 
 
 def _format_error(path: Path, err: ValidationError) -> str:

@@ -128,8 +128,31 @@ def sweep(
     scheduler: Optional[str] = typer.Option(None, "--scheduler", help="Dask scheduler address tcp://HOST:PORT."),
     resume: bool = typer.Option(True, "--resume/--restart", help="Continue an interrupted sweep, or start over."),
 ):
-    """Parallel, resumable FEM sweep over the pressure grid into HDF5."""
-    _not_yet("sweep", 3)
+    """Parallel, resumable FEM sweep over the pressure grid into HDF5.
+
+    Each point starts from a converged neighbour (continuation with the tangent
+    predictor). Finished points are journaled next to OUTPUT, so a killed sweep
+    continues with --resume (the default); --restart discards them.
+    """
+    from softnav.config import load_config
+    from softnav.stages import sweep_stage
+
+    cfg = load_config(config)
+    if workers is not None and workers < 0:
+        _fail(f"--workers {workers}: must be 0 (in-process) or a positive number")
+    if scheduler is not None and not scheduler.startswith(("tcp://", "tls://", "inproc://", "ucx://")):
+        _fail(f"--scheduler {scheduler!r}: expected an address like tcp://HOST:PORT")
+    s = sweep_stage.run(cfg, output, workers=workers, scheduler=scheduler, resume=resume, progress=None)
+    if s["up_to_date"]:
+        typer.echo(f"{output}: up to date ({s['n_points']} points); use --restart to recompute")
+        return
+    typer.echo(
+        f"{cfg.name}: {s['n_points']} points solved ({s['n_computed']} now, {s['n_resumed']} resumed), "
+        f"{s['n_failed']} not converged, {s['n_derived']} symmetry copies -> {s['n_samples']} samples; "
+        f"{s['points_per_second']:.2f} points/s on {s['workers']} {s['executor']} worker(s) -> {output}"
+    )
+    if s["n_failed"]:
+        raise typer.Exit(1)
 
 
 @app.command()
@@ -140,27 +163,67 @@ def lookup(
     output: Path = typer.Option(..., "-o", "--output"),
 ):
     """Targeting points: each sample's tip axis intersected with the cavity surface."""
-    _not_yet("lookup", 4)
+    from softnav.config import load_config
+    from softnav.stages import lookup_stage
+
+    cfg = load_config(config)
+    info = lookup_stage.run(cfg, sweep_file, output, base_dir=config.parent)
+    typer.echo(
+        f"{cfg.name}: {info['samples']} samples, {info['hits']} hits, {info['misses']} misses, "
+        f"{info['outside']} outside, {info['not_converged']} not converged -> {output}"
+    )
 
 
 @app.command()
 @user_errors
 def track(
-    config: Path = typer.Argument(...),
-    lookup_file: Path = typer.Option(..., "--lookup"),
-    output: Path = typer.Option(..., "-o", "--output"),
-    port: Optional[str] = typer.Option(None, "--port"),
-    trajectory: Optional[Path] = typer.Option(None, "--trajectory"),
+    config: Path = typer.Argument(..., help="Config YAML (trajectory, controller, plant, track)."),
+    lookup_file: Path = typer.Option(..., "--lookup", help="lookup.h5 of the controller's model."),
+    output: Path = typer.Option(..., "-o", "--output", help="Output track.h5."),
+    truth: Optional[Path] = typer.Option(None, "--truth", help="Truth sweep of the simulated robot "
+                                         "(default: computed for the plant config, cached beside -o)."),
+    port: Optional[str] = typer.Option(None, "--port", help="Serial port / URL of the robot (default: simulate on a pty)."),
+    trajectory: Optional[Path] = typer.Option(None, "--trajectory", help="CSV x,y,z (mm) replacing the configured path."),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
 ):
     """Closed-loop figure-eight tracking against the simulated robot over the pump protocol."""
-    _not_yet("track", 5)
+    from softnav.config import load_config
+    from softnav.stages import track_stage
+
+    cfg = load_config(config)
+    try:
+        info = track_stage.run(cfg, lookup_file, output, truth_path=truth, port=port, trajectory=trajectory,
+                               progress=progress, base_dir=config.parent)
+    except track_stage.TrackAborted as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(1)
+    typer.echo(
+        f"{cfg.name}: {info['status']} ({info['message']}) in {info['seconds']:.1f} s; pointing error "
+        f"RMS {info['rms_error_mm']:.2f} mm, max {info['max_error_mm']:.2f} mm -> {output}"
+    )
+    if info["status"] == "interrupted":
+        raise typer.Exit(130)
 
 
 @app.command(name="pump-sim")
 @user_errors
-def pump_sim(config: Path = typer.Argument(...), port: Optional[str] = typer.Option(None, "--port")):
+def pump_sim(
+    config: Path = typer.Argument(..., help="Config YAML (robot, plant)."),
+    port: Optional[str] = typer.Option(None, "--port", help="Serve this port instead of a new pty."),
+    truth: Optional[Path] = typer.Option(None, "--truth", help="Truth sweep (default: computed, cached here)."),
+):
     """Serve the simulated pump and tracker on a pseudo-terminal (prints its path) or a port."""
-    _not_yet("pump-sim", 5)
+    from softnav.config import load_config
+    from softnav.stages import pump_sim_stage
+
+    cfg = load_config(config)
+
+    def ready(path: str) -> None:
+        typer.echo(path)
+        typer.echo("serving pump 0x01 and tracker 0x02; Ctrl-C to stop", err=True)
+
+    info = pump_sim_stage.run(cfg, truth_path=truth, port=port, on_ready=ready)
+    typer.echo(f"stopped after {info['seconds']:.1f} s: {info['frames']} frames, {info['replies']} replies", err=True)
 
 
 @app.command()
@@ -172,18 +235,58 @@ def report(
     output: Path = typer.Option(..., "-o", "--output"),
 ):
     """The paper's figures 6-9 and error statistics."""
-    _not_yet("report", 6)
+    from softnav.config import load_config
+    from softnav.stages import report_stage
+
+    cfg = load_config(config)
+    st = report_stage.run(cfg, sweep_file, track_file, output)
+    typer.echo(
+        f"{cfg.name}: error mean {st['error_mean_mm']:.2f} mm, std {st['error_std_mm']:.2f} mm, "
+        f"RMS {st['error_rms_mm']:.2f} mm, max {st['error_max_mm']:.2f} mm, "
+        f"{100 * st['within_10mm_fraction']:.1f}% within 10 mm ({st['n_steps']} steps) -> {output}/"
+    )
 
 
 @app.command()
 @user_errors
-def run(pipeline: Path = typer.Argument(...), force: bool = typer.Option(False, "--force")):
-    """Run a pipeline of stages with caching."""
-    _not_yet("run", 6)
+def run(
+    pipeline: Path = typer.Argument(..., help="Pipeline YAML (name, config, stages, results)."),
+    force: bool = typer.Option(False, "--force", help="Re-run every stage even if up to date."),
+    scheduler: Optional[str] = typer.Option(None, "--scheduler", help="Dask scheduler address tcp://HOST:PORT (sweeps)."),
+    workers: Optional[int] = typer.Option(None, "--workers", help="Sweep worker processes (default: pipeline file, else cores)."),
+    results: Optional[Path] = typer.Option(None, "--results", help="Results folder (default: the pipeline's results)."),
+    check: Optional[Path] = typer.Option(None, "--check", help="Reference stats.json: exit 1 if a statistic is outside its tolerance."),
+):
+    """Run a pipeline of stages with caching (a stage whose config sections and inputs are unchanged is skipped)."""
+    from softnav.pipeline.run import check_against, read_reference, run_pipeline
+
+    reference = read_reference(check) if check is not None else None
+    done = run_pipeline(pipeline, force=force, scheduler=scheduler, workers=workers, results=results,
+                        progress=sys.stderr.isatty(), echo=typer.echo)
+    ran = [k for k, v in done.items() if v.status == "ran"]
+    typer.echo(f"{pipeline}: {len(ran)} of {len(done)} stages ran" + (f" ({', '.join(ran)})" if ran else ""))
+    if reference is not None:
+        bad = check_against(done, reference)
+        for line in bad:
+            typer.echo(f"check: {line}", err=True)
+        typer.echo(f"check against {check}: " + ("FAILED" if bad else "all statistics within tolerance"))
+        if bad:
+            raise typer.Exit(1)
 
 
 @app.command()
 @user_errors
-def study(study_file: Path = typer.Argument(...)):
-    """Run a parameter study over cached stages."""
-    _not_yet("study", 6)
+def study(
+    study_file: Path = typer.Argument(..., help="Study YAML (name, base, vary, mode, stages, results)."),
+    scheduler: Optional[str] = typer.Option(None, "--scheduler", help="Dask scheduler address tcp://HOST:PORT."),
+    workers: Optional[int] = typer.Option(None, "--workers", help="Variants run at once on local processes (default: cores)."),
+    force: bool = typer.Option(False, "--force", help="Re-run every stage of every variant."),
+):
+    """Run a parameter study over cached stages; writes study.csv, study.md and study.png."""
+    from softnav.pipeline.study import run_study
+
+    rows, out = run_study(study_file, workers=workers, scheduler=scheduler, force=force, echo=typer.echo)
+    failed = [r["variant"] for r in rows if r["status"] != "ok"]
+    typer.echo(f"{study_file}: {len(rows) - len(failed)} of {len(rows)} variants ok -> {out}/study.csv, study.md")
+    if failed:
+        raise typer.Exit(1)

@@ -109,3 +109,21 @@ def kabsch(X: np.ndarray, x: np.ndarray):
     d = np.sign(np.linalg.det(Vt.T @ U.T))
     R = Vt.T @ np.diag([1.0, 1.0, d]) @ U.T
     return R, x.mean(0)
+
+
+def chamber_volume(x: np.ndarray) -> float:
+    """Volume (mm^3) enclosed by one chamber's wall faces and the base plane z = 0.
+
+    x : (f, 4, 3) deformed face corners, normals pointing out of the solid (into the
+    chamber). Each quad is split into two triangles; by the divergence theorem with the
+    field (0, 0, z), V = -sum(z_centroid * (area vector)_z) over the triangles (the sign
+    because the normals point into the cavity). The open end lies on the clamped base
+    plane z = 0, where the integrand vanishes, so it needs no closing faces. Exact for the
+    triangulated surface.
+    """
+    v = 0.0
+    for a, b, c in ((0, 1, 2), (0, 2, 3)):
+        pa, pb, pc = x[:, a], x[:, b], x[:, c]
+        nz = 0.5 * np.cross(pb - pa, pc - pa)[:, 2]
+        v -= float(np.sum((pa[:, 2] + pb[:, 2] + pc[:, 2]) / 3.0 * nz))
+    return v

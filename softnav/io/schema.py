@@ -173,10 +173,17 @@ def write_sweep(path: str | Path, data: SweepData) -> None:
             arr = np.asarray(data.samples[name], dtype=dtype)
             g.create_dataset(name, data=arr, chunks=True if arr.size else None,
                              fletcher32=bool(arr.size), shuffle=bool(arr.size))
-        if data.displacement_mm is not None:
-            d = np.asarray(data.displacement_mm, dtype="f4")
-            g.create_dataset("displacement_mm", data=d, chunks=(1,) + d.shape[1:], compression="gzip",
-                             compression_opts=4, shuffle=True, fletcher32=True)
+        disp = data.displacement_mm
+        if disp is not None:
+            # an array, or a stream with .shape and .rows() -> (row, (n, 3)) written one by one
+            shape = tuple(disp.shape)
+            ds = g.create_dataset("displacement_mm", shape=shape, dtype="f4", chunks=(1,) + shape[1:],
+                                  compression="gzip", compression_opts=4, shuffle=True, fletcher32=True)
+            if hasattr(disp, "rows"):
+                for row, values in disp.rows():
+                    ds[row] = values
+            else:
+                ds[...] = np.asarray(disp, dtype="f4")
     os.replace(tmp, path)
 
 
@@ -192,3 +199,220 @@ def read_sweep(path: str | Path, displacements: bool = False) -> SweepData:
             raise InputError(f"{path}: damaged or incomplete sweep file ({exc})") from None
         attrs = {k: (v.item() if hasattr(v, "item") and np.ndim(v) == 0 else v) for k, v in f.attrs.items()}
     return SweepData(samples=samples, attrs=attrs, displacement_mm=disp)
+
+
+# ----- lookup.h5
+# lookup.h5  kind="lookup"
+#   /lookup/<LOOKUP_FIELDS> (M, ...): the sweep's pressures, poses, sensitivities and flags, row for row,
+#   plus target_point_mm (M,3) (NaN where not hit), target_distance_mm (M,) (ray parameter, NaN where
+#   not hit), hit (M,) bool (converged, tip inside S and the tip axis meets S), inside (M,) bool
+#   (converged and tip inside S).
+#   attrs: config_sha256 (of the cavity section), cavity_json, cavity_sha256, sweep_config_sha256,
+#   sweep_mesh_sha256, sweep_samples_sha256, u_max_kpa, n_chambers.
+
+#: Per-sample datasets of /lookup, with dtype and trailing shape ("N" = chambers).
+LOOKUP_FIELDS = {
+    "pressure_kpa": ("f8", ("N",)),
+    "tip_position_mm": ("f8", (3,)),
+    "tip_axis": ("f8", (3,)),
+    "dpos_du": ("f8", (3, "N")),
+    "daxis_du": ("f8", (3, "N")),
+    "converged": ("bool", ()),
+    "derived": ("bool", ()),
+    "target_point_mm": ("f8", (3,)),
+    "target_distance_mm": ("f8", ()),
+    "hit": ("bool", ()),
+    "inside": ("bool", ()),
+}
+
+#: File attributes of lookup.h5 besides the common stamp.
+LOOKUP_ATTRS = (
+    "cavity_json", "cavity_sha256", "sweep_config_sha256", "sweep_mesh_sha256", "sweep_samples_sha256",
+    "u_max_kpa", "n_chambers",
+)
+
+
+@dataclass
+class LookupData:
+    """Everything in lookup.h5. ``samples`` maps each name of LOOKUP_FIELDS to an (M, ...)
+    array; ``attrs`` holds the file attributes (``config_sha256`` and LOOKUP_ATTRS)."""
+
+    samples: dict
+    attrs: dict
+
+    @property
+    def n_samples(self) -> int:
+        return int(self.samples["pressure_kpa"].shape[0])
+
+    @property
+    def cavity(self) -> dict:
+        """The cavity description (``Cavity.describe()``) the targets were computed on."""
+        import json
+
+        return json.loads(self.attrs["cavity_json"])
+
+
+def _expected_shape(trailing: tuple, m: int, n: int) -> tuple:
+    return (m,) + tuple(n if d == "N" else d for d in trailing)
+
+
+def _check_lookup_shapes(samples: dict, where: str) -> None:
+    m, n = np.shape(samples["pressure_kpa"])
+    for name, (_, trailing) in LOOKUP_FIELDS.items():
+        want = _expected_shape(trailing, m, n)
+        if np.shape(samples[name]) != want:
+            raise InputError(f"{where}: /lookup/{name} has shape {np.shape(samples[name])}, expected {want}")
+
+
+def write_lookup(path: str | Path, data: LookupData) -> None:
+    """Write lookup.h5 atomically (temporary sibling + rename); ``data.attrs`` must hold
+    ``config_sha256`` and every name of LOOKUP_ATTRS."""
+    import h5py
+
+    path = Path(path)
+    missing = [k for k in ("config_sha256",) + LOOKUP_ATTRS if k not in data.attrs]
+    if missing:
+        raise ValueError(f"write_lookup: missing attributes {missing}")
+    _check_lookup_shapes(data.samples, str(path))
+    attrs = dict(data.attrs)
+    tmp = atomic_path(path)
+    try:
+        with h5py.File(tmp, "w") as f:
+            _stamp(f, "lookup", attrs.pop("config_sha256"), **attrs)
+            g = f.create_group("lookup")
+            for name, (dtype, _) in LOOKUP_FIELDS.items():
+                arr = np.asarray(data.samples[name], dtype=dtype)
+                g.create_dataset(name, data=arr, chunks=True if arr.size else None,
+                                 fletcher32=bool(arr.size), shuffle=bool(arr.size))
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def read_lookup(path: str | Path) -> LookupData:
+    """Read lookup.h5; a missing dataset/attribute, a shape mismatch or a checksum failure is
+    an InputError naming the file and the key."""
+    path = Path(path)
+    with open_checked(path, "lookup") as f:
+        try:
+            g = f["lookup"]
+            samples = {name: g[name][()] for name in LOOKUP_FIELDS}
+        except (OSError, KeyError) as exc:
+            raise InputError(f"{path}: damaged or incomplete lookup file ({exc})") from None
+        attrs = {k: (v.item() if hasattr(v, "item") and np.ndim(v) == 0 else v) for k, v in f.attrs.items()}
+    missing = [k for k in LOOKUP_ATTRS if k not in attrs]
+    if missing:
+        raise InputError(f"{path}: lookup file lacks attribute {missing[0]!r}")
+    if np.ndim(samples["pressure_kpa"]) != 2:
+        raise InputError(f"{path}: /lookup/pressure_kpa must be (M, N), got shape {np.shape(samples['pressure_kpa'])}")
+    _check_lookup_shapes(samples, str(path))
+    return LookupData(samples=samples, attrs=attrs)
+
+
+# ----- track.h5
+# track.h5  kind="track"
+#   /track/<TRACK_FIELDS> (T, ...): one row per control step. Row k: the pose measured at
+#   time_s[k] (tip_position_mm, tip_axis), its targeting point pointing_mm (tracker ray
+#   intersected with S; NaN if it misses), the designated trajectory point target_mm and
+#   error_mm = |pointing_mm - target_mm|; the noise-free true_pointing_mm / true_error_mm
+#   (simulated device only, NaN otherwise); the measured chamber pressure_kpa; then the
+#   controller's step towards the next trajectory point: command_kpa (sent as the pump
+#   setpoints), status, qp_status, n_neighbours, fov_deg, jacobian_cond, step_seconds.
+#   /events/{time_s, device, kind, detail} (E,): events of the pump, tracker and host,
+#   time_s on the loop's clock (0 = loop start), oldest first.
+#   attrs: config_sha256 (of the whole config), lookup_sha256 (file bytes), truth_sha256
+#   ("" with a real device), link, status ("completed" | "interrupted" | "fault" |
+#   "link_error" | ...), message, rate_hz, u_max_kpa, n_chambers, trajectory_points.
+
+#: Per-step datasets of /track: dtype ("str" = variable-length UTF-8) and trailing shape.
+TRACK_FIELDS = {
+    "time_s": ("f8", ()),
+    "target_mm": ("f8", (3,)),
+    "pointing_mm": ("f8", (3,)),
+    "error_mm": ("f8", ()),
+    "true_pointing_mm": ("f8", (3,)),
+    "true_error_mm": ("f8", ()),
+    "tip_position_mm": ("f8", (3,)),
+    "tip_axis": ("f8", (3,)),
+    "pressure_kpa": ("f8", ("N",)),
+    "command_kpa": ("f8", ("N",)),
+    "status": ("str", ()),
+    "qp_status": ("str", ()),
+    "n_neighbours": ("i4", ()),
+    "fov_deg": ("f8", ()),
+    "jacobian_cond": ("f8", ()),
+    "step_seconds": ("f8", ()),
+}
+
+#: Datasets of /events (one row per device or host event).
+TRACK_EVENT_FIELDS = {"time_s": "f8", "device": "str", "kind": "str", "detail": "str"}
+
+#: File attributes of track.h5 besides the common stamp.
+TRACK_ATTRS = ("lookup_sha256", "truth_sha256", "link", "status", "message", "rate_hz", "u_max_kpa",
+               "n_chambers", "trajectory_points")
+
+
+@dataclass
+class TrackData:
+    """Everything in track.h5: ``steps`` maps each name of TRACK_FIELDS to a (T, ...) array,
+    ``events`` each name of TRACK_EVENT_FIELDS to an (E,) array, ``attrs`` the file attributes
+    (``config_sha256`` and TRACK_ATTRS)."""
+
+    steps: dict
+    events: dict
+    attrs: dict
+
+    @property
+    def n_steps(self) -> int:
+        return int(np.shape(self.steps["time_s"])[0])
+
+
+def _h5_column(g, name: str, dtype: str, values) -> None:
+    import h5py
+
+    if dtype == "str":
+        g.create_dataset(name, data=np.array([str(v) for v in values], dtype=object),
+                         dtype=h5py.string_dtype())
+    else:
+        g.create_dataset(name, data=np.asarray(values, dtype=dtype))
+
+
+def write_track(path: str | Path, data: TrackData) -> None:
+    """Write track.h5 atomically (temporary sibling + rename)."""
+    import h5py
+
+    path = Path(path)
+    missing = [k for k in ("config_sha256",) + TRACK_ATTRS if k not in data.attrs]
+    if missing:
+        raise ValueError(f"write_track: missing attributes {missing}")
+    attrs = dict(data.attrs)
+    tmp = atomic_path(path)
+    try:
+        with h5py.File(tmp, "w") as f:
+            _stamp(f, "track", attrs.pop("config_sha256"), **attrs)
+            g = f.create_group("track")
+            for name, (dtype, _) in TRACK_FIELDS.items():
+                _h5_column(g, name, dtype, data.steps[name])
+            e = f.create_group("events")
+            for name, dtype in TRACK_EVENT_FIELDS.items():
+                _h5_column(e, name, dtype, data.events[name])
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def _h5_read_column(d):
+    return d.asstr()[()] if d.dtype.kind == "O" else d[()]
+
+
+def read_track(path: str | Path) -> TrackData:
+    """Read track.h5; a missing dataset is an InputError naming the file and the key."""
+    path = Path(path)
+    with open_checked(path, "track") as f:
+        try:
+            steps = {name: _h5_read_column(f["track"][name]) for name in TRACK_FIELDS}
+            events = {name: _h5_read_column(f["events"][name]) for name in TRACK_EVENT_FIELDS}
+        except (OSError, KeyError) as exc:
+            raise InputError(f"{path}: damaged or incomplete track file ({exc})") from None
+        attrs = {k: (v.item() if hasattr(v, "item") and np.ndim(v) == 0 else v) for k, v in f.attrs.items()}
+    return TrackData(steps=steps, events=events, attrs=attrs)

@@ -1,0 +1,3 @@
+from softnav.cli import app
+
+app(prog_name="softnav")

@@ -1,0 +1,136 @@
+"""Where sweep tasks run: in-process, local worker processes, or a Dask cluster.
+
+All three expose ``submit(task) -> handle`` and ``wait_any() -> list[(handle, result)]``
+so the runner's scheduling logic is the same everywhere.
+
+Threads: each worker process gets ``cores // workers`` BLAS/MKL/OpenMP threads (set in
+the environment before the spawned interpreter loads numpy and PARDISO), so that the
+workers never oversubscribe the cores. ``benchmarks/bench_sweep.py`` measures the splits.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import multiprocessing as mp
+import os
+
+from softnav.errors import InputError
+from softnav.sweep.worker import solve_point
+
+THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
+
+
+def cpu_count() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # pragma: no cover
+        return os.cpu_count() or 1
+
+
+class SerialExecutor:
+    name = "serial"
+    workers = 1
+
+    def __init__(self):
+        self._done = []
+
+    def submit(self, task):
+        handle = object()
+        self._done.append((handle, solve_point(task)))
+        return handle
+
+    def wait_any(self):
+        done, self._done = self._done, []
+        return done
+
+    def close(self, cancel: bool = False):
+        self._done = []
+
+
+class ProcessExecutor:
+    name = "process"
+
+    def __init__(self, workers: int, threads: int | None = None):
+        self.workers = workers
+        threads = threads or max(1, cpu_count() // workers)
+        saved = {v: os.environ.get(v) for v in THREAD_VARS}
+        try:
+            for v in THREAD_VARS:
+                os.environ[v] = str(threads)
+            self.pool = cf.ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"))
+            # start the interpreters now, while the environment holds the thread limits
+            list(self.pool.map(_warm, range(workers)))
+        finally:
+            for v, val in saved.items():
+                if val is None:
+                    os.environ.pop(v, None)
+                else:
+                    os.environ[v] = val
+        self.pending: set = set()
+
+    def submit(self, task):
+        fut = self.pool.submit(solve_point, task)
+        self.pending.add(fut)
+        return fut
+
+    def wait_any(self):
+        done, self.pending = cf.wait(self.pending, return_when=cf.FIRST_COMPLETED)
+        return [(f, f.result()) for f in done]
+
+    def close(self, cancel: bool = False):
+        self.pool.shutdown(wait=not cancel, cancel_futures=cancel)
+
+
+def _warm(_):
+    return os.getpid()
+
+
+class DaskExecutor:
+    """Runs tasks on an existing dask.distributed cluster (``dask scheduler`` /
+    ``dask worker ADDRESS --nthreads 1``), or on a given Client."""
+
+    name = "dask"
+
+    def __init__(self, address: str | None = None, client=None, timeout_s: float = 10.0):
+        from distributed import Client
+
+        if client is None:
+            try:
+                client = Client(address, timeout=timeout_s)
+            except (OSError, TimeoutError) as exc:
+                raise InputError(f"--scheduler {address}: cannot reach the Dask scheduler ({exc})") from None
+            self._own = True
+        else:
+            self._own = False
+        self.client = client
+        self.workers = max(1, len(client.scheduler_info().get("workers", {})))
+        self.pending: set = set()
+
+    def submit(self, task):
+        fut = self.client.submit(solve_point, task, pure=False)
+        self.pending.add(fut)
+        return fut
+
+    def wait_any(self):
+        from distributed import wait
+
+        res = wait(list(self.pending), return_when="FIRST_COMPLETED")
+        self.pending = set(res.not_done)
+        return [(f, f.result()) for f in res.done]
+
+    def close(self, cancel: bool = False):
+        if cancel and self.pending:
+            self.client.cancel(list(self.pending))
+        if self._own:
+            self.client.close()
+
+
+def make_executor(workers: int | None = None, scheduler: str | None = None, client=None):
+    if client is not None or scheduler:
+        return DaskExecutor(scheduler, client=client)
+    n = workers if workers is not None else cpu_count()
+    if n < 0:
+        raise InputError(f"--workers {n}: must be 0 (in-process) or a positive number")
+    if n <= 1:
+        return SerialExecutor() if n == 0 else ProcessExecutor(1)
+    return ProcessExecutor(n)

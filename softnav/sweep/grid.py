@@ -1,0 +1,105 @@
+"""The pressure grid, the continuation order, and the symmetry copies. Pure functions."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from softnav.config import Config
+from softnav.errors import ConfigError
+
+
+def grid_levels(cfg: Config) -> np.ndarray:
+    """Pressure levels (kPa) along each swept axis, ascending, starting at 0.
+
+    'uniform' is the paper's 31 equal steps; 'cosine' clusters points near both ends
+    (Chebyshev-Lobatto spacing), an example of the paper's "flexible function".
+    """
+    s, umax = cfg.sweep, cfg.robot.u_max_kpa
+    if s.levels_kpa is not None:
+        lv = np.asarray(s.levels_kpa, float)
+        if lv.size < 2 or np.any(np.diff(lv) <= 0):
+            raise ConfigError(f"sweep.levels_kpa = {list(s.levels_kpa)}: need at least 2 strictly increasing values")
+        if lv[0] != 0.0:
+            raise ConfigError(f"sweep.levels_kpa = {list(s.levels_kpa)}: must start at 0 (the rest state)")
+    else:
+        upper = umax if s.upper_kpa is None else s.upper_kpa
+        t = np.linspace(0.0, 1.0, s.points_per_axis)
+        if s.spacing == "cosine":
+            t = 0.5 * (1.0 - np.cos(math.pi * t))
+        lv = upper * t
+    if lv[-1] > umax + 1e-12:
+        raise ConfigError(f"sweep: grid reaches {lv[-1]} kPa, above robot.u_max_kpa = {umax}")
+    return lv
+
+
+def grid_pressures(cfg: Config, levels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(P (n*n, N) kPa, ij (n*n, 2) level indices) of the solved grid, row-major in i."""
+    chambers = cfg.sweep.chambers
+    N = cfg.robot.geometry.n_chambers
+    if len(chambers) != 2 or len(set(chambers)) != 2 or not all(0 <= c < N for c in chambers):
+        raise ConfigError(f"sweep.chambers = {list(chambers)}: need two different chambers in 0..{N - 1}")
+    n = len(levels)
+    i, j = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
+    ij = np.column_stack([i.ravel(), j.ravel()])
+    P = np.zeros((n * n, N))
+    P[:, chambers[0]] = levels[ij[:, 0]]
+    P[:, chambers[1]] = levels[ij[:, 1]]
+    return P, ij
+
+
+def predecessor(i: int, j: int) -> tuple[int, int] | None:
+    """The continuation order: the spine (i, 0) grows from (i-1, 0); each row (i, j>0)
+    grows from (i, j-1). Rows are independent chains, so they run concurrently."""
+    if j > 0:
+        return (i, j - 1)
+    if i > 0:
+        return (i - 1, 0)
+    return None
+
+
+def alternate(i: int, j: int) -> tuple[int, int] | None:
+    """The other converged neighbour used on retry: the point below in the previous row."""
+    if j > 0 and i > 0:
+        return (i - 1, j)
+    if j == 0 and i > 0:
+        return None
+    return None
+
+
+def rotation_z(angle_rad: float) -> np.ndarray:
+    c, s = math.cos(angle_rad), math.sin(angle_rad)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def symmetry_copies(P: np.ndarray, n_chambers: int) -> list[tuple[int, int]]:
+    """(source row, rotation steps k) of the derived samples: each solved sample rotated by
+    k * 360/N deg (chamber c's pressure moves to chamber c + k), skipping copies whose
+    pressure vector already occurs (solved, or an earlier copy)."""
+    seen = {tuple(p) for p in P}
+    out = []
+    for k in range(1, n_chambers):
+        for m, p in enumerate(P):
+            q = tuple(np.roll(p, k))
+            if q not in seen:
+                seen.add(q)
+                out.append((m, k))
+    return out
+
+
+def rotate_sample(row: dict, k: int, n_chambers: int) -> dict:
+    """A solved sample rotated by k sectors (exact by the mesh's N-fold symmetry)."""
+    R = rotation_z(2.0 * math.pi * k / n_chambers)
+    out = dict(row)
+    out["pressure_kpa"] = np.roll(row["pressure_kpa"], k)
+    out["chamber_volume_mm3"] = np.roll(row["chamber_volume_mm3"], k)
+    out["tip_position_mm"] = R @ row["tip_position_mm"]
+    out["tip_axis"] = R @ row["tip_axis"]
+    out["tip_rotation"] = R @ row["tip_rotation"]
+    # d(R x)/d(u_{c+k}) of the rotated robot = R dx/du_c of the solved one
+    out["dpos_du"] = np.roll(R @ row["dpos_du"], k, axis=1)
+    out["daxis_du"] = np.roll(R @ row["daxis_du"], k, axis=1)
+    ax = out["tip_axis"]
+    out["steering_deg"] = math.degrees(math.atan2(ax[1], ax[0])) if math.hypot(ax[0], ax[1]) > 1e-12 else 0.0
+    return out

@@ -1,0 +1,248 @@
+"""The sweep against independent solves, Dask, real kills, mismatched and damaged files."""
+
+from __future__ import annotations
+
+import math
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+import yaml
+
+from softnav.config import load_config
+from softnav.errors import InputError
+from softnav.fem.model import Model
+from softnav.fem.solve import solve_from_rest
+from softnav.io.schema import SWEEP_FIELDS, read_sweep
+from softnav.mesh.build import build_mesh
+from softnav.stages import sweep_stage
+
+ROOT = Path(__file__).resolve().parents[2]
+CI = ROOT / "configs" / "ci.yaml"
+#: Physics datasets must agree to this between runs (mm, unit vectors, mm/kPa); the
+#: solver tolerance is ~1e-6 mm, so identical inputs must agree far below it.
+ATOL = 1e-8
+
+
+def _same(a, b, skip=("solve_seconds",)):
+    assert a.n_samples == b.n_samples
+    for name in SWEEP_FIELDS:
+        if name in skip:
+            continue
+        x, y = a.samples[name], b.samples[name]
+        if x.dtype.kind == "f":
+            np.testing.assert_allclose(x, y, rtol=0, atol=ATOL, equal_nan=True, err_msg=name)
+        else:
+            np.testing.assert_array_equal(x, y, err_msg=name)
+
+
+@pytest.fixture(scope="module")
+def ci_sweep(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sweep") / "sweep.h5"
+    summary = sweep_stage.run(load_config(CI), out, workers=2, resume=False)
+    return out, summary
+
+
+@pytest.fixture(scope="module")
+def ci_model():
+    cfg = load_config(CI)
+    return Model.build(build_mesh(cfg.robot), cfg.robot, cfg.solver)
+
+
+def test_sweep_file_layout(ci_sweep):
+    out, summary = ci_sweep
+    d = read_sweep(out)
+    n = 5
+    # unique pressure vectors with at most two neighbouring chambers non-zero:
+    # rest + 3 single-chamber axes x (n-1) + 3 chamber pairs x (n-1)^2
+    assert d.n_samples == 1 + 3 * (n - 1) + 3 * (n - 1) ** 2
+    s = d.samples
+    assert (~s["derived"]).sum() == n * n and s["converged"].all()
+    assert len({tuple(p) for p in s["pressure_kpa"]}) == d.n_samples
+    np.testing.assert_allclose(np.linalg.norm(s["tip_axis"], axis=1), 1.0, atol=1e-12)
+    assert s["pressure_kpa"].max() == pytest.approx(55.0) and s["pressure_kpa"].min() == 0.0
+    for k in ("config_sha256", "mesh_sha256", "schema_version", "softnav_version"):
+        assert k in d.attrs
+    assert summary["n_failed"] == 0
+
+
+def test_grid_points_equal_solves_from_rest(ci_sweep, ci_model):
+    """Continuation from neighbours reaches the same equilibrium as an independent solve
+    from rest (8 load increments), to far below the 0.01 mm the lookup needs."""
+    d = read_sweep(ci_sweep[0])
+    s = d.samples
+    for p in ([55.0, 55.0, 0.0], [41.25, 13.75, 0.0]):
+        m = int(np.flatnonzero((s["pressure_kpa"] == p).all(axis=1) & ~s["derived"])[0])
+        ref = solve_from_rest(ci_model, p)
+        assert ref.converged
+        np.testing.assert_allclose(s["tip_position_mm"][m], ref.pose.position_mm, atol=1e-6)
+        np.testing.assert_allclose(s["tip_axis"][m], ref.pose.axis, atol=1e-8)
+
+
+def test_symmetry_copy_equals_direct_solve(ci_sweep, ci_model):
+    """A derived sample (chamber 3 pressurised, rotated from a solved chamber-1 point)
+    equals solving that pressure directly: the mesh is exactly 3-fold symmetric."""
+    s = read_sweep(ci_sweep[0]).samples
+    p = [0.0, 13.75, 41.25]
+    m = int(np.flatnonzero((s["pressure_kpa"] == p).all(axis=1))[0])
+    assert s["derived"][m] and s["rotation_steps"][m] in (1, 2)
+    ref = solve_from_rest(ci_model, p, with_sensitivity=True)
+    np.testing.assert_allclose(s["tip_position_mm"][m], ref.pose.position_mm, atol=1e-6)
+    np.testing.assert_allclose(s["tip_axis"][m], ref.pose.axis, atol=1e-8)
+    np.testing.assert_allclose(s["dpos_du"][m], ref.dpos_du, atol=1e-6)
+    assert math.isclose(s["steering_deg"][m], ref.pose.steering_deg, abs_tol=1e-6)
+
+
+def test_sensitivities_match_finite_differences(ci_sweep, ci_model):
+    """Stored d(tip)/du (one back-substitution per chamber on the converged tangent)
+    against central differences of two independent solves, step 0.25 kPa."""
+    s = read_sweep(ci_sweep[0]).samples
+    p0 = np.array([27.5, 13.75, 0.0])
+    m = int(np.flatnonzero((s["pressure_kpa"] == p0).all(axis=1))[0])
+    h = 0.25
+    for k in (1, 2):  # central difference, and one-sided at u = 0
+        e = np.zeros(3)
+        e[k] = h
+        lo = np.maximum(p0 - e, 0.0)
+        plus, minus = solve_from_rest(ci_model, p0 + e), solve_from_rest(ci_model, lo)
+        fd = (plus.pose.position_mm - minus.pose.position_mm) / ((p0 + e - lo)[k])
+        fd_axis = (plus.pose.axis - minus.pose.axis) / ((p0 + e - lo)[k])
+        # central difference error ~ h^2 * third derivative; one-sided at u = 0 ~ h
+        tol = 2e-3 if lo[k] < p0[k] - h / 2 else 1e-2
+        np.testing.assert_allclose(s["dpos_du"][m][:, k], fd, atol=tol * 10, rtol=tol)
+        np.testing.assert_allclose(s["daxis_du"][m][:, k], fd_axis, atol=tol * 1e-2, rtol=tol * 5)
+
+
+def test_rest_chamber_volume_is_the_meshed_prism(ci_sweep):
+    """At rest the chamber volume is the volume of the meshed polygonal prism:
+    (ns/2) sin(2 pi/ns) r_i^2 (L - cap) with ns chamber segments."""
+    cfg = load_config(CI)
+    g, ns = cfg.robot.geometry, cfg.robot.divisions.chamber_segments
+    s = read_sweep(ci_sweep[0]).samples
+    rest = int(np.flatnonzero((s["pressure_kpa"] == 0).all(axis=1))[0])
+    exact = ns / 2 * math.sin(2 * math.pi / ns) * g.chamber_inner_radius_mm**2 * (g.length_mm - g.tip_cap_mm)
+    # self weight (-z) compresses the body: the axial strain is at most the base strain
+    # rho g L / E (E = 3 mu) = 0.55 %; the volume change is bounded by twice that
+    rho_g_l = cfg.robot.material.density_kg_m3 * 9.81 * g.length_mm * 1e-9  # MPa
+    bound = 2 * rho_g_l / (3 * cfg.robot.material.shear_modulus_mpa)
+    np.testing.assert_allclose(s["chamber_volume_mm3"][rest], exact, rtol=bound)
+    assert (s["chamber_volume_mm3"][rest] < exact).all()  # compressed, not inflated
+    full = int(np.flatnonzero((s["pressure_kpa"] == [55.0, 0, 0]).all(axis=1))[0])
+    assert s["chamber_volume_mm3"][full][0] > 1.1 * exact  # the inflated chamber grows
+
+
+def test_dask_cluster_equals_local_run(ci_sweep, tmp_path):
+    distributed = pytest.importorskip("distributed")
+    env = {v: "1" for v in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")}
+    old = {k: os.environ.get(k) for k in env}
+    os.environ.update(env)
+    try:
+        with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                                      host="127.0.0.1", dashboard_address=None) as cluster:
+            out = tmp_path / "dask.h5"
+            summary = sweep_stage.run(load_config(CI), out, scheduler=cluster.scheduler_address, resume=False)
+    finally:
+        for k, v in old.items():
+            os.environ.pop(k) if v is None else os.environ.__setitem__(k, v)
+    assert summary["executor"] == "dask" and summary["workers"] == 2
+    _same(read_sweep(out), read_sweep(ci_sweep[0]))
+
+
+def test_killed_sweep_resumes_to_the_same_file(ci_sweep, tmp_path):
+    """SIGKILL (and one Ctrl-C) at random moments, then --resume: at most the points in
+    flight are recomputed and the final file equals the uninterrupted run's."""
+    out = tmp_path / "killed.h5"
+    parts = out.with_name(out.name + ".parts")
+    cmd = [sys.executable, "-m", "softnav", "sweep", str(CI), "-o", str(out), "--workers", "2"]
+    rng = np.random.default_rng(7)
+    seen = []
+    for attempt, sig in enumerate((signal.SIGKILL, signal.SIGINT, signal.SIGKILL)):
+        before = len(list(parts.glob("p*.npz"))) if parts.exists() else 0
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
+        # wait until this run has journaled a new point, then kill after a random delay
+        t0 = time.time()
+        while time.time() - t0 < 60 and proc.poll() is None:
+            if parts.exists() and len(list(parts.glob("p*.npz"))) > before:
+                break
+            time.sleep(0.05)
+        time.sleep(float(rng.uniform(0.0, 1.5)))
+        if proc.poll() is None:
+            if sig == signal.SIGKILL:
+                os.killpg(proc.pid, signal.SIGKILL)  # parent and its workers, no cleanup at all
+            else:
+                proc.send_signal(signal.SIGINT)
+        proc.wait(timeout=60)
+        if sig == signal.SIGINT and proc.returncode is not None and proc.returncode != 0:
+            assert proc.returncode == 130, proc.stderr.read().decode()[-2000:]
+        seen.append(len(list(parts.glob("p*.npz"))) if parts.exists() else 25)
+        if out.exists():
+            break
+    assert any(n < 25 for n in seen), f"never interrupted mid-sweep: {seen}"
+    final = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert final.returncode == 0, final.stderr[-2000:]
+    resumed = int(final.stdout.split("now, ")[1].split(" resumed")[0]) if "resumed" in final.stdout else 0
+    assert resumed == seen[-1]
+    assert not parts.exists()
+    _same(read_sweep(out), read_sweep(ci_sweep[0]))
+
+
+def test_resume_against_other_config_or_mesh_is_refused(ci_sweep, tmp_path):
+    out = tmp_path / "sweep.h5"
+    shutil.copy(ci_sweep[0], out)
+    data = yaml.safe_load(CI.read_text())
+    data["robot"]["material"]["shear_modulus_mpa"] = 0.05
+    other = tmp_path / "other.yaml"
+    other.write_text(yaml.safe_dump(data))
+    with pytest.raises(InputError, match="different config"):
+        sweep_stage.run(load_config(other), out, workers=0)
+    data["robot"]["divisions"]["axial_layers"] = 9
+    other.write_text(yaml.safe_dump(data))
+    with pytest.raises(InputError, match="different mesh"):
+        sweep_stage.run(load_config(other), out, workers=0)
+    # the same config is recognised as up to date, nothing recomputed
+    assert sweep_stage.run(load_config(CI), out, workers=0)["up_to_date"]
+
+
+def test_damaged_file_is_detected(ci_sweep, tmp_path):
+    out = tmp_path / "damaged.h5"
+    shutil.copy(ci_sweep[0], out)
+    with h5py.File(out, "r") as f:
+        ds = f["samples/tip_position_mm"]
+        assert ds.fletcher32 and ds.chunks  # checksum-protected chunked storage
+        info = ds.id.get_chunk_info(0)
+    with open(out, "r+b") as fh:
+        fh.seek(info.byte_offset + 8)
+        b = fh.read(1)
+        fh.seek(info.byte_offset + 8)
+        fh.write(bytes([b[0] ^ 0xFF]))
+    with pytest.raises(InputError, match="damaged"):
+        read_sweep(out)
+    truncated = tmp_path / "truncated.h5"
+    truncated.write_bytes(ci_sweep[0].read_bytes()[: ci_sweep[0].stat().st_size // 2])
+    with pytest.raises(InputError):
+        read_sweep(truncated)
+
+
+def test_cli_bad_input_one_line(tmp_path):
+    from typer.testing import CliRunner
+
+    from softnav.cli import app
+
+    runner = CliRunner()
+    data = yaml.safe_load(CI.read_text())
+    data["sweep"]["upper_kpa"] = 80.0
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(yaml.safe_dump(data))
+    r = runner.invoke(app, ["sweep", str(bad), "-o", str(tmp_path / "s.h5")])
+    assert r.exit_code == 2 and "u_max_kpa" in r.output and "Traceback" not in r.output
+    r = runner.invoke(app, ["sweep", str(CI), "-o", str(tmp_path / "s.h5"), "--scheduler", "nonsense"])
+    assert r.exit_code == 2 and "--scheduler" in r.output
+    r = runner.invoke(app, ["sweep", str(CI), "-o", "/proc/forbidden/s.h5"])
+    assert r.exit_code == 2 and "/proc/forbidden" in r.output
