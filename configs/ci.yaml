@@ -21,3 +21,14 @@ robot:
   u_max_kpa: 55.0
 sweep:
   points_per_axis: 5
+# The ci robot is shorter (L = 60 mm) and bends only ~31 deg at u_max (the 10 % stiffer
+# plant ~27 deg), so the figure-eight is smaller than the paper's to stay reachable, and
+# one 200-point loop at 50 Hz keeps the track run at a few seconds.
+trajectory:
+  size_deg: 20.0
+  points_per_loop: 200
+  loops: 1
+track:
+  rate_hz: 50.0
+controller:
+  gain: 1.0

@@ -141,8 +141,12 @@ class Solver(_Model):
     increments: PosInt = 8
     max_increments: PosInt = 256
     max_newton: PosInt = 25
-    tol_force: Positive = 1e-8
-    tol_displacement_mm: Positive = 1e-6
+    # Convergence: |r| < tol_force * max(1, |f_ext| * 1e3) N and |du| < tol_displacement_mm
+    # (norm over all dofs). Newton converges quadratically here: when the correction is
+    # below 1e-4 mm the next one is ~1e-9 mm (measured on the paper robot), so these
+    # give tip positions far inside the 0.01 mm the lookup table needs.
+    tol_force: Positive = 1e-6
+    tol_displacement_mm: Positive = 1e-4
 
 
 class Sweep(_Model):

@@ -239,7 +239,7 @@ def report(
     from softnav.stages import report_stage
 
     cfg = load_config(config)
-    st = report_stage.run(cfg, sweep_file, track_file, output)
+    st = report_stage.run(cfg, sweep_file, track_file, output, base_dir=config.parent)
     typer.echo(
         f"{cfg.name}: error mean {st['error_mean_mm']:.2f} mm, std {st['error_std_mm']:.2f} mm, "
         f"RMS {st['error_rms_mm']:.2f} mm, max {st['error_max_mm']:.2f} mm, "

@@ -1,7 +1,7 @@
 """Virtual camera, FOV selection, Jacobian fit, QP inverse kinematics and the control step."""
 
 from softnav.control.camera import VirtualCamera, project_points
-from softnav.control.controller import Controller, ControllerParams, StepResult
+from softnav.control.controller import Controller, ControllerParams, StepResult, controller_params
 from softnav.control.fov import FovSelection, select_neighbours
 from softnav.control.ik import IKParams, IKResult, OsqpWorkspace, solve_ik
 from softnav.control.jacobian import (
@@ -24,6 +24,7 @@ __all__ = [
     "StepResult",
     "VirtualCamera",
     "analytic_jacobian",
+    "controller_params",
     "fit_jacobian",
     "fit_weights",
     "interpolate_sensitivities",

@@ -347,3 +347,28 @@ class Controller:
             pointing=np.full(3, np.nan) if pointing is None else pointing,
             dy_desired=np.full(2, np.nan) if dy is None else dy,
         )
+
+
+def controller_params(cfg, **overrides) -> ControllerParams:
+    """:class:`ControllerParams` of a config: the ``controller`` section plus ``robot.u_max_kpa``.
+
+    Parameters
+    ----------
+    cfg : softnav.config.Config
+    **overrides
+        Fields not in the config section (``intercept``, ``focal_mm``, ``ls_mu``,
+        ``eq_tol``, ``reuse_solver``), or replacements for testing.
+
+    Raises
+    ------
+    softnav.errors.ConfigError
+        If the combination is invalid (e.g. an unknown weighting, fov_half_angle_deg > fov_max_deg);
+        the message names the ``controller.`` key.
+    """
+    from softnav.errors import ConfigError
+
+    fields = {**cfg.controller.model_dump(), "u_max_kpa": float(cfg.robot.u_max_kpa), **overrides}
+    try:
+        return ControllerParams(**fields)
+    except ValueError as exc:
+        raise ConfigError(f"controller: {exc}".replace("ControllerParams.", "controller.")) from None

@@ -26,7 +26,7 @@ solver status), the least-squares step
 is taken instead and flagged ``status = "fallback_ls"`` (``mu = 1e-6``).  If
 that fails too, the command holds (``du = 0``, ``status = "failed"``).
 
-Both are solved by OSQP with ``eps_abs = eps_rel = 1e-9``, ``polish = True``,
+Both are solved by OSQP with ``eps_abs = eps_rel = 1e-9``, ``polishing = True``,
 ``max_iter = 20000``: either through ``qpsolvers`` (a fresh problem per call,
 the default) or through an :class:`OsqpWorkspace` that sets up each OSQP
 problem once and only updates its numbers afterwards (warm started).  The
@@ -93,7 +93,13 @@ class IKParams:
     @property
     def osqp_settings(self) -> dict:
         """Settings passed to OSQP's setup."""
-        return {"eps_abs": self.eps, "eps_rel": self.eps, "polish": True, "max_iter": self.max_iter, "verbose": False}
+        return {
+            "eps_abs": self.eps,
+            "eps_rel": self.eps,
+            "polishing": True,
+            "max_iter": self.max_iter,
+            "verbose": False,
+        }
 
 
 @dataclass(frozen=True)
@@ -177,7 +183,7 @@ class _OsqpProblem:
         if not self._fresh:
             self.solver.update(q=q, l=l, u=u, Px=P[self._p_rows, self._p_cols], Ax=A.ravel(order="F"))
         self._fresh = False
-        res = self.solver.solve()
+        res = self.solver.solve(raise_error=False)
         return res.x, str(res.info.status)
 
 

@@ -3,8 +3,9 @@ exact pose sensitivities.
 
 Convergence (tolerances in ``Solver``): an increment converges when the residual norm on
 the free dofs is below ``tol_force`` (N) times max(1, |f_ext|) AND the last Newton
-correction is below ``tol_displacement_mm``. With the defaults (1e-8, 1e-6 mm) the tip
-position is converged far below the 0.01 mm the sweep needs. A diverging or stalling
+correction is below ``tol_displacement_mm``. With the defaults (1e-6, 1e-4 mm) the tip
+position is converged far below the 0.01 mm the sweep needs (the next correction after
+a 1e-4 mm one is ~1e-9 mm: quadratic convergence). A diverging or stalling
 increment is undone and halved; a point that still fails is returned with
 ``converged=False`` and its residual, never as a result.
 """
@@ -73,13 +74,13 @@ class Newton:
         self.gscale = 0.0
         self.linear = DirectSolver(backend)
 
-    def _iterate(self, p_mpa, gscale):
+    def _iterate(self, p_mpa, gscale, un0: float = np.inf):
         """Newton iterations at a fixed load. Convergence is checked on the residual of the
         updated state, so the tangent assembled there is the converged tangent (kept in
         ``self.converged_system`` for the sensitivities)."""
         m, s = self.model, self.model.solver
         fext = np.linalg.norm(np.asarray(p_mpa)) + gscale
-        un = np.inf
+        un = un0
         for it in range(s.max_newton + 1):
             t0 = time.perf_counter()
             r, K, loads = m.residual_tangent(p_mpa, gscale)

@@ -1,6 +1,6 @@
 """Pure geometry: cavity surfaces, ray intersection, tip frames, trajectories."""
 
-from softnav.geometry.cavity import Cavity, MeshCavity, RayHits, Sphere
+from softnav.geometry.cavity import Cavity, MeshCavity, RayHits, Sphere, cavity_from_config
 from softnav.geometry.frames import minimal_rotation, tip_frame, tip_frames
 from softnav.geometry.trajectory import (
     figure_eight,
@@ -16,6 +16,7 @@ __all__ = [
     "MeshCavity",
     "RayHits",
     "Sphere",
+    "cavity_from_config",
     "figure_eight",
     "helix",
     "load_csv",

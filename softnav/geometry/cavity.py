@@ -476,3 +476,43 @@ class MeshCavity:
         """SHA-256 of the little-endian float64 vertices and int64 faces."""
         payload = b"softnav-mesh-v1\0" + self.vertices.astype("<f8").tobytes() + self.faces.astype("<i8").tobytes()
         return _canonical_sha256(payload)
+
+
+# ----------------------------------------------------------------------------------------------
+# construction from the config section
+
+
+def cavity_from_config(cfg_cavity, base_dir: str | Path | None = None) -> Sphere | MeshCavity:
+    """The cavity S described by a :class:`softnav.config.Cavity` section.
+
+    Parameters
+    ----------
+    cfg_cavity : softnav.config.Cavity
+        ``shape`` "sphere" (``diameter_mm``, ``center_mm``) or "mesh" (``mesh_file``).
+    base_dir : path, optional
+        Folder a relative ``mesh_file`` is resolved against (the config file's folder);
+        default the current directory.
+
+    Returns
+    -------
+    Sphere or MeshCavity
+
+    Raises
+    ------
+    softnav.errors.InputError
+        If the mesh file is missing, unreadable or not a closed surface (the message
+        names ``cavity.mesh_file`` and the path).
+    """
+    from softnav.errors import InputError
+
+    if cfg_cavity.shape == "sphere":
+        return Sphere(np.asarray(cfg_cavity.center_mm, dtype=float), 0.5 * float(cfg_cavity.diameter_mm))
+    path = Path(cfg_cavity.mesh_file)
+    if not path.is_absolute():
+        path = Path(base_dir if base_dir is not None else ".") / path
+    try:
+        return MeshCavity.from_file(path)
+    except ValueError as exc:
+        raise InputError(f"cavity.mesh_file = {str(path)!r}: {exc}") from None
+    except Exception as exc:  # trimesh raises many types on unparsable files
+        raise InputError(f"cavity.mesh_file = {str(path)!r}: cannot read mesh ({type(exc).__name__}: {exc})") from None

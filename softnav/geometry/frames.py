@@ -56,10 +56,11 @@ def tip_frames(axes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     with np.errstate(divide="ignore", invalid="ignore"):
         k = 1.0 / (1.0 + c)
     rot = np.empty((n.shape[0], 3, 3))
-    rot[:, 0, 0] = 1.0 - k * nx * nx
-    rot[:, 0, 1] = -k * nx * ny
+    with np.errstate(invalid="ignore"):  # inf * 0 at n = -e_z: overwritten with NaN below
+        rot[:, 0, 0] = 1.0 - k * nx * nx
+        rot[:, 0, 1] = -k * nx * ny
+        rot[:, 1, 1] = 1.0 - k * ny * ny
     rot[:, 1, 0] = rot[:, 0, 1]
-    rot[:, 1, 1] = 1.0 - k * ny * ny
     rot[:, 2, 0] = -nx
     rot[:, 2, 1] = -ny
     rot[:, :, 2] = n

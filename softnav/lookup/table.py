@@ -159,6 +159,52 @@ class SampleTable:
         targets, hit, _ = build_targets(tip_position_mm, tip_axis, cavity)
         return cls(pressure_kpa, tip_position_mm, tip_axis, targets, hit, dpos_du, daxis_du)
 
+    @classmethod
+    def from_lookup(cls, source, with_sensitivities: bool | None = None) -> "SampleTable":
+        """Table of the converged samples of a lookup file (or of its :class:`LookupData`).
+
+        Non-converged rows (flagged in the file, possibly holding NaN) are left out of
+        the table; rows without a targeting point stay in it with ``hit = False``.
+        Tip axes are renormalised (sweep files store them to solver precision).
+
+        Parameters
+        ----------
+        source : path or softnav.io.schema.LookupData
+        with_sensitivities : bool, optional
+            Carry ``dpos_du`` / ``daxis_du`` (needed by the analytic Jacobian).  Default:
+            when they are finite on every converged row (otherwise they are omitted and
+            a warning is logged).
+
+        Raises
+        ------
+        softnav.errors.InputError
+            If the file is unreadable (see :func:`softnav.io.schema.read_lookup`).
+        ValueError
+            If the converged rows hold non-finite values.
+        """
+        data = source
+        if not hasattr(source, "samples"):
+            from softnav.io.schema import read_lookup
+
+            data = read_lookup(source)
+        s = data.samples
+        rows = np.flatnonzero(np.asarray(s["converged"], dtype=bool))
+        n_dropped = s["converged"].size - rows.size
+        if n_dropped:
+            logger.info("lookup: %d non-converged samples left out of the table", n_dropped)
+        axis = np.asarray(s["tip_axis"], dtype=float)[rows]
+        axis = axis / np.linalg.norm(axis, axis=1, keepdims=True)
+        sens = (s["dpos_du"][rows], s["daxis_du"][rows])
+        if with_sensitivities is None:
+            with_sensitivities = bool(np.all(np.isfinite(sens[0])) and np.all(np.isfinite(sens[1])))
+            if not with_sensitivities:
+                logger.warning("lookup: non-finite sensitivities on converged rows; table built without them")
+        if not with_sensitivities:
+            sens = (None, None)
+        return cls(
+            s["pressure_kpa"][rows], s["tip_position_mm"][rows], axis, s["target_point_mm"][rows], s["hit"][rows], *sens
+        )
+
     @property
     def n_samples(self) -> int:
         """M."""

@@ -2,7 +2,9 @@
 
 Layers, top to bottom: ``clients`` (host) -> ``link`` (bytes) -> ``server``
 (device side loop) -> ``device`` (state machines) -> ``protocol`` (pure
-encode/decode). See ``docs/protocol.md``.
+encode/decode). See ``docs/protocol.md``. The physics behind the devices:
+``fem_plant`` (the truth-sweep interpolant, P-V relation, ``plant_config``,
+``make_devices``), ``hysteresis`` (play operator), ``synthetic`` (PCC sweeps for tests).
 """
 
 from .clients import (
@@ -24,6 +26,8 @@ from .device import (
     TrackerDevice,
     TrackerParams,
 )
+from .fem_plant import FemPlant, make_devices, plant_config
+from .hysteresis import PlayHysteresis
 from .link import FdLink, Link, PtyPair, open_link
 from .protocol import (
     PROTOCOL_VERSION,
@@ -48,5 +52,6 @@ __all__ = [
     "RobotPlant", "TrackerDevice", "TrackerParams", "FdLink", "Link", "PtyPair", "open_link",
     "PROTOCOL_VERSION", "PUMP_ADDRESS", "TRACKER_ADDRESS", "DeviceKind", "ErrorCode", "FaultCode",
     "Frame", "FrameParser", "MsgId", "ProtocolError", "crc16_modbus", "decode_frame",
-    "encode_frame", "DeviceServer", "serve_port", "serve_pty",
+    "encode_frame", "DeviceServer", "serve_port", "serve_pty", "FemPlant", "make_devices",
+    "plant_config", "PlayHysteresis",
 ]

@@ -589,6 +589,10 @@ class TrackerDevice(_FramedDevice):
     clock : callable
         Timestamps of the readings.
     address : int
+    hysteresis : PlayHysteresis, optional
+        Body hysteresis between the chamber pressures and the pose: fed with
+        ``pressure_source()`` every tick and before every reading; the pose is
+        taken at its effective pressures. None: the pose follows the pressures.
     """
 
     kind = P.DeviceKind.TRACKER
@@ -596,24 +600,39 @@ class TrackerDevice(_FramedDevice):
 
     def __init__(self, plant: RobotPlant, pressure_source: Callable[[], np.ndarray],
                  params: TrackerParams = TrackerParams(), rng: np.random.Generator | None = None,
-                 clock: Clock = time.monotonic, address: int = P.TRACKER_ADDRESS) -> None:
+                 clock: Clock = time.monotonic, address: int = P.TRACKER_ADDRESS,
+                 hysteresis=None) -> None:
         super().__init__(address, clock, params.max_events)
         self.params = params
         self._plant = plant
         self._pressure_source = pressure_source
+        self._hysteresis = hysteresis
         self._rng = rng if rng is not None else np.random.default_rng(params.seed)
         self.boot_id = _draw_boot_id(self._rng)
         self._event("boot", f"boot_id={self.boot_id}")
 
+    def body_pressure(self) -> np.ndarray:
+        """Pressures (n,) kPa that set the pose now (after the hysteresis, if any)."""
+        p = np.asarray(self._pressure_source(), dtype=float)
+        return p if self._hysteresis is None else self._hysteresis.update(p)
+
+    def true_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        """Noise-free tip position (3,) mm and axis (3,) now."""
+        with self._lock:
+            return self._plant.tip_pose(self.body_pressure())
+
     def measure(self) -> P.Pose:
         """One noisy reading of the tip pose now."""
         with self._lock:
-            position, axis = self._plant.tip_pose(np.asarray(self._pressure_source(), dtype=float))
+            position, axis = self._plant.tip_pose(self.body_pressure())
             position, axis = noisy_pose(position, axis, self.params, self._rng)
             return P.Pose(position, axis, self._clock())
 
     def tick(self, dt: float) -> None:
-        """The tracker has no dynamics of its own."""
+        """Advance the hysteresis state (the tracker has no other dynamics)."""
+        if self._hysteresis is not None:
+            with self._lock:
+                self.body_pressure()
 
     def _handlers(self):
         return {P.MsgId.HELLO: self._on_hello, P.MsgId.GET_POSE: self._on_get_pose,

@@ -1,6 +1,7 @@
 """Where sweep tasks run: in-process, local worker processes, or a Dask cluster.
 
-All three expose ``submit(task) -> handle`` and ``wait_any() -> list[(handle, result)]``
+All three expose ``submit(task) -> handle`` and ``wait_any(timeout) -> list[(handle, result)]``
+(a task is a chain of grid points, see ``softnav.sweep.worker.solve_chain``)
 so the runner's scheduling logic is the same everywhere.
 
 Threads: each worker process gets ``cores // workers`` BLAS/MKL/OpenMP threads (set in
@@ -15,7 +16,7 @@ import multiprocessing as mp
 import os
 
 from softnav.errors import InputError
-from softnav.sweep.worker import solve_point
+from softnav.sweep.worker import solve_chain
 
 THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
 
@@ -36,10 +37,10 @@ class SerialExecutor:
 
     def submit(self, task):
         handle = object()
-        self._done.append((handle, solve_point(task)))
+        self._done.append((handle, solve_chain(task)))
         return handle
 
-    def wait_any(self):
+    def wait_any(self, timeout=None):
         done, self._done = self._done, []
         return done
 
@@ -69,12 +70,12 @@ class ProcessExecutor:
         self.pending: set = set()
 
     def submit(self, task):
-        fut = self.pool.submit(solve_point, task)
+        fut = self.pool.submit(solve_chain, task)
         self.pending.add(fut)
         return fut
 
-    def wait_any(self):
-        done, self.pending = cf.wait(self.pending, return_when=cf.FIRST_COMPLETED)
+    def wait_any(self, timeout=None):
+        done, self.pending = cf.wait(self.pending, timeout=timeout, return_when=cf.FIRST_COMPLETED)
         return [(f, f.result()) for f in done]
 
     def close(self, cancel: bool = False):
@@ -107,14 +108,17 @@ class DaskExecutor:
         self.pending: set = set()
 
     def submit(self, task):
-        fut = self.client.submit(solve_point, task, pure=False)
+        fut = self.client.submit(solve_chain, task, pure=False)
         self.pending.add(fut)
         return fut
 
-    def wait_any(self):
+    def wait_any(self, timeout=None):
         from distributed import wait
 
-        res = wait(list(self.pending), return_when="FIRST_COMPLETED")
+        try:
+            res = wait(list(self.pending), timeout=timeout, return_when="FIRST_COMPLETED")
+        except TimeoutError:
+            return []
         self.pending = set(res.not_done)
         return [(f, f.result()) for f in res.done]
 

@@ -35,12 +35,11 @@ from softnav.config import Config
 from softnav.errors import InputError
 from softnav.io import schema
 from softnav.sweep import grid
+from softnav.sweep.journal import RESULT_KEYS, Journal
+from softnav.sweep.worker import _peak_rss_mb
 
 log = logging.getLogger(__name__)
 
-RESULT_KEYS = ("tip_position_mm", "tip_axis", "tip_rotation", "bending_deg", "steering_deg",
-               "dpos_du", "daxis_du", "chamber_volume_mm3")
-STATE_KEYS = ("u", "state_u", "state_p", "state_J", "dU", "pressure_kpa")
 
 
 def sweep_hash(cfg: Config) -> str:
@@ -55,56 +54,11 @@ def _task_config(cfg: Config) -> str:
                                   "sweep": cfg.sweep}).model_dump_json()
 
 
-class Journal:
-    def __init__(self, output: Path):
-        self.dir = output.with_name(output.name + ".parts")
-
-    def path(self, index: int) -> Path:
-        return self.dir / f"p{index:05d}.npz"
-
-    def write(self, result: dict) -> None:
-        arrays = {"converged": np.bool_(result["converged"])}
-        for k in ("newton_iterations", "residual", "solve_seconds", "pressure_kpa"):
-            arrays[k] = np.asarray(result[k])
-        arrays["attempts"] = np.asarray(result.get("attempts", 1))
-        if result["converged"]:
-            for k in RESULT_KEYS:
-                arrays[k] = np.asarray(result[k])
-            for k in STATE_KEYS:
-                arrays["state." + k] = np.asarray(result["state"][k])
-            if "displacement_mm" in result:
-                arrays["displacement_mm"] = result["displacement_mm"]
-        final = self.path(result["index"])
-        tmp = final.with_name(f".{final.stem}.tmp-{os.getpid()}.npz")
-        with open(tmp, "wb") as fh:
-            np.savez(fh, **arrays)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, final)
-
-    def read(self, index: int) -> dict:
-        try:
-            with np.load(self.path(index)) as z:
-                d = {k: z[k] for k in z.files}
-        except (OSError, ValueError, EOFError) as exc:
-            raise InputError(f"{self.path(index)}: damaged journal entry ({exc}); rerun with --restart") from None
-        d["converged"] = bool(d["converged"])
-        return d
-
-    def state(self, index: int) -> dict | None:
-        d = self.read(index)
-        if not d["converged"]:
-            return None
-        return {k: d["state." + k] for k in STATE_KEYS}
-
-    def done(self) -> set[int]:
-        if not self.dir.exists():
-            return set()
-        return {int(p.stem[1:]) for p in self.dir.glob("p*.npz")}
-
-
 def _progress(total: int, initial: int, enabled: bool | None):
-    """A rich progress bar on a terminal, else plain log lines (every 5 %)."""
+    """None: a rich progress bar on a terminal, else plain lines on stderr (every 5 %);
+    True: the bar; False: silent."""
+    if enabled is False:
+        return lambda *args, **kwargs: None
     tty = sys.stderr.isatty() if enabled is None else enabled
     if tty:
         from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn,
@@ -185,39 +139,38 @@ def run_sweep(cfg: Config, output: str | Path, executor=None, resume: bool = Tru
     index = {(int(a), int(b)): m for m, (a, b) in enumerate(ij)}
     failed = {m for m in done if not journal.read(m)["converged"]}
 
-    # dependents of each point (its successors in the continuation order)
-    deps: dict[int, list[int]] = {m: [] for m in range(len(P))}
-    pred: dict[int, int | None] = {}
-    for m, (a, b) in enumerate(ij):
-        q = grid.predecessor(int(a), int(b))
-        pred[m] = None if q is None else index[q]
-        if q is not None:
-            deps[index[q]].append(m)
+    def alternate(a, b):
+        q = grid.alternate(a, b)
+        return None if q is None else index[q]
 
-    states: dict[int, dict | None] = {}  # start states for not-yet-submitted dependents
+    def chain_task(kind, i):
+        """The not-yet-done points of spine point i or of row i, and where they start."""
+        if kind == "spine":
+            pts = [(i, 0)] if index[(i, 0)] not in done else []
+            start = index[(i - 1, 0)] if i > 0 else None
+        else:
+            pts = [(i, j) for j in range(1, n) if index[(i, j)] not in done]
+            first = pts[0][1] if pts else n
+            starts = [index[(i, j)] for j in range(first - 1, -1, -1) if index[(i, j)] not in failed]
+            start = starts[0] if starts else None
+        if start is not None and start in failed:
+            start = None
+        prev = None
+        if kind == "spine" and i > 1 and index[(i - 2, 0)] not in failed:
+            prev = index[(i - 2, 0)]
+        elif kind == "row" and pts and pts[0][1] >= 2 and index[(i, pts[0][1] - 2)] not in failed:
+            prev = index[(i, pts[0][1] - 2)]  # resumed mid-row: same predictor as uninterrupted
+        return {"config_json": config_json, "journal_dir": str(journal.dir), "start_index": start, "prev_index": prev,
+                "store_displacement": store_disp,
+                "points": [{"index": index[q], "pressure_kpa": P[index[q]], "alternate": alternate(*q)} for q in pts]}
+
     heap: list = []
-
-    def start_state(m):
-        q = pred[m]
-        if q is None:
-            return None
-        if q not in states:
-            states[q] = journal.state(q) if q not in failed else _inherited(q)
-        return states[q]
-
-    def _inherited(q):  # a failed point passes on the state it started from
-        p = pred[q]
-        while p is not None and p in failed:
-            p = pred[p]
-        return None if p is None else journal.state(p)
-
-    def push(m):
-        a, b = ij[m]
-        heapq.heappush(heap, ((0 if b == 0 else 1), int(a), int(b), m))
-
-    for m in range(len(P)):
-        if m not in done and (pred[m] is None or pred[m] in done):
-            push(m)
+    spine_done = [index[(i, 0)] in done for i in range(n)]
+    for i in range(n):
+        if not spine_done[i] and (i == 0 or spine_done[i - 1]):
+            heapq.heappush(heap, (0, i, "spine"))
+        if spine_done[i]:
+            heapq.heappush(heap, (1, i, "row"))
 
     if executor is None:
         executor = make_executor(workers, scheduler)
@@ -226,58 +179,35 @@ def run_sweep(cfg: Config, output: str | Path, executor=None, resume: bool = Tru
     store_disp = cfg.sweep.store_displacements
     update = _progress(len(P), len(done), progress)
     in_flight: dict = {}
-    n_new = 0
+    n_start = len(done)
+    peak_worker = 0.0
     t_loop = time.perf_counter()
-
-    def submit(m, attempt):
-        a, b = (int(x) for x in ij[m])
-        task = {"config_json": config_json, "index": m, "pressure_kpa": P[m],
-                "store_displacement": store_disp}
-        if attempt == 1:
-            task["start"] = start_state(m)
-            task["start_label"] = "predecessor" if task["start"] is not None else "rest"
-        elif attempt == 2:
-            alt = grid.alternate(a, b)
-            q = index[alt] if alt is not None else None
-            if q is None or q not in done or q in failed:
-                return submit(m, 3)
-            task["start"], task["increments"], task["predictor"] = journal.state(q), 4, False
-            task["start_label"] = "alternate"
-        else:
-            task["start"], task["start_label"] = None, "rest"
-        handle = executor.submit(task)
-        in_flight[handle] = (m, attempt)
 
     try:
         while heap or in_flight:
             while heap and len(in_flight) < max(1, executor.workers):
-                m = heapq.heappop(heap)[3]
-                submit(m, 1)
-            for handle, result in executor.wait_any():
-                m, attempt = in_flight.pop(handle)
-                if not result["converged"] and attempt < 3:
-                    log.info("point %d %s: %s; retrying", m, P[m].tolist(), result["message"])
-                    submit(m, attempt + 1)
-                    continue
-                result["attempts"] = attempt
-                journal.write(result)
-                done.add(m)
-                n_new += 1
-                if result["converged"]:
-                    if deps[m]:
-                        states[m] = result["state"]
-                else:
-                    failed.add(m)
-                    log.warning("point %d %s did not converge: %s (residual %.3g)", m, P[m].tolist(),
-                                result["message"], result["residual"])
-                for d in deps[m]:
-                    push(d)
-                q = pred[m]  # free the predecessor's state once all its dependents are out
-                if q is not None and q in states and all(d in done or d in {x for x, _ in in_flight.values()}
-                                                         for d in deps[q]):
-                    states.pop(q, None)
-                rate = n_new / max(time.perf_counter() - t_loop, 1e-9)
-                update(len(done), len(failed), rate)
+                _, i, kind = heapq.heappop(heap)
+                task = chain_task(kind, i)
+                if task["points"]:
+                    in_flight[executor.submit(task)] = (kind, i)
+                elif kind == "spine":
+                    heapq.heappush(heap, (0, i + 1, "spine")) if i + 1 < n else None
+                    heapq.heappush(heap, (1, i, "row"))
+            for handle, summaries in executor.wait_any(timeout=0.5):
+                kind, i = in_flight.pop(handle)
+                for s in summaries:
+                    peak_worker = max(peak_worker, s.get("peak_rss_mb", 0.0))
+                    done.add(s["index"])
+                    if not s["converged"]:
+                        failed.add(s["index"])
+                        log.warning("point %d %s did not converge: %s (residual %.3g)", s["index"],
+                                    P[s["index"]].tolist(), s["message"], s["residual"])
+                if kind == "spine":
+                    if i + 1 < n:
+                        heapq.heappush(heap, (0, i + 1, "spine"))
+                    heapq.heappush(heap, (1, i, "row"))
+            n_now = len(journal.done())
+            update(n_now, len(failed), (n_now - n_start) / max(time.perf_counter() - t_loop, 1e-9))
     except BaseException:
         executor.close(cancel=True)
         own_executor = False
@@ -286,6 +216,7 @@ def run_sweep(cfg: Config, output: str | Path, executor=None, resume: bool = Tru
         if own_executor:
             executor.close()
     loop_s = time.perf_counter() - t_loop
+    n_new = len(done) - n_start
     update(len(done), len(failed), n_new / max(loop_s, 1e-9), final=True)
 
     attrs = {"config_sha256": chash, "mesh_sha256": mhash, "u_max_kpa": cfg.robot.u_max_kpa,
@@ -299,6 +230,7 @@ def run_sweep(cfg: Config, output: str | Path, executor=None, resume: bool = Tru
         "n_resumed": n_resumed, "n_computed": n_new, "n_derived": n_copies, "n_samples": int(len(P) + n_copies),
         "loop_seconds": loop_s, "wall_seconds": time.perf_counter() - t_start,
         "points_per_second": n_new / max(loop_s, 1e-9), "executor": executor.name, "workers": executor.workers,
+        "peak_rss_parent_mb": _peak_rss_mb(), "peak_rss_worker_mb": peak_worker,
     }
 
 

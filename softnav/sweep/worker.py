@@ -1,15 +1,17 @@
-"""One sweep point: a pure, picklable task function run on any executor.
+"""Sweep tasks: pure, picklable functions run on any executor.
 
-A task carries everything a fresh process (local or a Dask worker on another machine)
-needs: the normalised robot+solver config (JSON), the point's pressure, and optionally
-a converged start state (displacements, felupe's internal p/J fields, and the tangent
-predictor dU/du) from a neighbouring point. Each process builds the FEM model once per
-config and keeps it (with its PARDISO symbolic analysis) for all later tasks.
+A task is a chain of grid points (one spine point, or the rest of a grid row). It
+carries what a fresh process needs: the normalised robot+solver+sweep config (JSON),
+the points, and the journal folder from which it reads its start state and to which it
+writes each finished point. Each process builds the FEM model once per config and keeps
+it (with its PARDISO symbolic analysis) for all later tasks.
 
 Continuation (why): from a converged neighbour at pressure p0 the start guess is the
-first-order predictor u0 = u(p0) + dU/du (p - p0), computed from the converged tangent
-the neighbour already factorised for its sensitivities; Newton then usually needs 2-3
-iterations for a full grid step, against ~8 increments x 4-5 iterations from rest.
+tangent predictor u0 = u(p0) + dU/du (p - p0) (dU/du comes free from the neighbour's
+sensitivity solve), plus a second-order correction along the row from the change of
+dU/du between the two previous points. On the paper robot (1.83 kPa grid steps) Newton
+then needs 3-4 iterations including the converged-tangent check, against ~65 (8 load
+increments) from rest; both reach the same equilibrium to 1e-12 mm (tests).
 """
 
 from __future__ import annotations
@@ -19,6 +21,8 @@ import time
 import numpy as np
 
 _MODELS: dict = {}
+#: Grid steps up to which the second-order (curvature) predictor is used.
+FINE_STEP_KPA = 4.0
 
 
 def _model(config_json: str):
@@ -58,38 +62,47 @@ def _restore(model, start: dict) -> None:
     model.solid.results.kinematics = st.F = model.field.extract(out=model.solid.results.kinematics)
 
 
-def solve_point(task: dict) -> dict:
-    """Solve one grid point. ``task`` keys: config_json, index, pressure_kpa (N,),
-    start (None = from rest, or dict with pressure_kpa, u, solid, dU), increments,
-    store_displacement. Returns a result dict (see ``softnav.sweep.runner``)."""
-    from softnav.fem.kernels import chamber_volume
+def _predict(model, start, prev, p) -> None:
+    """Start guess from the converged ``start``: the tangent predictor dU/du (p - p0), plus
+    a second-order term (dU(p0) - dU(p_prev)) / |p0 - p_prev| * |p - p0|^2 / 2 along the
+    chain when the previous point lies on the same line (rows of the grid) and the term
+    is small against the first-order one."""
+    p0 = np.asarray(start["pressure_kpa"], float)
+    dp = p - p0
+    model.u.ravel()[:] += start["dU"] @ dp
+    if prev is not None and prev.get("dU") is not None:
+        d0 = p0 - np.asarray(prev["pressure_kpa"], float)
+        h, hp = float(np.linalg.norm(d0)), float(np.linalg.norm(dp))
+        if h > 0 and hp > 0 and abs(float(d0 @ dp)) > 0.999 * h * hp:
+            curvature = (start["dU"] - prev["dU"]) @ (d0 / h) / h  # d2U/ds2 along the line, (ndof,)
+            second = 0.5 * curvature * hp * hp
+            # trust it only while it is a correction (fine grids); on coarse grids the
+            # finite-difference curvature is poor and the first-order guess is safer
+            # measured: on the paper grid (1.8 kPa steps) it saves 1 of 5 iterations; on
+            # the ci grid (14 kPa steps) it costs up to 10x more, hence both conditions
+            if h <= FINE_STEP_KPA and np.linalg.norm(second) < 0.1 * np.linalg.norm(start["dU"] @ dp):
+                model.u.ravel()[:] += second
 
-    t0 = time.perf_counter()
-    model, cfg, newton = _model(task["config_json"])
-    newton.timing = dict.fromkeys(newton.timing, 0.0)
-    p = np.asarray(task["pressure_kpa"], float)
-    start = task.get("start")
+
+def _attempt(model, cfg, newton, p, start, prev=None, increments=None, predictor=True):
+    """Newton (with cut-back) for ``p`` from the converged ``start`` (None: from rest)."""
     if start is None:
         _reset(model)
         newton.p_kpa, newton.gscale = np.zeros_like(p), 0.0
-        res = newton.solve(p, increments=task.get("increments") or cfg.solver.increments, with_sensitivity=True)
-    else:
-        _restore(model, start)
-        dp = p - np.asarray(start["pressure_kpa"], float)
-        if start.get("dU") is not None and task.get("predictor", True):
-            model.u.ravel()[:] += start["dU"] @ dp
-        newton.p_kpa, newton.gscale = np.asarray(start["pressure_kpa"], float).copy(), 1.0
-        res = newton.solve(p, increments=task.get("increments") or 1, with_sensitivity=True)
-    out = {
-        "index": task["index"],
-        "pressure_kpa": p,
-        "converged": bool(res.converged),
-        "newton_iterations": int(res.newton_iterations),
-        "increments": int(res.increments),
-        "residual": float(res.residual),
-        "message": res.message,
-        "start": task.get("start_label", "rest" if start is None else "neighbour"),
-    }
+        return newton.solve(p, increments=increments or cfg.solver.increments, with_sensitivity=True)
+    _restore(model, start)
+    newton.p_kpa, newton.gscale = np.asarray(start["pressure_kpa"], float).copy(), 1.0
+    if predictor:
+        _predict(model, start, prev, p)
+    return newton.solve(p, increments=increments or 1, with_sensitivity=True)
+
+
+def _result(model, res, index, p, task, attempts, label, t0) -> dict:
+    from softnav.fem.kernels import chamber_volume
+
+    out = {"index": index, "pressure_kpa": p, "converged": bool(res.converged),
+           "newton_iterations": int(res.newton_iterations), "residual": float(res.residual),
+           "message": res.message, "attempts": attempts, "start": label}
     if res.converged:
         pose = res.pose
         x = model.mesh.points + model.u
@@ -98,9 +111,60 @@ def solve_point(task: dict) -> dict:
             bending_deg=pose.bending_deg, steering_deg=pose.steering_deg,
             dpos_du=res.dpos_du, daxis_du=res.daxis_du,
             chamber_volume_mm3=np.array([chamber_volume(x[f]) for f in model.mesh.pressure_faces]),
-            state={"pressure_kpa": p.copy(), "u": model.u.copy(), **_capture(model), "dU": newton.dU_dp.copy()},
+            state={"pressure_kpa": p.copy(), "u": model.u.copy(), **_capture(model)},
         )
         if task.get("store_displacement"):
             out["displacement_mm"] = model.u.astype(np.float32)
     out["solve_seconds"] = time.perf_counter() - t0
     return out
+
+
+def _peak_rss_mb() -> float:
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: kB
+
+
+def solve_chain(task: dict) -> list[dict]:
+    """Solve a chain of grid points in order, each from the previous converged one.
+
+    task: config_json, journal_dir, points [{index, pressure_kpa, alternate}], start_index
+    (journaled point the chain starts from, or None = from rest), prev_index (the point
+    before it on the same line, optional), store_displacement.
+    Every finished point is journaled at once (atomic rename), so a kill loses only the
+    point in progress. Retry ladder for a point that fails from its predecessor: the
+    alternate neighbour (journaled, 4 increments, no predictor), then from rest. A point
+    that still fails is journaled as not converged and the chain continues from the last
+    converged state. Returns small summaries (index, converged, iterations, seconds).
+    """
+    from softnav.sweep.journal import Journal
+
+    model, cfg, newton = _model(task["config_json"])
+    journal = Journal(directory=task["journal_dir"])
+    start = journal.state(task["start_index"]) if task.get("start_index") is not None else None
+    # the converged point before `start` on the same line (second-order predictor)
+    prev = journal.state(task["prev_index"]) if task.get("prev_index") is not None else None
+    summaries = []
+    for pt in task["points"]:
+        t0 = time.perf_counter()
+        newton.timing = dict.fromkeys(newton.timing, 0.0)
+        p = np.asarray(pt["pressure_kpa"], float)
+        label = "predecessor" if start is not None else "rest"
+        res, attempts = _attempt(model, cfg, newton, p, start, prev), 1
+        if not res.converged and start is not None:
+            alt = pt.get("alternate")
+            alt_state = journal.state(alt) if alt is not None and journal.path(alt).exists() else None
+            if alt_state is not None:
+                res, attempts, label = _attempt(model, cfg, newton, p, alt_state, increments=4,
+                                                predictor=False), 2, "alternate"
+            if not res.converged:
+                res, attempts, label = _attempt(model, cfg, newton, p, None), 3, "rest"
+        out = _result(model, res, pt["index"], p, task, attempts, label, t0)
+        if res.converged:
+            out["state"]["dU"] = newton.dU_dp.copy()
+            prev, start = start, out["state"]
+        journal.write(out)
+        summaries.append({k: out[k] for k in ("index", "converged", "newton_iterations", "residual",
+                                              "solve_seconds", "message", "attempts")})
+        summaries[-1]["peak_rss_mb"] = _peak_rss_mb()
+    return summaries

@@ -238,11 +238,14 @@ def test_frame_is_continuous_through_straight_pose(axes):
     assert (frame_step <= 2.0 * axis_step + 1e-12).all()  # O(step): no flips
 
 
+@pytest.mark.filterwarnings("error")  # the NaN frame at -e_z is set quietly, without RuntimeWarnings
 def test_frame_singularity_flagged():
     near = np.array([1e-7, 0.0, -1.0])
     rot, singular = tip_frames(np.array([near, [0.0, 2e-6, -1.0], [0.0, 0.0, 1.0]]))
     assert singular.tolist() == [True, False, False]
     assert np.isnan(rot[0]).all()
+    rot, singular = tip_frames(np.array([[0.0, 0.0, -1.0]]))  # exactly -e_z: 1 / (1 + c) = inf
+    assert singular[0] and np.isnan(rot[0]).all()
     with pytest.raises(ValueError, match="singular"):
         tip_frame(near)
     assert SINGULAR_TOL == 1e-6

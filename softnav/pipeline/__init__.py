@@ -1,0 +1,1 @@
+"""Pipelines (a config through cached stages) and parameter studies (many configs)."""

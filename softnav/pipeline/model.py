@@ -1,0 +1,178 @@
+"""Pipeline and study files: typed models (extra keys refused), loaders, config overrides.
+
+A pipeline file::
+
+    name: ci
+    config: ../configs/ci.yaml     # relative to the pipeline file
+    stages: [mesh, sweep, lookup, track, report]
+    results: results/ci            # relative to the working directory
+    workers: 2                     # optional: sweep worker processes
+
+A study file::
+
+    name: samples_vs_error
+    base: ../ci.yaml               # relative to the study file
+    mode: grid                     # grid (all combinations) | list (i-th values together)
+    vary: {sweep.points_per_axis: [5, 9], controller.jacobian: [fitted, analytic]}
+    fixed: {plant.points_per_axis: 17}   # optional: overrides shared by every variant
+    stages: [sweep, lookup, track]
+    results: results/studies/samples_vs_error
+    cache: results/cache           # content-addressed stage outputs shared by variants
+"""
+
+from __future__ import annotations
+
+import copy
+import itertools
+import re
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+from softnav.config import Config, read_yaml
+from softnav.errors import ConfigError
+
+STAGE_ORDER = ("mesh", "sweep", "lookup", "track", "report")
+StageName = Literal["mesh", "sweep", "lookup", "track", "report"]
+
+
+class _File(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    @field_validator("stages", check_fields=False)
+    @classmethod
+    def _order(cls, v):
+        if len(set(v)) != len(v):
+            dup = next(s for s in v if v.count(s) > 1)
+            raise ValueError(f"stage {dup!r} listed twice")
+        return tuple(sorted(v, key=STAGE_ORDER.index))
+
+
+class PipelineFile(_File):
+    name: str
+    config: str
+    stages: Annotated[tuple[StageName, ...], Field(min_length=1)] = STAGE_ORDER
+    results: str | None = None
+    workers: Annotated[int, Field(gt=0)] | None = None
+
+
+class StudyFile(_File):
+    name: str
+    base: str
+    vary: Annotated[dict[str, Annotated[list[Any], Field(min_length=1)]], Field(min_length=1)]
+    fixed: dict[str, Any] = {}
+    mode: Literal["grid", "list"] = "grid"
+    stages: Annotated[tuple[StageName, ...], Field(min_length=1)] = ("sweep", "lookup", "track", "report")
+    results: str | None = None
+    cache: str = "results/cache"
+
+
+def _format(path: Path, err: ValidationError) -> str:
+    e = err.errors()[0]
+    loc = ".".join(str(p) for p in e["loc"])
+    msg = e["msg"].removeprefix("Value error, ")
+    val = e.get("input")
+    if isinstance(val, (dict, list, tuple)) or val is None:
+        return f"{path}: {loc}: {msg}"
+    return f"{path}: {loc} = {val!r}: {msg}"
+
+
+def _load(model, path: Path):
+    try:
+        return model.model_validate(read_yaml(path))
+    except ValidationError as err:
+        raise ConfigError(_format(path, err)) from None
+
+
+def _existing(path: Path, key: str, value: str) -> Path:
+    target = (path.parent / value).resolve()
+    if not target.is_file():
+        raise ConfigError(f"{path}: {key} = {value!r}: no such file ({target})")
+    return target
+
+
+def load_pipeline(path: str | Path) -> tuple[PipelineFile, Path, Path]:
+    """Returns (pipeline, config path, results folder); errors name the file and key."""
+    path = Path(path)
+    p = _load(PipelineFile, path)
+    return p, _existing(path, "config", p.config), Path(p.results or f"results/{p.name}")
+
+
+def load_study(path: str | Path) -> tuple[StudyFile, Path, Path]:
+    """Returns (study, base config path, results folder)."""
+    path = Path(path)
+    s = _load(StudyFile, path)
+    if s.mode == "list" and len({len(v) for v in s.vary.values()}) > 1:
+        lens = {k: len(v) for k, v in s.vary.items()}
+        raise ConfigError(f"{path}: vary: mode 'list' needs lists of equal length, got {lens}")
+    return s, _existing(path, "base", s.base), Path(s.results or f"results/studies/{s.name}")
+
+
+# ----------------------------------------------------------------------------- overrides
+
+def variant_values(study: StudyFile) -> list[dict]:
+    """The overrides of each variant, ``{dotted.key: value}``, in file order."""
+    keys = list(study.vary)
+    rows = itertools.product(*study.vary.values()) if study.mode == "grid" else zip(*study.vary.values())
+    return [dict(zip(keys, row)) for row in rows]
+
+
+def set_dotted(data: dict, key: str, value) -> dict:
+    """A deep copy of ``data`` with ``data[a][b][c] = value`` for ``key = 'a.b.c'``
+    (missing intermediate sections are created; the model then rejects unknown names)."""
+    out = copy.deepcopy(data)
+    node = out
+    parts = key.split(".")
+    for part in parts[:-1]:
+        nxt = node.setdefault(part, {})
+        if not isinstance(nxt, dict):
+            raise ConfigError(f"vary: {key}: {part!r} is a value, not a section")
+        node = nxt
+    node[parts[-1]] = value
+    return out
+
+
+def absolutise_files(data: dict, base_dir: Path) -> dict:
+    """Make the config's file references (cavity.mesh_file, trajectory.csv_file) absolute so
+    that a variant runs from any folder or worker."""
+    out = copy.deepcopy(data)
+    for section, key in (("cavity", "mesh_file"), ("trajectory", "csv_file")):
+        sec = out.get(section)
+        if isinstance(sec, dict) and isinstance(sec.get(key), str) and not Path(sec[key]).is_absolute():
+            sec[key] = str((base_dir / sec[key]).resolve())
+    return out
+
+
+def variant_label(index: int, overrides: dict) -> str:
+    """A folder name: ``003_points_per_axis-17_jacobian-analytic``."""
+    parts = [f"{k.rsplit('.', 1)[-1]}-{v}" for k, v in overrides.items()]
+    return re.sub(r"[^A-Za-z0-9_.=+-]", "_", f"{index:03d}_" + "_".join(parts))
+
+
+def make_variant(base: dict, overrides: dict, name: str, study_path: Path, fixed: dict | None = None) -> Config:
+    """Validate the base config with ``fixed`` and ``overrides``; errors name the study file and key."""
+    data = dict(base)
+    overrides = {**(fixed or {}), **overrides}
+    for key, value in overrides.items():
+        data = set_dotted(data, key, value)
+    data["name"] = name
+    try:
+        return Config.model_validate(data)
+    except ValidationError as err:
+        e = err.errors()[0]
+        loc = ".".join(str(p) for p in e["loc"])
+        key = next((k for k in overrides if loc == k or loc.startswith(k + ".") or k.startswith(loc)), loc)
+        msg = e["msg"].removeprefix("Value error, ")
+        where = "fixed" if fixed and key in fixed else "vary"
+        raise ConfigError(f"{study_path}: {where}.{key} = {overrides.get(key, e.get('input'))!r}: {msg} (at {loc})") from None
+
+
+def study_variants(study: StudyFile, base_path: Path, study_path: Path) -> list[tuple[str, dict, Config]]:
+    """(label, overrides, config) of every variant, all validated before anything runs."""
+    base = absolutise_files(read_yaml(base_path), base_path.parent)
+    out = []
+    for i, ov in enumerate(variant_values(study)):
+        label = variant_label(i, ov)
+        out.append((label, ov, make_variant(base, ov, f"{study.name}/{label}", study_path, study.fixed)))
+    return out

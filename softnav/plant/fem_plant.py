@@ -1,0 +1,288 @@
+"""The simulated robot: a smooth interpolant of a "truth" FEM sweep (a :class:`RobotPlant`).
+
+The truth sweep is computed for a robot that differs from the controller's model
+(:func:`plant_config`: scaled shear modulus, optionally a denser grid), so the
+closed loop meets a model mismatch as a real robot would.
+
+Kinematics (tip pose as a function of the chamber pressures ``u``, (N,) kPa)
+---------------------------------------------------------------------------
+The sweep grid holds the pressures where at most two neighbouring chambers
+``(k, k+1)`` are non-zero (sector ``k``; chambers 0, 1 solved, the others
+filled by the rotational symmetry copies). An arbitrary ``u`` is mapped onto
+the grid by the *common-mode rule*:
+
+1. ``m = min(u)`` is the common-mode part, ``r = u - m`` the residual; for
+   N = 3 the residual has a zero entry ``j``, so it lies exactly on the grid
+   of sector ``k = j + 1`` with coordinates ``(a, b) = (r_k, r_{k+1})``.
+   (N > 3: the sector with the largest ``r_k + r_{k+1}`` is used and the
+   other residual entries are neglected. N = 2: the grid covers the whole
+   box and ``m = 0``.)
+2. The pose at ``r`` comes from a cubic (polyharmonic r^3) RBF interpolant of the
+   sector's samples (exact at the samples, smooth between them).
+3. The common mode adds its first-order effect,
+   ``x(u) = x(r) + m * (dx/du)(r) . 1``, with the FEM sensitivities
+   ``dpos_du``, ``daxis_du`` interpolated the same way (zero if the sweep
+   carries none). For a constant-curvature robot this is exact: equal
+   pressures only lengthen the arm. The axis is renormalised.
+
+Pressure-volume relation (the pump is under volumetric control)
+-----------------------------------------------------------------
+Chamber ``k``'s displaced volume is ``v_k = V_k(p_k) - V_k(0)`` from the
+sweep's ``chamber_volume_mm3`` along its single-chamber inflation (the fluid is
+taken as incompressible). Cross-coupling (a neighbour's pressure squeezing a
+chamber) is neglected; its size on the sweep's grid is reported in
+``FemPlant.info["pv_coupling"]`` (largest change of a chamber's volume due to the
+other chambers, relative to its own swing). ``V_k`` is monotone-cubic (PCHIP),
+tabulated finely and inverted on the same table, so ``pressure_from_volume``
+and ``volume_from_pressure`` are exact inverses; beyond the grid both
+extrapolate linearly with the end slopes (so an over-filled chamber shows an
+over-pressure and trips the pump).
+
+Hysteresis and tracker noise live in the devices
+(:class:`~softnav.plant.hysteresis.PlayHysteresis` feeding the
+:class:`~softnav.plant.device.TrackerDevice`; :class:`TrackerParams`).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .device import PumpDevice, PumpParams, TrackerDevice, TrackerParams
+from .hysteresis import PlayHysteresis
+
+__all__ = ["FemPlant", "plant_config", "make_devices", "split_common_mode", "PV_TABLE_POINTS"]
+
+log = logging.getLogger(__name__)
+
+#: Points of the fine table on which V_k(p) is tabulated and inverted.
+PV_TABLE_POINTS = 2001
+#: Two pressures closer than this (kPa) are the same grid point.
+SAME_POINT_KPA = 1e-9
+
+
+def plant_config(cfg):
+    """The config of the simulated robot: ``cfg`` with the shear modulus scaled by
+    ``cfg.plant.shear_modulus_scale`` and, if ``cfg.plant.points_per_axis`` is set, a
+    denser sweep grid. Its truth sweep is what the plant interpolates."""
+    robot = cfg.robot
+    material = robot.material.model_copy(
+        update={"shear_modulus_mpa": robot.material.shear_modulus_mpa * cfg.plant.shear_modulus_scale})
+    update = {"robot": robot.model_copy(update={"material": material})}
+    if cfg.plant.points_per_axis is not None:
+        update["sweep"] = cfg.sweep.model_copy(update={"points_per_axis": cfg.plant.points_per_axis})
+    return cfg.model_copy(update=update)
+
+
+def split_common_mode(u: np.ndarray) -> tuple[float, int, float, float]:
+    """The common-mode rule: ``u`` (N,) -> (m, sector k, a, b) with ``u ~ m 1 + a e_k + b e_{k+1}``."""
+    n = u.size
+    m = float(u.min()) if n >= 3 else 0.0
+    r = u - m
+    k = int(np.argmax(r + np.roll(r, -1))) if n >= 3 else 0
+    return m, k, float(r[k]), float(r[(k + 1) % n])
+
+
+@dataclass
+class _Sector:
+    """RBF interpolant of one sector's samples: (a, b) / scale -> 12 outputs."""
+
+    interp: object
+    scale: float
+    n_samples: int
+
+
+@dataclass
+class _PVCurve:
+    """Fine monotone table of one chamber's displaced volume against its pressure."""
+
+    p: np.ndarray
+    v: np.ndarray
+
+    def forward(self, p: float) -> float:
+        return _interp_extrap(p, self.p, self.v)
+
+    def inverse(self, v: float) -> float:
+        return _interp_extrap(v, self.v, self.p)
+
+
+def _interp_extrap(x: float, xs: np.ndarray, ys: np.ndarray) -> float:
+    """Piecewise-linear interpolation on the table, linear extrapolation at both ends."""
+    if x < xs[0]:
+        return float(ys[0] + (x - xs[0]) * (ys[1] - ys[0]) / (xs[1] - xs[0]))
+    if x > xs[-1]:
+        return float(ys[-1] + (x - xs[-1]) * (ys[-1] - ys[-2]) / (xs[-1] - xs[-2]))
+    return float(np.interp(x, xs, ys))
+
+
+class FemPlant:
+    """Smooth pressure-to-pose map and P-V relation from a truth sweep (see module docstring).
+
+    Parameters
+    ----------
+    samples : dict
+        ``SweepData.samples``: ``pressure_kpa`` (M, N), ``tip_position_mm`` (M, 3),
+        ``tip_axis`` (M, 3), ``chamber_volume_mm3`` (M, N), ``converged`` (M,) and
+        optionally ``dpos_du``, ``daxis_du`` (M, 3, N).
+    kernel : str
+        Kernel of ``scipy.interpolate.RBFInterpolator``.
+
+    Attributes
+    ----------
+    n_chambers : int
+    upper_kpa : float
+        Largest swept pressure.
+    info : dict
+        Sample counts per sector, whether sensitivities were used, P-V coupling.
+    """
+
+    def __init__(self, samples: dict, kernel: str = "cubic") -> None:
+        u = np.asarray(samples["pressure_kpa"], dtype=float)
+        if u.ndim != 2 or u.shape[1] < 2:
+            raise ValueError(f"pressure_kpa must have shape (M, N) with N >= 2, got {u.shape}")
+        ok = np.asarray(samples.get("converged", np.ones(len(u), bool)), dtype=bool)
+        ok &= np.all(np.isfinite(u), axis=1)
+        ok &= np.all(np.isfinite(samples["tip_position_mm"]), axis=1)
+        ok &= np.all(np.isfinite(samples["tip_axis"]), axis=1)
+        self.n_chambers = u.shape[1]
+        self.upper_kpa = float(u[ok].max())
+        if not self.upper_kpa > 0:
+            raise ValueError("the truth sweep has no converged sample with a non-zero pressure")
+        outputs, has_sens = _outputs(samples, ok)
+        self._sectors = [self._fit_sector(u[ok], outputs[ok], k, kernel) for k in range(self._n_sectors)]
+        self._pv = [_pv_curve(u[ok], np.asarray(samples["chamber_volume_mm3"], float)[ok], k)
+                    for k in range(self.n_chambers)]
+        self.info = {
+            "samples_per_sector": [s.n_samples for s in self._sectors],
+            "common_mode_sensitivities": has_sens,
+            "pv_coupling": _pv_coupling(u[ok], np.asarray(samples["chamber_volume_mm3"], float)[ok],
+                                        self._pv),
+            "upper_kpa": self.upper_kpa,
+        }
+
+    @classmethod
+    def from_file(cls, path: str | Path, **kwargs) -> "FemPlant":
+        """Plant from a sweep.h5 file (``softnav.io.schema.read_sweep``)."""
+        from softnav.io.schema import read_sweep
+
+        return cls(read_sweep(path).samples, **kwargs)
+
+    @property
+    def _n_sectors(self) -> int:
+        return self.n_chambers if self.n_chambers >= 3 else 1
+
+    def _fit_sector(self, u, outputs, k, kernel) -> _Sector:
+        from scipy.interpolate import RBFInterpolator
+
+        n = self.n_chambers
+        others = [j for j in range(n) if j not in (k, (k + 1) % n)]
+        rows = np.all(np.abs(u[:, others]) <= SAME_POINT_KPA, axis=1) if others else np.ones(len(u), bool)
+        ab = u[rows][:, [k, (k + 1) % n]]
+        _, first = np.unique(np.round(ab / SAME_POINT_KPA / 1e3), axis=0, return_index=True)
+        first = np.sort(first)
+        if first.size < 6:
+            raise ValueError(f"sector {k} (chambers {k}, {(k + 1) % n}) has only {first.size} "
+                             "distinct converged samples; need >= 6")
+        interp = RBFInterpolator(ab[first] / self.upper_kpa, outputs[rows][first], kernel=kernel)
+        return _Sector(interp, self.upper_kpa, int(first.size))
+
+    # ---- RobotPlant
+    def tip_pose(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Tip position (3,) mm and unit axis (3,) for chamber pressures ``p`` (N,) kPa."""
+        u = _vector(p, self.n_chambers, "p")
+        m, k, a, b = split_common_mode(u)
+        sector = self._sectors[k]
+        out = sector.interp(np.array([[a, b]]) / sector.scale)[0]
+        position = out[0:3] + m * out[6:9]
+        axis = out[3:6] + m * out[9:12]
+        return position, axis / np.linalg.norm(axis)
+
+    def volume_from_pressure(self, p: np.ndarray) -> np.ndarray:
+        """Displaced volumes (N,) mm^3 holding chamber pressures ``p`` (N,) kPa."""
+        u = _vector(p, self.n_chambers, "p")
+        return np.array([c.forward(x) for c, x in zip(self._pv, u)])
+
+    def pressure_from_volume(self, v: np.ndarray) -> np.ndarray:
+        """Chamber pressures (N,) kPa for displaced volumes ``v`` (N,) mm^3."""
+        vol = _vector(v, self.n_chambers, "v")
+        return np.array([c.inverse(x) for c, x in zip(self._pv, vol)])
+
+
+def _vector(x, n: int, name: str) -> np.ndarray:
+    arr = np.asarray(x, dtype=float)
+    if arr.shape != (n,):
+        raise ValueError(f"{name} must have shape ({n},), got {arr.shape}")
+    return arr
+
+
+def _outputs(samples: dict, ok: np.ndarray) -> tuple[np.ndarray, bool]:
+    """(M, 12): position, axis, and their derivatives along the common mode 1."""
+    pos = np.asarray(samples["tip_position_mm"], dtype=float)
+    axis = np.asarray(samples["tip_axis"], dtype=float)
+    dpos, daxis = samples.get("dpos_du"), samples.get("daxis_du")
+    has = dpos is not None and daxis is not None
+    if has:
+        gp, ga = np.asarray(dpos, float).sum(axis=2), np.asarray(daxis, float).sum(axis=2)
+        has = bool(np.all(np.isfinite(gp[ok])) and np.all(np.isfinite(ga[ok])))
+    if not has:
+        log.warning("truth sweep has no finite sensitivities: the common mode min(u) is ignored")
+        gp = ga = np.zeros_like(pos)
+    return np.hstack([pos, axis, gp, ga]), has
+
+
+def _single_chamber_rows(u: np.ndarray, k: int) -> np.ndarray:
+    others = np.delete(np.arange(u.shape[1]), k)
+    return np.all(np.abs(u[:, others]) <= SAME_POINT_KPA, axis=1)
+
+
+def _pv_curve(u: np.ndarray, volume: np.ndarray, k: int) -> _PVCurve:
+    from scipy.interpolate import PchipInterpolator
+
+    rows = _single_chamber_rows(u, k) & np.isfinite(volume[:, k])
+    p, idx = np.unique(u[rows, k], return_index=True)
+    v = volume[rows, k][idx]
+    if p.size < 2 or p[0] > SAME_POINT_KPA:
+        raise ValueError(f"chamber {k}: need finite chamber_volume_mm3 at 0 kPa and at least one "
+                         "more single-chamber pressure in the truth sweep")
+    if np.any(np.diff(v) <= 0):
+        raise ValueError(f"chamber {k}: volume is not strictly increasing with pressure "
+                         f"({v.tolist()} mm^3 at {p.tolist()} kPa); the P-V relation cannot be inverted")
+    fine = np.linspace(p[0], p[-1], PV_TABLE_POINTS)
+    vf = PchipInterpolator(p, v - v[0])(fine)
+    return _PVCurve(fine, vf)
+
+
+def _pv_coupling(u: np.ndarray, volume: np.ndarray, curves: list[_PVCurve]) -> float:
+    """Largest |V_k(u) - V_k(u_k e_k)| over the samples, relative to chamber k's swing."""
+    worst = 0.0
+    for k, curve in enumerate(curves):
+        rows = np.isfinite(volume[:, k])
+        v0 = volume[_single_chamber_rows(u, k) & rows, k].min()
+        own = np.array([curve.forward(x) for x in u[rows, k]])
+        swing = curve.v[-1] - curve.v[0]
+        worst = max(worst, float(np.max(np.abs(volume[rows, k] - v0 - own)) / swing))
+    return worst
+
+
+def make_devices(cfg, plant, clock=time.monotonic) -> tuple[PumpDevice, TrackerDevice]:
+    """Pump and tracker devices serving ``plant`` with the parameters of ``cfg.plant``.
+
+    The tracker reads the pose at the *effective* pressures of a play hysteresis of
+    band ``cfg.plant.hysteresis_kpa``, fed from the pump's true pressures each tick.
+    """
+    pp = cfg.plant
+    n = cfg.robot.geometry.n_chambers
+    pump = PumpDevice(n, cfg.robot.u_max_kpa, plant,
+                      PumpParams(watchdog_s=pp.watchdog_s, trip_factor=pp.trip_factor,
+                                 max_piston_rate_mm3_s=pp.max_piston_rate_mm3_s,
+                                 sensor_noise_kpa=pp.sensor_noise_kpa, seed=pp.seed),
+                      clock=clock)
+    tracker = TrackerDevice(plant, pump.true_pressure,
+                            TrackerParams(position_noise_mm=pp.position_noise_mm,
+                                          axis_noise_deg=pp.axis_noise_deg, seed=pp.seed + 1),
+                            clock=clock, hysteresis=PlayHysteresis(n, pp.hysteresis_kpa))
+    return pump, tracker

@@ -1,0 +1,137 @@
+"""Tracking-error statistics: pure functions of arrays (no files, no plotting).
+
+The paper (Section V, Fig. 9) reports that "most of the error ... is within the range of
++-10 mm, and the standard deviation of the error is below 6 mm" on a 30 cm sphere.
+:data:`PAPER_REPORTED` holds exactly those two statements; it gives no mean, RMS or maximum.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+#: the paper's +-10 mm band (Fig. 9)
+BAND_MM = 10.0
+
+#: statistic -> (relation, value, wording) as the paper states it; only what it gives
+PAPER_REPORTED = {
+    "error_std_mm": ("<", 6.0, "standard deviation of the error below 6 mm"),
+    "within_10mm_fraction": (">", 0.5, "most of the error within +-10 mm"),
+}
+
+STAT_KEYS = (
+    "error_mean_mm", "error_std_mm", "error_rms_mm", "error_p95_mm", "error_max_mm",
+    "within_10mm_fraction", "n_steps", "duration_s",
+)
+
+
+def error_stats(error_mm, time_s=None, band_mm: float = BAND_MM) -> dict:
+    """Statistics of an absolute tracking error series.
+
+    Parameters
+    ----------
+    error_mm : (T,) float
+        Distance between the pointing position and the target, mm (non-negative).
+        Non-finite entries (steps without a measurement) are left out and counted in
+        ``n_invalid``.
+    time_s : (T,) float, optional
+        Sample times; ``duration_s`` is ``time_s[-1] - time_s[0]`` (0 when absent).
+    band_mm : float
+        Half-width of the accepted band for ``within_10mm_fraction`` (``|e| <= band``).
+
+    Returns
+    -------
+    dict with ``error_mean_mm``, ``error_std_mm`` (population, ddof=0), ``error_rms_mm``,
+    ``error_p95_mm`` (linear interpolation), ``error_max_mm``, ``within_10mm_fraction``,
+    ``n_steps`` (valid samples), ``n_invalid``, ``duration_s``.
+    """
+    e = np.asarray(error_mm, dtype=float)
+    if e.ndim != 1 or e.size == 0:
+        raise ValueError(f"error_mm: expected a non-empty (T,) array, got shape {e.shape}")
+    ok = np.isfinite(e)
+    if not ok.any():
+        raise ValueError("error_mm: no finite samples")
+    if (e[ok] < 0).any():
+        raise ValueError("error_mm: expected absolute (non-negative) errors")
+    v = e[ok]
+    duration = 0.0
+    if time_s is not None:
+        t = np.asarray(time_s, dtype=float)
+        if t.shape != e.shape:
+            raise ValueError(f"time_s: expected shape {e.shape}, got {t.shape}")
+        duration = float(t[-1] - t[0])
+    return {
+        "error_mean_mm": float(v.mean()),
+        "error_std_mm": float(v.std()),
+        "error_rms_mm": float(np.sqrt(np.mean(v**2))),
+        "error_p95_mm": float(np.percentile(v, 95)),
+        "error_max_mm": float(v.max()),
+        "within_10mm_fraction": float(np.mean(np.abs(v) <= band_mm)),
+        "n_steps": int(v.size),
+        "n_invalid": int(e.size - v.size),
+        "duration_s": duration,
+    }
+
+
+def paper_comparison(stats: dict) -> dict:
+    """For each statistic the paper reports: its claim and whether ours meets it."""
+    out = {}
+    for key, (rel, value, text) in PAPER_REPORTED.items():
+        ours = stats[key]
+        meets = ours < value if rel == "<" else ours > value
+        out[key] = {"paper": f"{rel} {value:g}", "paper_text": text, "ours": ours, "meets": bool(meets)}
+    return out
+
+
+_LABELS = {
+    "error_mean_mm": "mean error (mm)",
+    "error_std_mm": "standard deviation (mm)",
+    "error_rms_mm": "RMS error (mm)",
+    "error_p95_mm": "95th percentile (mm)",
+    "error_max_mm": "maximum error (mm)",
+    "within_10mm_fraction": "fraction within +-10 mm",
+    "n_steps": "steps",
+    "duration_s": "duration (s)",
+}
+
+
+def _fmt(v) -> str:
+    return str(v) if isinstance(v, int) else f"{v:.3f}"
+
+
+def stats_markdown(stats: dict, title: str = "") -> str:
+    """A Markdown table of ``stats`` with the paper's reported values beside ours."""
+    rows = [f"# {title}\n" if title else "", "| statistic | softnav | paper |", "|---|---:|---:|"]
+    for key in STAT_KEYS:
+        paper = PAPER_REPORTED.get(key)
+        cell = f"{paper[0]} {paper[1]:g}" if paper else "not reported"
+        rows.append(f"| {_LABELS[key]} | {_fmt(stats[key])} | {cell} |")
+    rows.append("")
+    rows.append("Paper (Section V): most of the error within +-10 mm; standard deviation below 6 mm "
+                "(30 cm sphere, physical robot). It reports no mean, RMS, percentile or maximum.")
+    return "\n".join(r for r in rows if r is not None) + "\n"
+
+
+#: tolerances of a re-run against a committed reference: statistic -> (absolute, relative);
+#: a value passes when |ours - ref| <= absolute + relative * |ref|. The loop is seeded, but a
+#: closed loop amplifies round-off differences between machines (BLAS, solver versions).
+REFERENCE_TOLERANCES = {
+    "error_mean_mm": (0.5, 0.25),
+    "error_std_mm": (0.5, 0.25),
+    "error_rms_mm": (0.5, 0.25),
+    "error_p95_mm": (1.0, 0.25),
+    "error_max_mm": (2.0, 0.5),
+    "within_10mm_fraction": (0.05, 0.0),
+}
+
+
+def compare_stats(ours: dict, reference: dict, tolerances: dict = REFERENCE_TOLERANCES) -> list[str]:
+    """One line per statistic outside its tolerance (empty list: all within)."""
+    bad = []
+    for key, (abs_tol, rel_tol) in tolerances.items():
+        if key not in reference:
+            continue
+        ref, got = float(reference[key]), float(ours.get(key, float("nan")))
+        lim = abs_tol + rel_tol * abs(ref)
+        if not abs(got - ref) <= lim:
+            bad.append(f"{key} = {got:.4g}, reference {ref:.4g} (tolerance +-{lim:.3g})")
+    return bad

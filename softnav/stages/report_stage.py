@@ -1,0 +1,162 @@
+"""Stage ``report``: sweep.h5 + track.h5 -> the paper's figures 6-9, stats.json, stats.md."""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+from pathlib import Path
+
+import numpy as np
+
+from softnav.config import Config, section_hash
+from softnav.errors import InputError
+from softnav.io import schema
+from softnav.report import figures, stats as stats_mod
+
+log = logging.getLogger(__name__)
+
+#: datasets of /track read here (written by the track stage)
+TRACK_DATASETS = ("time_s", "target_mm", "pointing_mm", "error_mm")
+
+#: Fig. 7 pressures as fractions of u_max on the two swept chambers
+FIG7_FRACTIONS = ((0.0, 0.0), (0.5, 0.0), (1.0, 0.0), (1.0, 0.5))
+
+
+def read_track(path: str | Path) -> dict:
+    """The arrays of /track needed by the report; errors name the file and dataset."""
+    import h5py
+
+    path = Path(path)
+    if not path.exists():
+        raise InputError(f"{path}: no such file")
+    try:
+        with h5py.File(path, "r") as f:
+            if "track" not in f:
+                raise InputError(f"{path}: not a track file (no /track group)")
+            g = f["track"]
+            missing = [n for n in TRACK_DATASETS if n not in g]
+            if missing:
+                raise InputError(f"{path}: missing dataset /track/{missing[0]}")
+            return {n: g[n][()] for n in TRACK_DATASETS}
+    except OSError as exc:
+        raise InputError(f"{path}: not a readable HDF5 file ({exc})") from None
+
+
+def short_title(cfg: Config) -> str:
+    return f"{cfg.name} [{section_hash(cfg)[:8]}]"
+
+
+def _check_sweep(cfg: Config, data: schema.SweepData, path: Path, mesh) -> None:
+    """Refuse a sweep made for another robot (chamber count or mesh hash differ)."""
+    n = cfg.robot.geometry.n_chambers
+    p = data.samples["pressure_kpa"]
+    if p.ndim != 2 or p.shape[1] != n:
+        raise InputError(f"{path}: pressure_kpa has {p.shape[1] if p.ndim == 2 else '?'} chambers, config has {n}")
+    stored = data.attrs.get("mesh_sha256")
+    if stored and stored != schema.mesh_sha256(mesh):
+        raise InputError(f"{path}: mesh_sha256 = {str(stored)[:12]}...: the sweep was computed on another mesh "
+                         f"than config {cfg.name!r} builds (robot geometry or divisions differ)")
+
+
+def _fig7_pressures(cfg: Config) -> np.ndarray:
+    n, umax = cfg.robot.geometry.n_chambers, cfg.robot.u_max_kpa
+    a, b = cfg.sweep.chambers[:2]
+    out = np.zeros((len(FIG7_FRACTIONS), n))
+    for k, (fa, fb) in enumerate(FIG7_FRACTIONS):
+        out[k, a], out[k, b] = fa * umax, fb * umax
+    return out
+
+
+def _label(p) -> str:
+    return "p = (" + ", ".join(f"{v:.0f}" for v in p) + ") kPa"
+
+
+def deformed_shapes(cfg: Config, data: schema.SweepData, mesh, solve_missing: bool = True) -> list:
+    """(label, deformed points) for Fig. 7: stored sweep displacements nearest to the chosen
+    pressures when the sweep has them, else a few FEM solves from rest."""
+    want = _fig7_pressures(cfg)
+    disp = data.displacement_mm
+    if disp is not None and disp.shape[1] == len(mesh.points):
+        solved = ~data.samples["derived"].astype(bool)
+        p_solved = data.samples["pressure_kpa"][solved]
+        picks = sorted({int(np.argmin(np.linalg.norm(p_solved - w, axis=1))) for w in want})
+        return [(_label(p_solved[i]), mesh.points + disp[i]) for i in picks]
+    if not solve_missing:
+        return [(_label(np.zeros(len(want[0]))) + " (undeformed)", mesh.points)]
+    from softnav.fem.model import Model
+    from softnav.fem.solve import solve_from_rest
+
+    model = Model.build(mesh, cfg.robot, cfg.solver)
+    shapes = []
+    for p in want:
+        res = solve_from_rest(model, p)
+        if res.converged:
+            shapes.append((_label(p), model.mesh.points + model.u.copy()))
+        else:
+            log.warning("Fig. 7: solve at %s did not converge (%s); panel left out", p, res.message)
+    return shapes
+
+
+def _fig6_samples(data: schema.SweepData):
+    """Solved samples (symmetry copies left out), angles NaN where the solve did not converge."""
+    s = data.samples
+    keep = ~s["derived"].astype(bool)
+    if not keep.any():
+        keep[:] = True
+    bad = ~s["converged"].astype(bool)[keep]
+    bend, steer = s["bending_deg"][keep].astype(float), s["steering_deg"][keep].astype(float)
+    bend[bad] = steer[bad] = np.nan
+    return s["pressure_kpa"][keep], bend, steer
+
+
+def _write_text(path: Path, text: str) -> None:
+    tmp = schema.atomic_path(path)
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def _cavity_surface(cfg: Config, base_dir):
+    """(sphere (center, radius) or None, mesh triangles (k, 3, 3) or None) for Fig. 8."""
+    if cfg.cavity.shape == "sphere":
+        return (cfg.cavity.center_mm, cfg.cavity.diameter_mm / 2), None
+    from softnav.geometry.cavity import cavity_from_config
+
+    try:
+        return None, cavity_from_config(cfg.cavity, base_dir).triangles
+    except ValueError as exc:
+        log.warning("Fig. 8: cavity surface not drawn (%s)", exc)
+        return None, None
+
+
+def run(cfg: Config, sweep_path: str | Path, track_path: str | Path, out_dir: str | Path,
+        solve_missing: bool = True, base_dir: str | Path | None = None) -> dict:
+    """Write fig6_angles, fig7_shapes, fig8_trajectory, fig9_error (.png, .pdf), stats.json and
+    stats.md into ``out_dir``; returns the statistics. ``solve_missing`` lets Fig. 7 run a few
+    FEM solves when the sweep stored no displacements; ``base_dir`` is the folder a relative
+    ``cavity.mesh_file`` is resolved against (default: the working directory)."""
+    from softnav.mesh.build import build_mesh
+
+    sweep_path, track_path, out = Path(sweep_path), Path(track_path), Path(out_dir)
+    data = schema.read_sweep(sweep_path, displacements=True)
+    mesh = build_mesh(cfg.robot)
+    _check_sweep(cfg, data, sweep_path, mesh)
+    track = read_track(track_path)
+    st = stats_mod.error_stats(track["error_mm"], track["time_s"])
+    out.mkdir(parents=True, exist_ok=True)
+    title = short_title(cfg)
+    p, bend, steer = _fig6_samples(data)
+    figures.save_figure(figures.fig6_angle_maps(p, bend, steer, cfg.sweep.chambers[:2], title), out, "fig6_angles")
+    shapes = deformed_shapes(cfg, data, mesh, solve_missing)
+    if shapes:
+        figures.save_figure(figures.fig7_deformed_shapes(shapes, mesh.hexes, title), out, "fig7_shapes")
+    sphere, tris = _cavity_surface(cfg, base_dir)
+    figures.save_figure(figures.fig8_trajectories(track["target_mm"], track["pointing_mm"], sphere, tris, title),
+                        out, "fig8_trajectory")
+    figures.save_figure(figures.fig9_error(track["time_s"], track["error_mm"], stats_mod.BAND_MM, title),
+                        out, "fig9_error")
+    doc = dict(st, config=cfg.name, config_sha256=section_hash(cfg),
+               paper=stats_mod.paper_comparison(st))
+    _write_text(out / "stats.json", json.dumps(doc, indent=2, sort_keys=True) + "\n")
+    _write_text(out / "stats.md", stats_mod.stats_markdown(st, f"Tracking statistics: {title}"))
+    return st

@@ -1,0 +1,67 @@
+"""The sweep journal: one atomically renamed ``pNNNNN.npz`` per finished point.
+
+Shared by the parent (resume, assembly) and the workers (which write their points as
+they finish, so a kill loses only the points in flight). Workers on other machines
+need the output folder on a shared filesystem.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from softnav.errors import InputError
+
+RESULT_KEYS = ("tip_position_mm", "tip_axis", "tip_rotation", "bending_deg", "steering_deg",
+               "dpos_du", "daxis_du", "chamber_volume_mm3")
+STATE_KEYS = ("u", "state_u", "state_p", "state_J", "dU", "pressure_kpa")
+
+
+class Journal:
+    def __init__(self, output: Path | None = None, directory: str | Path | None = None):
+        self.dir = Path(directory) if directory is not None else output.with_name(output.name + ".parts")
+
+    def path(self, index: int) -> Path:
+        return self.dir / f"p{index:05d}.npz"
+
+    def write(self, result: dict) -> None:
+        arrays = {"converged": np.bool_(result["converged"])}
+        for k in ("newton_iterations", "residual", "solve_seconds", "pressure_kpa"):
+            arrays[k] = np.asarray(result[k])
+        arrays["attempts"] = np.asarray(result.get("attempts", 1))
+        if result["converged"]:
+            for k in RESULT_KEYS:
+                arrays[k] = np.asarray(result[k])
+            for k in STATE_KEYS:
+                arrays["state." + k] = np.asarray(result["state"][k])
+            if "displacement_mm" in result:
+                arrays["displacement_mm"] = result["displacement_mm"]
+        final = self.path(result["index"])
+        tmp = final.with_name(f".{final.stem}.tmp-{os.getpid()}.npz")
+        with open(tmp, "wb") as fh:
+            np.savez(fh, **arrays)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, final)
+
+    def read(self, index: int) -> dict:
+        try:
+            with np.load(self.path(index)) as z:
+                d = {k: z[k] for k in z.files}
+        except (OSError, ValueError, EOFError) as exc:
+            raise InputError(f"{self.path(index)}: damaged journal entry ({exc}); rerun with --restart") from None
+        d["converged"] = bool(d["converged"])
+        return d
+
+    def state(self, index: int) -> dict | None:
+        d = self.read(index)
+        if not d["converged"]:
+            return None
+        return {k: d["state." + k] for k in STATE_KEYS}
+
+    def done(self) -> set[int]:
+        if not self.dir.exists():
+            return set()
+        return {int(p.stem[1:]) for p in self.dir.glob("p*.npz")}

@@ -1,0 +1,300 @@
+"""Closed-loop `softnav track` over a real pty against a plant that differs from the model.
+
+The controller's lookup comes from the constant-curvature stand-in; the plant's truth
+sweep from the same model made 10 % stiffer (bending per kPa / 1.1), served with the
+configured hysteresis (0.5 kPa band), tracker noise (0.5 mm, 0.3 deg) and piston speed
+limit. Every run is short (tens to 150 steps at 50 Hz).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from softnav.control import Controller
+from softnav.errors import InputError
+from softnav.io import schema
+from softnav.plant.fem_plant import FemPlant, make_devices
+from softnav.plant.server import serve_pty
+from softnav.plant.synthetic import pcc_sweep_data
+from softnav.stages import lookup_stage, pump_sim_stage, track_stage
+
+try:
+    from .fault_proxy import FaultProxy, FaultRates
+except ImportError:  # tests/ laid out without packages
+    from fault_proxy import FaultProxy, FaultRates
+
+STIFFER = 1.1
+RATE_HZ = 50.0
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory, ci_config):
+    d = tmp_path_factory.mktemp("track")
+    schema.write_sweep(d / "model.h5", pcc_sweep_data(ci_config.robot.u_max_kpa, 15))
+    schema.write_sweep(d / "truth.h5", pcc_sweep_data(ci_config.robot.u_max_kpa, 21,
+                                                      bend_rad_per_kpa=2.2 / 60.0 / STIFFER))
+    lookup_stage.run(ci_config, d / "model.h5", d / "lookup.h5")
+    return d
+
+
+def _cfg(ci_config, steps: int, **controller):
+    c = ci_config
+    return c.model_copy(update={
+        "track": c.track.model_copy(update={"rate_hz": RATE_HZ, "max_steps": steps}),
+        "trajectory": c.trajectory.model_copy(update={"kind": "figure_eight", "points_per_loop": 300,
+                                                      "loops": 1, "size_deg": 40.0, "size_mm": None}),
+        "controller": c.controller.model_copy(update={"gain": 1.0, **controller}),
+    })
+
+
+@pytest.fixture
+def captured(monkeypatch):
+    """The in-process simulated robot of a track run (to check device-side truth)."""
+    robots = []
+    original = track_stage.simulated_robot
+
+    def capture(*args, **kwargs):
+        cm = original(*args, **kwargs)
+
+        class _Wrap:
+            def __enter__(self):
+                robots.append(cm.__enter__())
+                return robots[-1]
+
+            def __exit__(self, *exc):
+                return cm.__exit__(*exc)
+
+        return _Wrap()
+
+    monkeypatch.setattr(track_stage, "simulated_robot", capture)
+    return robots
+
+
+def test_closed_loop_tracks_with_model_mismatch(files, ci_config, captured):
+    cfg = _cfg(ci_config, 150)
+    out = files / "track.h5"
+    info = track_stage.run(cfg, files / "lookup.h5", out, truth_path=files / "truth.h5")
+    assert info["status"] == "completed" and info["steps"] == 150
+    data = schema.read_track(out)
+    s, u_max = data.steps, cfg.robot.u_max_kpa
+    # every command and every true chamber pressure stays within [0, u_max]
+    assert np.all(s["command_kpa"] >= 0) and np.all(s["command_kpa"] <= u_max)
+    pump = captured[0].pump
+    true_p = pump.history().pressure_kpa
+    assert true_p.min() >= -1e-9 and true_p.max() <= u_max + 1e-9
+    assert not [e for e in pump.events() if e.kind in ("refused", "alarm")]
+    # Error bounds. The path moves ~1.7 mm per step; with gain 1 the commanded step reaches
+    # it within a step (piston settling < 20 ms), so the lag is well below 1 mm. The measured
+    # pointing carries the tracker noise: 0.3 deg axis RMS at ~190 mm from the tip is ~1.0 mm,
+    # 0.5 mm position RMS adds ~0.3 mm across the ray; the 0.5 kPa hysteresis band and the
+    # 10 % stiffness error add ~0.5-1 mm where they are not yet corrected (measured on this
+    # setup: RMS 1.2-1.7 mm measured, 0.9-1.3 mm true). Bounds: RMS 3 mm measured, 2.5 mm
+    # true. Single steps spike where the path crosses the straight pose (u ~ 0, a corner of
+    # the pressure box where the local linear model is poorest) and when a loaded machine
+    # delays a step (overruns): max < 15 mm. The start-up from rest (first 10 steps) is left out.
+    err, true_err = s["error_mm"][10:], s["true_error_mm"][10:]
+    assert np.all(np.isfinite(err))
+    rms, true_rms = float(np.sqrt(np.mean(err**2))), float(np.sqrt(np.mean(true_err**2)))
+    assert rms < 3.0 and true_rms < 2.5, (rms, true_rms)
+    assert float(err.max()) < 15.0
+    assert set(s["status"]) <= {"ok", "fallback_ls"}
+
+
+def test_log_has_every_dataset(files, ci_config):
+    cfg = _cfg(ci_config, 20)
+    out = files / "short.h5"
+    track_stage.run(cfg, files / "lookup.h5", out, truth_path=files / "truth.h5")
+    data = schema.read_track(out)
+    t, n = data.n_steps, cfg.robot.geometry.n_chambers
+    assert t == 20
+    for name, (_, trailing) in schema.TRACK_FIELDS.items():
+        assert data.steps[name].shape == (t,) + tuple(n if d == "N" else d for d in trailing), name
+    gaps = np.diff(data.steps["time_s"])  # real time: never faster, late steps shift the rest
+    assert gaps.min() > 0.5 / RATE_HZ - 1e-3 and np.median(gaps) == pytest.approx(1 / RATE_HZ, abs=2e-3)
+    # diagnostics present on every solved step (cond may be inf: a rank-2 fit when every
+    # FOV neighbour shares a chamber at 0 kPa, as on the sweep's sector planes)
+    assert data.steps["n_neighbours"].min() > n and not np.any(np.isnan(data.steps["jacobian_cond"]))
+    ev = data.events
+    kinds = set(zip(ev["device"], ev["kind"]))
+    assert {("pump", "boot"), ("pump", "arm"), ("pump", "setpoint"), ("pump", "vent"),
+            ("tracker", "hello"), ("host", "start"), ("host", "stop")} <= kinds
+    assert np.all(np.diff(ev["time_s"]) >= 0)
+    a = data.attrs
+    assert a["status"] == "completed" and a["lookup_sha256"] == track_stage.file_sha256(files / "lookup.h5")
+    assert a["truth_sha256"] == track_stage.file_sha256(files / "truth.h5") and a["kind"] == "track"
+    assert a["config_sha256"] and a["n_chambers"] == n
+
+
+def test_watchdog_trips_when_the_loop_freezes(files, ci_config, captured, monkeypatch):
+    cfg = _cfg(ci_config, 40)
+    watchdog = cfg.plant.watchdog_s
+    original = Controller.step
+    calls = [0]
+
+    def freezing_step(self, *args):
+        calls[0] += 1
+        if calls[0] == 8:
+            time.sleep(2.5 * watchdog)  # the loop hangs inside the control law
+        return original(self, *args)
+
+    monkeypatch.setattr(Controller, "step", freezing_step)
+    out = files / "frozen.h5"
+    with pytest.raises(track_stage.TrackAborted, match="WATCHDOG") as exc:
+        track_stage.run(cfg, files / "lookup.h5", out, truth_path=files / "truth.h5")
+    assert exc.value.summary["status"] == "fault"
+    pump = captured[0].pump
+    alarm = [e for e in pump.events() if e.kind == "alarm"][0]
+    last_setpoint = [e for e in pump.events() if e.kind == "setpoint" and e.t < alarm.t][-1]
+    latency = alarm.t - last_setpoint.t
+    logging.getLogger(__name__).info("frozen loop: pump vented %.4f s after the last setpoint", latency)
+    # vents after the watchdog time and within one device tick (plus scheduling slack)
+    assert watchdog < latency < watchdog + 0.002 + 0.05, latency  # 50 ms: shared-machine slack
+    hist = pump.history()
+    assert np.all(hist.pressure_kpa[hist.t > alarm.t] == 0)
+    data = schema.read_track(out)  # the log up to the freeze is kept
+    assert data.attrs["status"] == "fault" and data.n_steps == 7
+    assert "WATCHDOG" in " ".join(data.events["detail"])
+
+
+def test_pump_sim_serves_a_host_over_its_pty(files, ci_config):
+    cfg = _cfg(ci_config, 25)
+    ready, stop, result = threading.Event(), threading.Event(), {}
+
+    def serve():
+        result.update(pump_sim_stage.run(cfg, truth_path=files / "truth.h5", stop=stop,
+                                         on_ready=lambda p: (result.update(path=p), ready.set())))
+
+    thread = threading.Thread(target=serve, daemon=True)
+    thread.start()
+    try:
+        assert ready.wait(10)
+        info = track_stage.run(cfg, files / "lookup.h5", files / "port.h5", port=result["path"])
+    finally:
+        stop.set()
+        thread.join(5)
+    assert info["status"] == "completed" and info["steps"] == 25
+    data = schema.read_track(files / "port.h5")
+    assert set(data.events["device"]) == {"host"}  # a separate device: only the host's events
+    assert np.all(np.isnan(data.steps["true_error_mm"])) and data.attrs["link"] == result["path"]
+    assert result["replies"] >= 3 * 25
+
+
+def test_cli_track_runs_and_reports(files, ci_config, tmp_path):
+    from softnav.cli import app
+
+    cfg_file = tmp_path / "cfg.yaml"
+    cfg_file.write_text(_yaml(ci_config, steps=15))
+    res = CliRunner().invoke(app, ["track", str(cfg_file), "--lookup", str(files / "lookup.h5"),
+                                   "--truth", str(files / "truth.h5"), "-o", str(tmp_path / "t.h5"),
+                                   "--no-progress"])
+    assert res.exit_code == 0, res.output
+    assert "completed" in res.output and "RMS" in res.output
+    res = CliRunner().invoke(app, ["track", str(cfg_file), "--lookup", str(tmp_path / "missing.h5"),
+                                   "--truth", str(files / "truth.h5"), "-o", str(tmp_path / "t.h5")])
+    assert res.exit_code == 2 and "no such file" in res.output
+
+
+def _yaml(cfg, steps: int) -> str:
+    import yaml
+
+    data = _cfg(cfg, steps).model_dump(mode="json")
+    return yaml.safe_dump(data)
+
+
+def test_missing_truth_without_sweep_stage_is_a_clear_error(files, ci_config, monkeypatch, tmp_path):
+    import builtins
+
+    real_import = builtins.__import__
+
+    def no_sweep_stage(name, globals=None, locals=None, fromlist=(), level=0):
+        if name == "softnav.stages" and fromlist and "sweep_stage" in fromlist:
+            raise ImportError("sweep_stage")
+        return real_import(name, globals, locals, fromlist, level)
+
+    monkeypatch.setattr(builtins, "__import__", no_sweep_stage)
+    with pytest.raises(InputError, match="--truth"):
+        track_stage.truth_plant(_cfg(ci_config, 5), None, tmp_path)
+
+
+@pytest.mark.parametrize("case", ["noisy", "cut"])
+def test_track_over_a_faulty_line_completes_or_stops_safe(files, ci_config, case):
+    """host --pty--> FaultProxy --pty--> pump + tracker: never outside [0, u_max], safe stop."""
+    rates = {"noisy": FaultRates(flip=1e-4, drop=1e-4, duplicate=1e-4, delay=1e-3, max_delay_s=0.01),
+             "cut": FaultRates(flip=1e-4, drop=1e-4, cut_after_s=0.6)}[case]
+    cfg = _cfg(ci_config, 60)
+    pump, tracker = make_devices(cfg, FemPlant.from_file(files / "truth.h5"))
+    out = files / f"faulty-{case}.h5"
+    with serve_pty([pump, tracker]) as (path, server), FaultProxy(path, rates, seed=5) as proxy:
+        try:
+            info = track_stage.run(cfg, files / "lookup.h5", out, port=proxy.host_path)
+        except track_stage.TrackAborted as exc:
+            info = exc.summary
+            assert exc.args[0].startswith("track stopped") and "pump vented" in exc.args[0]
+        time.sleep(cfg.plant.watchdog_s + 0.05)  # a lost vent is covered by the watchdog
+        assert not pump.armed and np.all(pump.true_pressure() == 0)
+    hist, u_max = pump.history(), cfg.robot.u_max_kpa
+    for name in ("command_kpa", "setpoint_kpa", "pressure_kpa"):
+        values = getattr(hist, name)
+        assert values.min(initial=0) >= -1e-9 and values.max(initial=0) <= u_max + 1e-9, name
+    assert server.error is None
+    data = schema.read_track(out)
+    assert data.attrs["status"] == info["status"] and data.n_steps == info["steps"]
+    if case == "noisy":  # sparse faults: the retries absorb them
+        assert info["status"] == "completed" and info["steps"] == 60
+    else:
+        assert info["status"] in ("link_error", "fault") and info["steps"] < 60
+
+
+def test_ctrl_c_stops_cleanly_vents_and_keeps_the_log(files, ci_config, captured, monkeypatch):
+    original = Controller.step
+    calls = [0]
+
+    def interrupted_step(self, *args):
+        calls[0] += 1
+        if calls[0] == 6:
+            raise KeyboardInterrupt
+        return original(self, *args)
+
+    monkeypatch.setattr(Controller, "step", interrupted_step)
+    out = files / "interrupted.h5"
+    info = track_stage.run(_cfg(ci_config, 40), files / "lookup.h5", out, truth_path=files / "truth.h5")
+    assert info["status"] == "interrupted" and info["steps"] == 5
+    pump = captured[0].pump
+    assert not pump.armed and np.all(pump.true_pressure() == 0)
+    assert [e for e in pump.events() if e.kind == "vent"][-1].detail == "host"
+    assert schema.read_track(out).attrs["status"] == "interrupted"
+
+
+def test_cli_pump_sim_prints_its_pty_and_stops_on_sigterm(files, ci_config, tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    from softnav.plant.clients import PumpClient, TrackerClient
+    from softnav.plant.link import open_link
+
+    cfg_file = tmp_path / "cfg.yaml"
+    cfg_file.write_text(_yaml(ci_config, steps=5))
+    proc = subprocess.Popen([sys.executable, "-c", "from softnav.cli import app; app(prog_name='softnav')", "pump-sim", str(cfg_file), "--truth",
+                             str(files / "truth.h5")], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    try:
+        path = proc.stdout.readline().strip()
+        assert path.startswith("/dev/"), (path, proc.stderr.read() if proc.poll() is not None else "")
+        with open_link(path) as link:
+            pump, tracker = PumpClient(link, timeout_s=0.2), TrackerClient(link, timeout_s=0.2)
+            assert pump.hello().n_chambers == 3 and tracker.hello().kind == 2
+            assert np.linalg.norm(tracker.pose().axis) == pytest.approx(1.0)
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(10) == 0
+        assert "stopped after" in proc.stderr.read()
+    finally:
+        if proc.poll() is None:
+            proc.kill()

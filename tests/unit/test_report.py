@@ -1,0 +1,203 @@
+"""Report: statistics against independent formulas; figures are valid PNG/PDF files."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from softnav.errors import InputError
+from softnav.report import figures
+from softnav.report.stats import error_stats, paper_comparison, stats_markdown
+
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+PDF_MAGIC = b"%PDF-"
+
+
+def test_stats_hand_computed():
+    e = [1.0, 2.0, 3.0, 4.0, 15.0]
+    s = error_stats(e, time_s=[0.0, 0.5, 1.0, 1.5, 2.0])
+    assert s["error_mean_mm"] == pytest.approx(25 / 5)
+    # population variance: ((1-5)^2 + (2-5)^2 + (3-5)^2 + (4-5)^2 + (15-5)^2) / 5 = 130 / 5
+    assert s["error_std_mm"] == pytest.approx(math.sqrt(26.0))
+    assert s["error_rms_mm"] == pytest.approx(math.sqrt((1 + 4 + 9 + 16 + 225) / 5))
+    # linear percentile: rank 0.95 * 4 = 3.8 -> 4 + 0.8 * (15 - 4)
+    assert s["error_p95_mm"] == pytest.approx(4 + 0.8 * 11)
+    assert s["error_max_mm"] == 15.0
+    assert s["within_10mm_fraction"] == pytest.approx(4 / 5)
+    assert s["n_steps"] == 5 and s["duration_s"] == 2.0
+
+
+def test_stats_boundary_and_invalid():
+    s = error_stats([10.0, 10.0000001, np.nan, 0.0])
+    assert s["n_steps"] == 3 and s["n_invalid"] == 1
+    assert s["within_10mm_fraction"] == pytest.approx(2 / 3)  # 10 mm itself is inside the band
+    with pytest.raises(ValueError):
+        error_stats([])
+    with pytest.raises(ValueError):
+        error_stats([1.0, -1.0])
+    with pytest.raises(ValueError):
+        error_stats([1.0, 2.0], time_s=[0.0])
+
+
+def test_stats_random_against_numpy_definitions():
+    rng = np.random.default_rng(3)
+    e = np.abs(rng.normal(4.0, 3.0, 1000))
+    s = error_stats(e)
+    n = len(e)
+    mean = sum(e) / n
+    assert s["error_mean_mm"] == pytest.approx(mean)
+    assert s["error_std_mm"] == pytest.approx(math.sqrt(sum((x - mean) ** 2 for x in e) / n))
+    assert s["error_rms_mm"] == pytest.approx(math.sqrt(sum(x * x for x in e) / n))
+    srt = sorted(e)
+    r = 0.95 * (n - 1)
+    lo = int(r)
+    assert s["error_p95_mm"] == pytest.approx(srt[lo] + (r - lo) * (srt[lo + 1] - srt[lo]))
+    assert s["within_10mm_fraction"] == pytest.approx(sum(x <= 10 for x in e) / n)
+
+
+def test_paper_comparison_and_markdown():
+    s = error_stats([1.0, 2.0, 3.0])
+    cmp = paper_comparison(s)
+    assert cmp["error_std_mm"]["meets"] and cmp["within_10mm_fraction"]["meets"]
+    md = stats_markdown(s, "t")
+    assert "| standard deviation (mm) | 0.816 | < 6 |" in md
+    assert md.count("\n|") >= 9
+
+
+def test_pressure_grid_and_boundary_faces():
+    p = np.array([[0, 0, 0], [10, 0, 0], [0, 10, 0], [10, 10, 0], [0, 0, 10]], float)
+    x, y, g = figures.pressure_grid(p, np.arange(5.0))
+    assert list(x) == [0, 10] and list(y) == [0, 10]
+    assert g.tolist() == [[0.0, 1.0], [2.0, 3.0]]  # sample 4 pressurises chamber 3: left out
+    # two hexes sharing one face: 12 - 2 boundary faces
+    pts = np.array([[i, j, k] for k in range(2) for j in range(2) for i in range(3)], float)
+    idx = lambda i, j, k: i + 3 * j + 6 * k  # noqa: E731
+    hexes = np.array([[idx(i, 0, 0), idx(i + 1, 0, 0), idx(i + 1, 1, 0), idx(i, 1, 0),
+                       idx(i, 0, 1), idx(i + 1, 0, 1), idx(i + 1, 1, 1), idx(i, 1, 1)] for i in range(2)])
+    assert len(figures.boundary_faces(hexes)) == 10
+
+
+# ----------------------------------------------------------------------------- files
+
+def _synthetic_sweep(path, cfg, mesh, levels=5):
+    from softnav.io.schema import SWEEP_FIELDS, SweepData, write_sweep
+
+    n = cfg.robot.geometry.n_chambers
+    lv = np.linspace(0, cfg.robot.u_max_kpa, levels)
+    a, b = np.meshgrid(lv, lv, indexing="ij")
+    M = a.size
+    p = np.zeros((M, n))
+    p[:, 0], p[:, 1] = a.ravel(), b.ravel()
+    samples = {}
+    for name, (dtype, trailing) in SWEEP_FIELDS.items():
+        shape = (M,) + tuple(n if d == "N" else d for d in trailing)
+        samples[name] = np.zeros(shape, dtype=dtype)
+    samples["pressure_kpa"] = p
+    samples["bending_deg"] = np.hypot(p[:, 0], p[:, 1]) * 0.8
+    samples["steering_deg"] = np.degrees(np.arctan2(p[:, 1], p[:, 0] + 1e-9))
+    samples["converged"][:] = True
+    disp = np.zeros((M, len(mesh.points), 3), "f4")
+    z = mesh.points[:, 2] / mesh.points[:, 2].max()
+    for i in range(M):
+        disp[i, :, 0] = 20 * z**2 * p[i, 0] / cfg.robot.u_max_kpa
+    attrs = {"config_sha256": "0" * 64, "u_max_kpa": cfg.robot.u_max_kpa, "n_solved": M}
+    write_sweep(path, SweepData(samples=samples, attrs=attrs, displacement_mm=disp))
+
+
+def _synthetic_track(path, T=120):
+    t = np.arange(T) / 20.0
+    s = np.linspace(0, 2 * np.pi, T)
+    c, r = np.array([0.0, 0.0, 100.0]), 150.0
+    d = np.column_stack([0.3 * np.sin(s), 0.3 * np.sin(s) * np.cos(s), np.ones(T)])
+    d /= np.linalg.norm(d, axis=1)[:, None]
+    target = c + r * d
+    pointing = target + np.column_stack([np.cos(3 * s), np.sin(3 * s), 0 * s]) * 3.0
+    with h5py.File(path, "w") as f:
+        g = f.create_group("track")
+        g["time_s"], g["target_mm"], g["pointing_mm"] = t, target, pointing
+        g["error_mm"] = np.linalg.norm(pointing - target, axis=1)
+        g["command_kpa"] = np.zeros((T, 3))
+        g["pressure_kpa"] = np.zeros((T, 3))
+
+
+@pytest.fixture(scope="module")
+def report_dir(tmp_path_factory, ci_config):
+    from softnav.mesh.build import build_mesh
+    from softnav.stages import report_stage
+
+    d = tmp_path_factory.mktemp("report")
+    _synthetic_sweep(d / "sweep.h5", ci_config, build_mesh(ci_config.robot))
+    _synthetic_track(d / "track.h5")
+    st = report_stage.run(ci_config, d / "sweep.h5", d / "track.h5", d / "out", solve_missing=False)
+    return d, st
+
+
+@pytest.mark.parametrize("stem", ["fig6_angles", "fig7_shapes", "fig8_trajectory", "fig9_error"])
+def test_report_figures_are_png_and_pdf(report_dir, stem):
+    d, _ = report_dir
+    png, pdf = (d / "out" / f"{stem}.png").read_bytes(), (d / "out" / f"{stem}.pdf").read_bytes()
+    assert png.startswith(PNG_MAGIC) and len(png) > 5000
+    assert pdf.startswith(PDF_MAGIC) and pdf.rstrip().endswith(b"%%EOF")
+
+
+def test_report_stats_files(report_dir):
+    d, st = report_dir
+    doc = json.loads((d / "out" / "stats.json").read_text())
+    for key in ("error_mean_mm", "error_std_mm", "error_rms_mm", "error_p95_mm", "error_max_mm",
+                "within_10mm_fraction", "n_steps", "duration_s"):
+        assert doc[key] == pytest.approx(st[key])
+    assert doc["error_mean_mm"] == pytest.approx(3.0) and doc["within_10mm_fraction"] == 1.0
+    assert doc["paper"]["error_std_mm"]["paper"] == "< 6"
+    assert "| RMS error (mm) |" in (d / "out" / "stats.md").read_text()
+    assert not list((d / "out").glob(".*tmp*"))
+
+
+def test_report_bad_inputs(tmp_path, ci_config, report_dir):
+    from softnav.io.schema import read_sweep, write_sweep
+    from softnav.stages import report_stage
+
+    d, _ = report_dir
+    data = read_sweep(d / "sweep.h5")
+    data.attrs = {"config_sha256": data.attrs["config_sha256"], "mesh_sha256": "f" * 64}
+    write_sweep(tmp_path / "other.h5", data)
+    with pytest.raises(InputError, match="another mesh"):
+        report_stage.run(ci_config, tmp_path / "other.h5", d / "track.h5", tmp_path / "o", solve_missing=False)
+    assert not (tmp_path / "o").exists()
+
+    with pytest.raises(InputError, match="no such file"):
+        report_stage.read_track(tmp_path / "nope.h5")
+    with h5py.File(tmp_path / "t.h5", "w") as f:
+        f.create_group("track")["time_s"] = np.arange(3.0)
+    with pytest.raises(InputError, match="/track/target_mm"):
+        report_stage.read_track(tmp_path / "t.h5")
+
+
+def test_compare_stats_tolerances():
+    from softnav.report.stats import compare_stats
+
+    ref = {"error_rms_mm": 2.0, "within_10mm_fraction": 0.9}
+    assert compare_stats({"error_rms_mm": 2.0 + 0.5 + 0.5 - 1e-9, "within_10mm_fraction": 0.86}, ref) == []
+    bad = compare_stats({"error_rms_mm": 3.1, "within_10mm_fraction": 0.8}, ref)
+    assert len(bad) == 2 and bad[0].startswith("error_rms_mm = 3.1, reference 2")
+    assert compare_stats({}, ref)  # a missing statistic fails
+
+
+def test_report_cli(report_dir, tmp_path):
+    from typer.testing import CliRunner
+
+    from softnav.cli import app
+
+    d, st = report_dir
+    cfg = Path(__file__).resolve().parents[2] / "configs" / "ci.yaml"
+    res = CliRunner().invoke(app, ["report", str(cfg), "--sweep", str(d / "sweep.h5"), "--track",
+                                   str(d / "track.h5"), "-o", str(tmp_path / "o")])
+    assert res.exit_code == 0, res.output
+    assert "RMS 3.00 mm" in res.output and (tmp_path / "o" / "fig9_error.pdf").is_file()
+    res = CliRunner().invoke(app, ["report", str(cfg), "--sweep", str(tmp_path / "none.h5"), "--track",
+                                   str(d / "track.h5"), "-o", str(tmp_path / "o2")])
+    assert res.exit_code == 2 and len(res.output.strip().splitlines()) == 1 and "none.h5" in res.output
