@@ -32,3 +32,7 @@ track:
   rate_hz: 50.0
 controller:
   gain: 1.0
+plant:
+  # CI machines are shared: a 0.5 s watchdog (the paper config keeps 0.2 s) so that a
+  # scheduling hiccup of the loaded runner is not taken for a frozen control loop
+  watchdog_s: 0.5

@@ -26,7 +26,9 @@ solver status), the least-squares step
 is taken instead and flagged ``status = "fallback_ls"`` (``mu = 1e-6``).  If
 that fails too, the command holds (``du = 0``, ``status = "failed"``).
 
-Both are solved by OSQP with ``eps_abs = eps_rel = 1e-9``, ``polishing = True``,
+When J has full row rank and the closed form above lies strictly inside the box, it is
+the optimum of (1) and is returned directly (``solver_status = "closed_form"``, exact and
+~50x cheaper); otherwise both problems are solved by OSQP with ``eps_abs = eps_rel = 1e-9``, ``polishing = True``,
 ``max_iter = 20000``: either through ``qpsolvers`` (a fresh problem per call,
 the default) or through an :class:`OsqpWorkspace` that sets up each OSQP
 problem once and only updates its numbers afterwards (warm started).  The
@@ -265,6 +267,9 @@ def solve_ik(
     """
     jac, u, dy = _check_inputs(jacobian, u_current, dy_desired, params)
     lo, hi = step_bounds(u, params.u_max_kpa, params.du_max_kpa)
+    x = _closed_form(jac, dy, lo, hi, params)
+    if x is not None:
+        return _finish(jac, u, dy, x, params, "optimal", "closed_form")
     P, q = equality_qp(jac, params)
     x, solver_status = _solve_form("eq", P, q, jac, dy, lo, hi, params, workspace)
     du = _usable(x, lo, hi)
@@ -278,6 +283,23 @@ def solve_ik(
     if du is None:
         du = np.zeros_like(u)
     return _finish(jac, u, dy, du, params, status, solver_status)
+
+
+def _closed_form(jac, dy, lo, hi, params) -> np.ndarray | None:
+    """The solution of (1) when no bound is active: the KKT system
+    [lam I, J^T; J, 0] [du; nu] = [-w 1; dy] (the module docstring's closed form). Returned
+    only if J has full row rank and du lies strictly inside the box, in which case it is
+    the unique optimum of the convex problem (1); otherwise None (OSQP handles it)."""
+    m, n = jac.shape
+    if np.linalg.matrix_rank(jac) < m:
+        return None
+    K = np.block([[params.lam * np.eye(n), jac.T], [jac, np.zeros((m, m))]])
+    rhs = np.concatenate([np.full(n, -params.w), dy])
+    du = np.linalg.solve(K, rhs)[:n]
+    margin = 1e-9 * max(params.u_max_kpa, 1.0)
+    if np.all(du > lo + margin) and np.all(du < hi - margin) and np.linalg.norm(jac @ du - dy) <= params.eq_tol:
+        return du
+    return None
 
 
 def _finish(jac, u, dy, du, params, status, solver_status) -> IKResult:

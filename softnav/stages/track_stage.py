@@ -446,6 +446,9 @@ def _run_on_link(cfg, controller, cavity, ref, n_steps, url, robot, progress, ou
         "rate_hz": tr.rate_hz, "u_max_kpa": cfg.robot.u_max_kpa,
         "n_chambers": cfg.robot.geometry.n_chambers, "trajectory_points": len(ref)})
     output.parent.mkdir(parents=True, exist_ok=True)
+    if status != "completed":
+        # an aborted run keeps its log (the events say why) but never replaces a result
+        output = output.with_name(output.stem + ".aborted" + output.suffix)
     schema.write_track(output, data)
     return _summary(data, status, message, output, time.monotonic() - t_start)
 

@@ -157,7 +157,8 @@ def test_watchdog_trips_when_the_loop_freezes(files, ci_config, captured, monkey
     assert watchdog < latency < watchdog + 0.002 + 0.05, latency  # 50 ms: shared-machine slack
     hist = pump.history()
     assert np.all(hist.pressure_kpa[hist.t > alarm.t] == 0)
-    data = schema.read_track(out)  # the log up to the freeze is kept
+    assert not out.exists()  # an aborted run never takes the result's place ...
+    data = schema.read_track(exc.value.summary["output"])  # ... but its log is kept
     assert data.attrs["status"] == "fault" and data.n_steps == 7
     assert "WATCHDOG" in " ".join(data.events["detail"])
 
@@ -243,7 +244,7 @@ def test_track_over_a_faulty_line_completes_or_stops_safe(files, ci_config, case
         values = getattr(hist, name)
         assert values.min(initial=0) >= -1e-9 and values.max(initial=0) <= u_max + 1e-9, name
     assert server.error is None
-    data = schema.read_track(out)
+    data = schema.read_track(info["output"])
     assert data.attrs["status"] == info["status"] and data.n_steps == info["steps"]
     if case == "noisy":  # sparse faults: the retries absorb them
         assert info["status"] == "completed" and info["steps"] == 60
@@ -268,7 +269,7 @@ def test_ctrl_c_stops_cleanly_vents_and_keeps_the_log(files, ci_config, captured
     pump = captured[0].pump
     assert not pump.armed and np.all(pump.true_pressure() == 0)
     assert [e for e in pump.events() if e.kind == "vent"][-1].detail == "host"
-    assert schema.read_track(out).attrs["status"] == "interrupted"
+    assert not out.exists() and schema.read_track(info["output"]).attrs["status"] == "interrupted"
 
 
 def test_cli_pump_sim_prints_its_pty_and_stops_on_sigterm(files, ci_config, tmp_path):

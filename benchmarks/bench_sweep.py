@@ -1,0 +1,126 @@
+"""Sweep throughput: softnav's sweep against the plain from-rest loop, same grid points.
+
+    python benchmarks/bench_sweep.py [--levels 8] [--plain 6] [--full]
+
+* softnav: `softnav.stages.sweep_stage.run` (continuation chains, PARDISO, 2 spawned
+  workers x 1 thread) on the paper robot over the first LEVELS x LEVELS points of the
+  paper's 31 x 31 grid (same 1.83 kPa spacing, so each step is a real paper step).
+* baseline, measured in the same run: the plain library loop a user would write first:
+  every point solved from rest (8 load increments, full Newton), SciPy's SuperLU per
+  iteration (felupe's default solver), one process. Timed on PLAIN points drawn (seeded)
+  from the same subset.
+* thread split: the same subset with 1 worker x 2 threads and 2 workers x 1 thread.
+* memory: peak RSS of the parent and of the workers for a 4 x 4 and a LEVELS x LEVELS
+  subset: flat, because results stream to the journal and the file.
+* --full: also the whole paper grid (961 points; ~5 min on 2 cores).
+
+Prints a table and one JSON line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def paper_config(levels: int | None, workers_threads=None):
+    from softnav.config import Config, load_config
+
+    cfg = load_config(ROOT / "configs" / "paper.yaml")
+    if levels is None:
+        return cfg
+    grid = np.linspace(0.0, cfg.robot.u_max_kpa, cfg.sweep.points_per_axis)[:levels]
+    data = cfg.model_dump(mode="json")
+    data["sweep"]["levels_kpa"] = grid.tolist()
+    return Config.model_validate(data)
+
+
+def softnav_sweep(cfg, workers: int, threads: int) -> dict:
+    from softnav.sweep.executors import ProcessExecutor
+    from softnav.sweep.runner import run_sweep
+
+    with tempfile.TemporaryDirectory() as d:
+        ex = ProcessExecutor(workers, threads=threads)
+        t0 = time.perf_counter()
+        s = run_sweep(cfg, Path(d) / "sweep.h5", executor=ex, resume=False)
+        s["wall_s"] = time.perf_counter() - t0
+    return s
+
+
+def plain_loop(cfg, n_points: int, seed: int = 0) -> dict:
+    from softnav.fem.model import Model
+    from softnav.fem.solve import Newton
+    from softnav.mesh.build import build_mesh
+    from softnav.sweep.grid import grid_levels, grid_pressures
+
+    P, _ = grid_pressures(cfg, grid_levels(cfg))
+    picks = np.random.default_rng(seed).choice(len(P), size=min(n_points, len(P)), replace=False)
+    model = Model.build(build_mesh(cfg.robot), cfg.robot, cfg.solver)
+    t0 = time.perf_counter()
+    iters = []
+    for m in picks:
+        model.u[:] = 0.0
+        model.solid.results.state = type(model.solid.results.state)(model.field)
+        model.solid.results.kinematics = model.solid._extract(model.field)
+        res = Newton(model, backend="superlu").solve(P[m], increments=cfg.solver.increments, with_sensitivity=False)
+        assert res.converged, P[m]
+        iters.append(res.newton_iterations)
+    dt = time.perf_counter() - t0
+    return {"points": len(picks), "seconds": dt, "points_per_second": len(picks) / dt,
+            "mean_newton_iterations": float(np.mean(iters))}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--levels", type=int, default=8, help="levels per axis of the subset (default 8: 64 points)")
+    ap.add_argument("--plain", type=int, default=6, help="points timed with the plain loop (default 6)")
+    ap.add_argument("--full", action="store_true", help="also sweep the full 961-point paper grid")
+    args = ap.parse_args()
+
+    sub = paper_config(args.levels)
+    n_sub = args.levels**2
+    rows = {}
+    rows["softnav 2x1"] = softnav_sweep(sub, 2, 1)
+    rows["softnav 1x2"] = softnav_sweep(sub, 1, 2)
+    plain = plain_loop(sub, args.plain)
+    small = softnav_sweep(paper_config(4), 2, 1)
+
+    best = max(("softnav 2x1", "softnav 1x2"), key=lambda k: rows[k]["points_per_second"])
+    ratio = rows[best]["points_per_second"] / plain["points_per_second"]
+    print(f"paper robot, {n_sub}-point subset of the 31 x 31 grid (0..{sub.sweep.levels_kpa[-1]:.1f} kPa per axis)")
+    print(f"{'run':<34}{'points/s':>10}{'s/point':>10}")
+    for k in ("softnav 2x1", "softnav 1x2"):
+        w, t = k.split()[1].split("x")
+        r = rows[k]
+        print(f"{'softnav sweep, ' + w + ' worker(s) x ' + t + ' thread(s)':<34}{r['points_per_second']:>10.2f}"
+              f"{1 / r['points_per_second']:>10.3f}")
+    print(f"{'plain from-rest loop (SuperLU)':<34}{plain['points_per_second']:>10.3f}{1 / plain['points_per_second']:>10.2f}")
+    print(f"ratio softnav ({best.split()[1]}) / plain: {ratio:.1f}x")
+    print(f"peak RSS parent / worker: {small['peak_rss_parent_mb']:.0f} / {small['peak_rss_worker_mb']:.0f} MB at 16 points, "
+          f"{rows['softnav 2x1']['peak_rss_parent_mb']:.0f} / {rows['softnav 2x1']['peak_rss_worker_mb']:.0f} MB at {n_sub} points")
+    out = {"subset_points": n_sub, "softnav_2x1_pps": rows["softnav 2x1"]["points_per_second"],
+           "softnav_1x2_pps": rows["softnav 1x2"]["points_per_second"], "plain_pps": plain["points_per_second"],
+           "ratio": ratio, "peak_rss_parent_mb_16": small["peak_rss_parent_mb"],
+           "peak_rss_worker_mb_16": small["peak_rss_worker_mb"],
+           f"peak_rss_parent_mb_{n_sub}": rows["softnav 2x1"]["peak_rss_parent_mb"],
+           f"peak_rss_worker_mb_{n_sub}": rows["softnav 2x1"]["peak_rss_worker_mb"]}
+    if args.full:
+        full = softnav_sweep(paper_config(None), 2, 1)
+        print(f"full paper grid: {full['n_points']} points in {full['wall_s']:.0f} s "
+              f"({full['points_per_second']:.2f} points/s), peak RSS parent / worker "
+              f"{full['peak_rss_parent_mb']:.0f} / {full['peak_rss_worker_mb']:.0f} MB; "
+              f"plain loop would take {full['n_points'] / plain['points_per_second'] / 60:.0f} min")
+        out.update(full_points=full["n_points"], full_seconds=full["wall_s"], full_pps=full["points_per_second"],
+                   full_peak_rss_parent_mb=full["peak_rss_parent_mb"], full_peak_rss_worker_mb=full["peak_rss_worker_mb"])
+    print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()
