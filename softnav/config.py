@@ -142,11 +142,12 @@ class Solver(_Model):
     max_increments: PosInt = 256
     max_newton: PosInt = 25
     # Convergence: |r| < tol_force * max(1, |f_ext| * 1e3) N and |du| < tol_displacement_mm
-    # (norm over all dofs). Newton converges quadratically here: when the correction is
-    # below 1e-4 mm the next one is ~1e-9 mm (measured on the paper robot), so these
-    # give tip positions far inside the 0.01 mm the lookup table needs.
+    # (norm over all 4629 dofs of the paper mesh). Newton converges quadratically here:
+    # measured on the paper robot, corrections of 1.5e-4 and 3.6e-4 mm were followed by
+    # 1.9e-8 and 6.4e-7 mm, so stopping at |du| < 1e-3 mm leaves an error of ~1e-5 mm,
+    # a thousandth of the 0.01 mm the lookup table needs.
     tol_force: Positive = 1e-6
-    tol_displacement_mm: Positive = 1e-4
+    tol_displacement_mm: Positive = 1e-3
 
 
 class Sweep(_Model):

@@ -3,9 +3,9 @@ exact pose sensitivities.
 
 Convergence (tolerances in ``Solver``): an increment converges when the residual norm on
 the free dofs is below ``tol_force`` (N) times max(1, |f_ext|) AND the last Newton
-correction is below ``tol_displacement_mm``. With the defaults (1e-6, 1e-4 mm) the tip
-position is converged far below the 0.01 mm the sweep needs (the next correction after
-a 1e-4 mm one is ~1e-9 mm: quadratic convergence). A diverging or stalling
+correction is below ``tol_displacement_mm``. With the defaults (1e-6, 1e-3 mm) the tip
+position is converged far below the 0.01 mm the sweep needs (quadratic convergence: the
+correction after a ~3e-4 mm one is ~6e-7 mm; see ``softnav.config.Solver``). A diverging or stalling
 increment is undone and halved; a point that still fails is returned with
 ``converged=False`` and its residual, never as a result.
 """
@@ -77,7 +77,13 @@ class Newton:
     def _iterate(self, p_mpa, gscale, un0: float = np.inf):
         """Newton iterations at a fixed load. Convergence is checked on the residual of the
         updated state, so the tangent assembled there is the converged tangent (kept in
-        ``self.converged_system`` for the sensitivities)."""
+        ``self.converged_system`` for the sensitivities). A diverging iterate (J <= 0 in
+        some cell) is detected as a non-finite residual and cut back by the caller, so
+        numpy's floating-point warnings are silenced here."""
+        with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+            return self._iterate_raw(p_mpa, gscale, un0)
+
+    def _iterate_raw(self, p_mpa, gscale, un0):
         m, s = self.model, self.model.solver
         fext = np.linalg.norm(np.asarray(p_mpa)) + gscale
         un = un0

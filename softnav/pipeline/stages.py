@@ -26,7 +26,8 @@ def _mesh(cfg: Config, inputs: dict, output: Path, opt: RunOptions) -> dict:
 
 def _sweep(cfg: Config, inputs: dict, output: Path, opt: RunOptions) -> dict:
     return _stage("sweep_stage").run(cfg, output, workers=opt.workers, scheduler=opt.scheduler,
-                                     resume=not opt.fresh, progress=opt.progress)
+                                     resume=not opt.fresh, progress=opt.progress,
+                                     on_mismatch="restart")
 
 
 def _lookup(cfg: Config, inputs: dict, output: Path, opt: RunOptions) -> dict:
@@ -37,7 +38,8 @@ def _truth(cfg: Config, inputs: dict, output: Path, opt: RunOptions) -> dict:
     from softnav.plant.fem_plant import plant_config
 
     return _stage("sweep_stage").run(plant_config(cfg), output, workers=opt.workers, scheduler=opt.scheduler,
-                                     resume=not opt.fresh, progress=opt.progress)
+                                     resume=not opt.fresh, progress=opt.progress,
+                                     on_mismatch="restart")
 
 
 def _truth_key(cfg: Config) -> dict:

@@ -9,7 +9,7 @@ from softnav.sweep.runner import run_sweep
 
 
 def run(cfg: Config, output: str | Path, workers: int | None = None, scheduler: str | None = None,
-        resume: bool = True, progress: bool | None = False, client=None) -> dict:
+        resume: bool = True, progress: bool | None = False, client=None, on_mismatch: str = "refuse") -> dict:
     """Sweep the pressure grid of ``cfg`` into ``output``; see softnav.sweep.runner."""
     executor = None
     if client is not None:
@@ -17,4 +17,4 @@ def run(cfg: Config, output: str | Path, workers: int | None = None, scheduler: 
 
         executor = DaskExecutor(client=client)
     return run_sweep(cfg, output, executor=executor, resume=resume, progress=progress,
-                     workers=workers, scheduler=scheduler)
+                     workers=workers, scheduler=scheduler, on_mismatch=on_mismatch)

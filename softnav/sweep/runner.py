@@ -90,8 +90,13 @@ def _progress(total: int, initial: int, enabled: bool | None):
 
 
 def run_sweep(cfg: Config, output: str | Path, executor=None, resume: bool = True,
-              progress: bool | None = False, workers: int | None = None, scheduler: str | None = None) -> dict:
-    """Run (or resume) the sweep of ``cfg`` into ``output``; returns a summary dict."""
+              progress: bool | None = False, workers: int | None = None, scheduler: str | None = None,
+              on_mismatch: str = "refuse") -> dict:
+    """Run (or resume) the sweep of ``cfg`` into ``output``; returns a summary dict.
+
+    ``on_mismatch``: what to do with an existing output or journal made from another
+    config or mesh: "refuse" (the CLI: an InputError naming which differs) or "restart"
+    (``softnav run``, which has already decided the stage is stale)."""
     from softnav.mesh.build import build_mesh
     from softnav.sweep.executors import make_executor
 
@@ -115,8 +120,9 @@ def run_sweep(cfg: Config, output: str | Path, executor=None, resume: bool = Tru
     if output.exists() and resume:
         with schema.open_checked(output, "sweep") as f:
             old_c, old_m = f.attrs.get("config_sha256"), f.attrs.get("mesh_sha256")
-        _refuse_mismatch(output, old_c, old_m, chash, mhash)
-        return {"output": str(output), "up_to_date": True, "n_points": int(len(P))}
+        if on_mismatch == "refuse" or (old_c == chash and old_m == mhash):
+            _refuse_mismatch(output, old_c, old_m, chash, mhash)
+            return {"output": str(output), "up_to_date": True, "n_points": int(len(P))}
 
     manifest = {"config_sha256": chash, "mesh_sha256": mhash, "levels_kpa": levels.tolist(),
                 "n_points": int(len(P)), "softnav_version": __version__}
@@ -127,8 +133,12 @@ def run_sweep(cfg: Config, output: str | Path, executor=None, resume: bool = Tru
             old = json.loads((journal.dir / "manifest.json").read_text())
         except (OSError, ValueError):
             raise InputError(f"{journal.dir}: journal without a readable manifest; rerun with --restart") from None
-        _refuse_mismatch(journal.dir, old.get("config_sha256"), old.get("mesh_sha256"), chash, mhash)
-    else:
+        if on_mismatch == "restart" and (old.get("config_sha256"), old.get("mesh_sha256")) != (chash, mhash):
+            log.info("%s: from another config or mesh; starting over", journal.dir)
+            shutil.rmtree(journal.dir)
+        else:
+            _refuse_mismatch(journal.dir, old.get("config_sha256"), old.get("mesh_sha256"), chash, mhash)
+    if not journal.dir.exists():
         journal.dir.mkdir(parents=True)
         tmp = journal.dir / ".manifest.json.tmp"
         tmp.write_text(json.dumps(manifest, indent=1))

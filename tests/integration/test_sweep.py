@@ -75,15 +75,17 @@ def test_sweep_file_layout(ci_sweep):
 
 def test_grid_points_equal_solves_from_rest(ci_sweep, ci_model):
     """Continuation from neighbours reaches the same equilibrium as an independent solve
-    from rest (8 load increments), to far below the 0.01 mm the lookup needs."""
+    from rest (8 load increments): the two paths stop at different last corrections
+    (< 1e-3 mm, quadratic convergence), so they agree to ~1e-5 mm; asserted to 1e-4 mm,
+    a hundredth of the 0.01 mm the lookup needs."""
     d = read_sweep(ci_sweep[0])
     s = d.samples
     for p in ([55.0, 55.0, 0.0], [41.25, 13.75, 0.0]):
         m = int(np.flatnonzero((s["pressure_kpa"] == p).all(axis=1) & ~s["derived"])[0])
         ref = solve_from_rest(ci_model, p)
         assert ref.converged
-        np.testing.assert_allclose(s["tip_position_mm"][m], ref.pose.position_mm, atol=1e-6)
-        np.testing.assert_allclose(s["tip_axis"][m], ref.pose.axis, atol=1e-8)
+        np.testing.assert_allclose(s["tip_position_mm"][m], ref.pose.position_mm, atol=1e-4)
+        np.testing.assert_allclose(s["tip_axis"][m], ref.pose.axis, atol=1e-6)
 
 
 def test_symmetry_copy_equals_direct_solve(ci_sweep, ci_model):
@@ -94,9 +96,9 @@ def test_symmetry_copy_equals_direct_solve(ci_sweep, ci_model):
     m = int(np.flatnonzero((s["pressure_kpa"] == p).all(axis=1))[0])
     assert s["derived"][m] and s["rotation_steps"][m] in (1, 2)
     ref = solve_from_rest(ci_model, p, with_sensitivity=True)
-    np.testing.assert_allclose(s["tip_position_mm"][m], ref.pose.position_mm, atol=1e-6)
-    np.testing.assert_allclose(s["tip_axis"][m], ref.pose.axis, atol=1e-8)
-    np.testing.assert_allclose(s["dpos_du"][m], ref.dpos_du, atol=1e-6)
+    np.testing.assert_allclose(s["tip_position_mm"][m], ref.pose.position_mm, atol=1e-4)
+    np.testing.assert_allclose(s["tip_axis"][m], ref.pose.axis, atol=1e-6)
+    np.testing.assert_allclose(s["dpos_du"][m], ref.dpos_du, atol=1e-5)
     assert math.isclose(s["steering_deg"][m], ref.pose.steering_deg, abs_tol=1e-6)
 
 
@@ -246,3 +248,13 @@ def test_cli_bad_input_one_line(tmp_path):
     assert r.exit_code == 2 and "--scheduler" in r.output
     r = runner.invoke(app, ["sweep", str(CI), "-o", "/proc/forbidden/s.h5"])
     assert r.exit_code == 2 and "/proc/forbidden" in r.output
+
+
+def test_unreachable_scheduler_is_one_clear_error():
+    pytest.importorskip("distributed")
+    from softnav.sweep.executors import DaskExecutor
+
+    t0 = time.time()
+    with pytest.raises(InputError, match="tcp://127.0.0.1:9: cannot reach the Dask scheduler"):
+        DaskExecutor("tcp://127.0.0.1:9", timeout_s=2.0)
+    assert time.time() - t0 < 30

@@ -1,0 +1,72 @@
+"""The kernels written here against felupe's own implementations (a second implementation):
+the truss against felupe.TrussBody, the follower pressure against felupe.SolidBodyPressure."""
+
+from __future__ import annotations
+
+import felupe as fem
+import numpy as np
+import scipy.sparse as sp
+
+from softnav.fem import kernels
+from softnav.fem.model import _dofs
+
+
+def _assemble(dofs, values, n):
+    k = dofs.shape[1]
+    rows = np.repeat(dofs, k, axis=1).ravel()
+    cols = np.tile(dofs, (1, k)).ravel()
+    return sp.csr_matrix((values.ravel(), (rows, cols)), shape=(n, n)).toarray()
+
+
+def test_truss_matches_felupe_trussbody():
+    rng = np.random.default_rng(3)
+    X = rng.normal(size=(6, 3)) * 5.0
+    lines = np.array([[0, 1], [1, 2], [2, 3], [3, 4], [4, 5], [0, 5]])
+    EA = rng.uniform(1.0, 3.0, len(lines)) * 100.0
+    u = rng.normal(size=X.shape) * 0.4  # large stretches and rotations
+
+    mesh = fem.Mesh(X.copy(), lines, "line")
+    region = fem.RegionTruss(mesh)
+    field = fem.FieldContainer([fem.Field(region, dim=3)])
+    field[0].values[:] = u
+    E = 50.0
+    truss = fem.TrussBody(fem.LinearElastic1D(E=E), field, area=EA / E)
+    r_ref = np.asarray(truss.assemble.vector(field).toarray()).ravel()
+    K_ref = truss.assemble.matrix().toarray()
+
+    x = X + u
+    r_e, K_e = kernels.truss_force_stiffness(x[lines], X[lines], EA)
+    d = _dofs(lines)
+    r = np.bincount(d.ravel(), r_e.ravel(), minlength=X.size)
+    K = _assemble(d, K_e, X.size)
+    np.testing.assert_allclose(r, r_ref, rtol=1e-10, atol=1e-10 * np.abs(r_ref).max())
+    np.testing.assert_allclose(K, K_ref, rtol=1e-10, atol=1e-10 * np.abs(K_ref).max())
+
+
+def test_follower_pressure_matches_felupe_solidbodypressure():
+    """One distorted, deformed hexahedron; unit pressure on its x = 1 face."""
+    mesh = fem.Cube(n=2)  # one hex, VTK node order
+    rng = np.random.default_rng(8)
+    X = mesh.points.copy()
+    u = rng.normal(size=X.shape) * 0.1
+    face_nodes = np.flatnonzero(np.isclose(X[:, 0], 1.0))
+
+    boundary = fem.RegionHexahedronBoundary(mesh, mask=np.isclose(X[:, 0], 1.0))
+    field = fem.FieldContainer([fem.Field(boundary, dim=3)])
+    field[0].values[:] = u
+    pressure = fem.SolidBodyPressure(field, pressure=1.0)
+    # felupe's vector of a pressure item is the nodal load of -p n da itself (as ours)
+    f_ref = np.asarray(pressure.assemble.vector(field).toarray()).ravel()
+    K_ref = pressure.assemble.matrix().toarray()
+
+    # our kernel wants the face ordered so that its right-hand normal points out of the solid (+x)
+    yz = X[face_nodes][:, 1:] - 0.5
+    order = face_nodes[np.argsort(np.arctan2(yz[:, 1], yz[:, 0]))]  # counter-clockwise about +x
+    x = X + u
+    f_e, K_e = kernels.follower_pressure(x[order][None])
+    d = _dofs(order[None])
+    f = np.bincount(d.ravel(), f_e.ravel(), minlength=X.size)
+    K = _assemble(d, K_e, X.size)
+    scale = np.abs(f_ref).max()
+    np.testing.assert_allclose(f, f_ref, atol=1e-10 * scale)
+    np.testing.assert_allclose(K, K_ref, atol=1e-10 * np.abs(K_ref).max())
