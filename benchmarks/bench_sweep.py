@@ -21,7 +21,8 @@ from __future__ import annotations
 
 import argparse
 import json
-import tempfile
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -42,16 +43,26 @@ def paper_config(levels: int | None, workers_threads=None):
     return Config.model_validate(data)
 
 
-def softnav_sweep(cfg, workers: int, threads: int) -> dict:
-    from softnav.sweep.executors import ProcessExecutor
-    from softnav.sweep.runner import run_sweep
-
+def softnav_sweep(levels: int | None, workers: int, threads: int) -> dict:
+    """One sweep in a fresh interpreter, so that its peak RSS is its own."""
+    code = f"""
+import json, sys, tempfile, time
+from pathlib import Path
+sys.path.insert(0, {str(ROOT / 'benchmarks')!r})
+from bench_sweep import paper_config
+from softnav.sweep.executors import ProcessExecutor
+from softnav.sweep.runner import run_sweep
+if __name__ == "__main__":
+    cfg = paper_config({levels!r})
     with tempfile.TemporaryDirectory() as d:
-        ex = ProcessExecutor(workers, threads=threads)
+        ex = ProcessExecutor({workers}, threads={threads})
         t0 = time.perf_counter()
         s = run_sweep(cfg, Path(d) / "sweep.h5", executor=ex, resume=False)
         s["wall_s"] = time.perf_counter() - t0
-    return s
+    print("RESULT " + json.dumps(s))
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    return json.loads(next(line for line in out.splitlines() if line.startswith("RESULT "))[7:])
 
 
 def plain_loop(cfg, n_points: int, seed: int = 0) -> dict:
@@ -87,10 +98,10 @@ def main() -> None:
     sub = paper_config(args.levels)
     n_sub = args.levels**2
     rows = {}
-    rows["softnav 2x1"] = softnav_sweep(sub, 2, 1)
-    rows["softnav 1x2"] = softnav_sweep(sub, 1, 2)
+    rows["softnav 2x1"] = softnav_sweep(args.levels, 2, 1)
+    rows["softnav 1x2"] = softnav_sweep(args.levels, 1, 2)
+    small = softnav_sweep(4, 2, 1)
     plain = plain_loop(sub, args.plain)
-    small = softnav_sweep(paper_config(4), 2, 1)
 
     best = max(("softnav 2x1", "softnav 1x2"), key=lambda k: rows[k]["points_per_second"])
     ratio = rows[best]["points_per_second"] / plain["points_per_second"]
@@ -112,7 +123,7 @@ def main() -> None:
            f"peak_rss_parent_mb_{n_sub}": rows["softnav 2x1"]["peak_rss_parent_mb"],
            f"peak_rss_worker_mb_{n_sub}": rows["softnav 2x1"]["peak_rss_worker_mb"]}
     if args.full:
-        full = softnav_sweep(paper_config(None), 2, 1)
+        full = softnav_sweep(None, 2, 1)
         print(f"full paper grid: {full['n_points']} points in {full['wall_s']:.0f} s "
               f"({full['points_per_second']:.2f} points/s), peak RSS parent / worker "
               f"{full['peak_rss_parent_mb']:.0f} / {full['peak_rss_worker_mb']:.0f} MB; "

@@ -27,15 +27,6 @@ from softnav.fem import kernels
 from softnav.mesh.build import Mesh
 
 
-def _threads() -> int:
-    import os
-
-    try:
-        return int(os.environ.get("OMP_NUM_THREADS", "") or len(os.sched_getaffinity(0)))
-    except (ValueError, AttributeError):
-        return 1
-
-
 def _dofs(conn: np.ndarray) -> np.ndarray:
     """(e, k) node ids -> (e, 3k) dof ids (point-major, as felupe)."""
     return (3 * conn[:, :, None] + np.arange(3)).reshape(len(conn), 3 * conn.shape[1])
@@ -76,9 +67,6 @@ class Model:
 
     def _prepare(self, fixed_dofs=None):
         mesh, m, w = self.mesh, self.robot.material, self.robot.wrapping
-        # felupe's threaded assembly when this process owns more than one core's worth of
-        # threads (the sweep's executors set OMP_NUM_THREADS per worker)
-        self.parallel = _threads() > 1
         self.ndof = 3 * len(mesh.points)
         self.size_mm = float(np.ptp(mesh.points, axis=0).max())
         if fixed_dofs is None:
@@ -153,9 +141,10 @@ class Model:
         """
         X = self.mesh.points
         x = X + self.u
-        par = self.parallel
-        r = np.asarray(self.solid.assemble.vector(self.field, parallel=par).toarray()).ravel()
-        K = self.solid.assemble.matrix(parallel=par).tocsr()
+        # felupe's threaded assembly (parallel=True) measured slower here (65 vs 45 ms per
+        # evaluation on the paper mesh, 2 cores): numpy's BLAS threads already share it
+        r = np.asarray(self.solid.assemble.vector(self.field).toarray()).ravel()
+        K = self.solid.assemble.matrix().tocsr()
         if getattr(self, "_nnz", None) != K.nnz:
             self._pattern(K)
         K.sort_indices()
