@@ -187,10 +187,14 @@ def test_killed_sweep_resumes_to_the_same_file(ci_sweep, tmp_path):
         if out.exists():
             break
     assert any(n < 25 for n in seen), f"never interrupted mid-sweep: {seen}"
+    finished_early = out.exists()  # the last attempt completed before its signal landed
     final = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert final.returncode == 0, final.stderr[-2000:]
-    resumed = int(final.stdout.split("now, ")[1].split(" resumed")[0]) if "resumed" in final.stdout else 0
-    assert resumed == seen[-1]
+    if finished_early:
+        assert "up to date" in final.stdout
+    else:  # every journaled point is reused; only the points in flight were lost
+        resumed = int(final.stdout.split("now, ")[1].split(" resumed")[0])
+        assert resumed == seen[-1]
     assert not parts.exists()
     _same(read_sweep(out), read_sweep(ci_sweep[0]))
 
