@@ -67,7 +67,7 @@ if __name__ == "__main__":
 
 def plain_loop(cfg, n_points: int, seed: int = 0) -> dict:
     from softnav.fem.model import Model
-    from softnav.fem.solve import Newton
+    from softnav.fem.solve import Newton, reset_to_rest
     from softnav.mesh.build import build_mesh
     from softnav.sweep.grid import grid_levels, grid_pressures
 
@@ -77,9 +77,7 @@ def plain_loop(cfg, n_points: int, seed: int = 0) -> dict:
     t0 = time.perf_counter()
     iters = []
     for m in picks:
-        model.u[:] = 0.0
-        model.solid.results.state = type(model.solid.results.state)(model.field)
-        model.solid.results.kinematics = model.solid._extract(model.field)
+        reset_to_rest(model)
         res = Newton(model, backend="superlu").solve(P[m], increments=cfg.solver.increments, with_sensitivity=False)
         assert res.converged, P[m]
         iters.append(res.newton_iterations)

@@ -181,11 +181,14 @@ class Newton:
         return dpos, dax
 
 
-def solve_from_rest(model: Model, p_kpa, increments: int | None = None, with_sensitivity=False) -> SolveResult:
-    """Solve one pressure vector from the undeformed state (gravity and pressure ramped together)."""
+def reset_to_rest(model: Model) -> None:
+    """Undeformed state: zero displacement and fresh internal (P0) fields of the solid."""
     model.u[:] = 0.0
-    import felupe as fem
-
     model.solid.results.state = type(model.solid.results.state)(model.field)
     model.solid.results.kinematics = model.solid._extract(model.field)
+
+
+def solve_from_rest(model: Model, p_kpa, increments: int | None = None, with_sensitivity=False) -> SolveResult:
+    """Solve one pressure vector from the undeformed state (gravity and pressure ramped together)."""
+    reset_to_rest(model)
     return Newton(model).solve(p_kpa, increments=increments, with_sensitivity=with_sensitivity)

@@ -158,6 +158,14 @@ class SweepData:
         return int(self.samples["pressure_kpa"].shape[0])
 
 
+def _write_fields(group, fields: dict, samples: dict) -> None:
+    """One dataset per field, chunked with fletcher32 checksums (non-empty ones)."""
+    for name, (dtype, _) in fields.items():
+        arr = np.asarray(samples[name], dtype=dtype)
+        group.create_dataset(name, data=arr, chunks=True if arr.size else None,
+                             fletcher32=bool(arr.size), shuffle=bool(arr.size))
+
+
 def write_sweep(path: str | Path, data: SweepData) -> None:
     """Write sweep.h5 atomically (temporary sibling + rename). Chunked datasets carry
     fletcher32 checksums so that a damaged file is detected on read."""
@@ -169,10 +177,7 @@ def write_sweep(path: str | Path, data: SweepData) -> None:
     with h5py.File(tmp, "w") as f:
         _stamp(f, "sweep", attrs.pop("config_sha256"), **attrs)
         g = f.create_group("samples")
-        for name, (dtype, _) in SWEEP_FIELDS.items():
-            arr = np.asarray(data.samples[name], dtype=dtype)
-            g.create_dataset(name, data=arr, chunks=True if arr.size else None,
-                             fletcher32=bool(arr.size), shuffle=bool(arr.size))
+        _write_fields(g, SWEEP_FIELDS, data.samples)
         disp = data.displacement_mm
         if disp is not None:
             # an array, or a stream with .shape and .rows() -> (row, (n, 3)) written one by one
@@ -280,10 +285,7 @@ def write_lookup(path: str | Path, data: LookupData) -> None:
         with h5py.File(tmp, "w") as f:
             _stamp(f, "lookup", attrs.pop("config_sha256"), **attrs)
             g = f.create_group("lookup")
-            for name, (dtype, _) in LOOKUP_FIELDS.items():
-                arr = np.asarray(data.samples[name], dtype=dtype)
-                g.create_dataset(name, data=arr, chunks=True if arr.size else None,
-                                 fletcher32=bool(arr.size), shuffle=bool(arr.size))
+            _write_fields(g, LOOKUP_FIELDS, data.samples)
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)

@@ -261,7 +261,6 @@ def assemble(output: Path, journal: Journal, P: np.ndarray, cfg: Config, attrs: 
     spec = {k: (np.dtype(dt), tuple(N if s == "N" else s for s in shape)) for k, (dt, shape) in schema.SWEEP_FIELDS.items()}
     samples = {k: np.full((M,) + shape, np.nan if dt.kind == "f" else 0, dtype=dt) for k, (dt, shape) in spec.items()}
     n_nodes = None
-    disp_rows = []
     for m in range(len(P)):
         d = journal.read(m)
         samples["pressure_kpa"][m] = P[m]

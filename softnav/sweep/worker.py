@@ -42,12 +42,6 @@ def _model(config_json: str):
     return hit
 
 
-def _reset(model) -> None:
-    model.u[:] = 0.0
-    model.solid.results.state = type(model.solid.results.state)(model.field)
-    model.solid.results.kinematics = model.solid._extract(model.field)
-
-
 def _capture(model) -> dict:
     """The solid's internal P0 fields (felupe's state: last displacement, p, J per cell);
     plain arrays, light to pickle and to store (felupe's own checkpoint holds the field)."""
@@ -87,7 +81,9 @@ def _predict(model, start, prev, p) -> None:
 def _attempt(model, cfg, newton, p, start, prev=None, increments=None, predictor=True):
     """Newton (with cut-back) for ``p`` from the converged ``start`` (None: from rest)."""
     if start is None:
-        _reset(model)
+        from softnav.fem.solve import reset_to_rest
+
+        reset_to_rest(model)
         newton.p_kpa, newton.gscale = np.zeros_like(p), 0.0
         return newton.solve(p, increments=increments or cfg.solver.increments, with_sensitivity=True)
     _restore(model, start)

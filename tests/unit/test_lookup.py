@@ -13,10 +13,10 @@ from softnav.config import Cavity as CavityCfg
 from softnav.config import section_hash
 from softnav.errors import InputError
 from softnav.geometry.cavity import MeshCavity, Sphere, cavity_from_config
-from softnav.geometry.frames import paper_grid_pressures, pcc_sweep
 from softnav.io import schema
 from softnav.lookup.table import SampleTable
 from softnav.stages import lookup_stage
+from softnav.plant.synthetic import pcc_sweep_data
 
 U_MAX = 55.0
 LENGTH = 120.0
@@ -25,30 +25,9 @@ CENTER = (0.0, 0.0, 100.0)
 
 def synthetic_sweep(n_per_axis=5, length_mm=LENGTH):
     """SweepData of the PCC model over the paper grid, every SWEEP_FIELD filled."""
-    u = paper_grid_pressures(n_per_axis, U_MAX)
-    pos, axis, dpos, daxis = pcc_sweep(u, length_mm=length_mm)
-    m, n = u.shape
-    bend = np.degrees(np.arccos(np.clip(axis[:, 2], -1, 1)))
-    samples = {
-        "pressure_kpa": u,
-        "tip_position_mm": pos,
-        "tip_axis": axis,
-        "tip_rotation": np.broadcast_to(np.eye(3), (m, 3, 3)).copy(),
-        "bending_deg": bend,
-        "steering_deg": np.degrees(np.arctan2(axis[:, 1], axis[:, 0])),
-        "chamber_volume_mm3": np.full((m, n), 100.0),
-        "dpos_du": dpos,
-        "daxis_du": daxis,
-        "converged": np.ones(m, dtype=bool),
-        "derived": np.arange(m) >= m // n,
-        "source_index": np.arange(m) % (m // n),
-        "rotation_steps": np.arange(m) // (m // n),
-        "newton_iterations": np.full(m, 4),
-        "residual": np.full(m, 1e-10),
-        "solve_seconds": np.full(m, 0.1),
-    }
-    attrs = {"config_sha256": "x", "mesh_sha256": "y", "u_max_kpa": U_MAX, "n_chambers": n}
-    return schema.SweepData(samples=samples, attrs=attrs)
+    data = pcc_sweep_data(U_MAX, n_per_axis, config_sha256="x", length_mm=length_mm)
+    data.attrs["mesh_sha256"] = "y"
+    return data
 
 
 def write_config(path, cavity_yaml):
