@@ -402,6 +402,10 @@ def run(cfg: Config, lookup_path: str | Path, output: str | Path, truth_path: st
     if n_steps < 1:
         raise InputError("trajectory: needs at least two points")
     controller = Controller(table, cavity, controller_params(cfg))
+    unreachable = _unreachable(ref, table)
+    if unreachable:
+        log.warning("trajectory: %d of %d points lie outside the sampled workspace (farther from every "
+                    "sample's targeting point than 3 sample spacings)", unreachable, len(ref))
     if (1 + cfg.track.retries) * cfg.track.timeout_s >= cfg.plant.watchdog_s:
         log.warning("track.timeout_s * (1 + track.retries) = %.3f s >= plant.watchdog_s = %.3f s: "
                     "a retried setpoint may arrive after the watchdog has vented",
@@ -416,11 +420,24 @@ def run(cfg: Config, lookup_path: str | Path, output: str | Path, truth_path: st
         summary = _run_on_link(cfg, controller, cavity, ref, n_steps, port or robot.path, robot,
                                progress, output,
                                {"lookup_sha256": file_sha256(lookup_path), "truth_sha256": truth_sha,
-                                "link": link_name})
+                                "link": link_name, "unreachable_points": unreachable})
+    summary["unreachable_points"] = unreachable
     if summary["status"] not in ("completed", "interrupted"):
         raise TrackAborted(f"track stopped ({summary['status']}): {summary['message']}; pump vented; "
-                           f"log of {summary['steps']} steps in {output}", summary)
+                           f"log of {summary['steps']} steps in {summary['output']}", summary)
     return summary
+
+
+def _unreachable(ref: np.ndarray, table) -> int:
+    """Trajectory points farther from every valid targeting point than 3 times the median
+    spacing between neighbouring targets: outside the workspace the table covers."""
+    from softnav.geometry.trajectory import reachable_mask
+
+    tree = table.target_tree
+    if tree.n < 2:
+        return len(ref)
+    d, _ = tree.query(tree.data, k=2)
+    return int((~reachable_mask(ref, table, 3.0 * float(np.median(d[:, 1])))).sum())
 
 
 def _run_on_link(cfg, controller, cavity, ref, n_steps, url, robot, progress, output, attrs) -> dict:

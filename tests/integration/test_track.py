@@ -299,3 +299,20 @@ def test_cli_pump_sim_prints_its_pty_and_stops_on_sigterm(files, ci_config, tmp_
     finally:
         if proc.poll() is None:
             proc.kill()
+
+
+def test_unreachable_trajectory_points_are_reported(files, ci_config):
+    """A figure-eight inside the sampled workspace has no unreachable point; one centred
+    80 deg off the axis (the PCC table bends 97 deg at most, so its far lobe lies
+    beyond) has some, and exactly those farther from every target than the threshold."""
+    table, cavity = lookup_stage.load(ci_config, files / "lookup.h5", None)
+    inside = track_stage.reference_path(_cfg(ci_config, 10), cavity, None, None)
+    assert track_stage._unreachable(inside, table) == 0
+    far_cfg = _cfg(ci_config, 10).model_copy(update={"trajectory": ci_config.trajectory.model_copy(
+        update={"center_direction": (1.0, 0.0, 0.18), "size_deg": 60.0, "size_mm": None})})
+    far = track_stage.reference_path(far_cfg, cavity, None, None)
+    n = track_stage._unreachable(far, table)
+    tree = table.target_tree
+    d_nn = np.median(tree.query(tree.data, k=2)[0][:, 1])
+    dist = tree.query(far)[0]
+    assert n == int((dist > 3.0 * d_nn).sum()) and 0 < n < len(far)
