@@ -32,6 +32,11 @@ track:
   rate_hz: 50.0
 controller:
   gain: 1.0
+  # the kinematic FOV must hold enough samples of this coarse 5 x 5 table (13.75 kPa
+  # steps): at the paper's 10 deg only 5 neighbours fall inside and the fit is poor
+  # (measured, 6 runs each: RMS 2.2-4.2 mm, one run 14.6 mm; at 20 deg 1.5-1.8 mm)
+  fov_half_angle_deg: 20.0
+  fov_max_deg: 40.0
 plant:
   # CI machines are shared: a 0.5 s watchdog (the paper config keeps 0.2 s) so that a
   # scheduling hiccup of the loaded runner is not taken for a frozen control loop

@@ -402,6 +402,9 @@ def run(cfg: Config, lookup_path: str | Path, output: str | Path, truth_path: st
     if n_steps < 1:
         raise InputError("trajectory: needs at least two points")
     controller = Controller(table, cavity, controller_params(cfg))
+    # build the lazy indexes now, not inside the first real-time step
+    table.target_tree, table.pressure_tree, table.target_bounds, table.coarse_targets  # noqa: B018
+    import osqp  # noqa: F401  (first import ~30 ms)
     unreachable = _unreachable(ref, table)
     if unreachable:
         log.warning("trajectory: %d of %d points lie outside the sampled workspace (farther from every "
