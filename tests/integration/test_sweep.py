@@ -262,3 +262,43 @@ def test_unreachable_scheduler_is_one_clear_error():
     with pytest.raises(InputError, match="tcp://127.0.0.1:9: cannot reach the Dask scheduler"):
         DaskExecutor("tcp://127.0.0.1:9", timeout_s=2.0)
     assert time.time() - t0 < 30
+
+
+def test_retry_ladder_and_failed_points(ci_sweep, tmp_path, monkeypatch):
+    """A point whose continuation fails is retried (alternate neighbour, then from rest)
+    and still gives the equilibrium; a point that fails every attempt is stored as not
+    converged, with NaN poses and its residual, and the sweep reports it."""
+    from dataclasses import replace
+
+    from softnav.sweep import worker
+
+    real = worker._attempt
+    calls = {}
+
+    def flaky(model, cfg, newton, p, start, *args, **kwargs):
+        res = real(model, cfg, newton, p, start, *args, **kwargs)
+        key = tuple(np.round(p, 6))
+        calls[key] = calls.get(key, 0) + 1
+        if key == (27.5, 27.5, 0.0) and calls[key] == 1:
+            return replace(res, converged=False, message="injected failure")
+        if key == (55.0, 13.75, 0.0):
+            return replace(res, converged=False, residual=1.5, message="injected failure")
+        return res
+
+    monkeypatch.setattr(worker, "_attempt", flaky)
+    out = tmp_path / "retry.h5"
+    summary = sweep_stage.run(load_config(CI), out, workers=0, resume=False)
+    s, ref = read_sweep(out).samples, read_sweep(ci_sweep[0]).samples
+    m_retry = int(np.flatnonzero((s["pressure_kpa"] == [27.5, 27.5, 0]).all(axis=1))[0])
+    m_fail = int(np.flatnonzero((s["pressure_kpa"] == [55.0, 13.75, 0]).all(axis=1))[0])
+    assert calls[(27.5, 27.5, 0.0)] == 2 and calls[(55.0, 13.75, 0.0)] == 3  # ladder: 1 + 2 retries
+    assert s["converged"][m_retry]
+    np.testing.assert_allclose(s["tip_position_mm"][m_retry], ref["tip_position_mm"][m_retry], atol=1e-4)
+    assert not s["converged"][m_fail] and np.isnan(s["tip_position_mm"][m_fail]).all()
+    assert s["residual"][m_fail] == 1.5 and summary["n_failed"] == 1
+    copies = s["derived"] & (s["source_index"] == m_fail)
+    assert copies.any() and not s["converged"][copies].any()  # its symmetry copies too
+    # the row went on from the last converged state: the next point is a normal result
+    m_next = int(np.flatnonzero((s["pressure_kpa"] == [55.0, 27.5, 0]).all(axis=1))[0])
+    assert s["converged"][m_next]
+    np.testing.assert_allclose(s["tip_position_mm"][m_next], ref["tip_position_mm"][m_next], atol=1e-4)
