@@ -1,17 +1,22 @@
-"""The robot's FEM model: felupe's mixed u/p hexahedra + trusses + follower pressure + gravity.
+"""The robot's FEM model: mixed u/p hexahedra + trusses + follower pressure + gravity.
 
 Physics choices (and why):
 
-* Solid: felupe ``SolidBodyNearlyIncompressible`` with the isochoric ``NeoHooke(mu)``:
-  psi = mu/2 (I1_bar - 3) + K/2 (J_bar - 1)^2 with a cell-wise constant pressure and
-  dilatation (Hu-Washizu u/p/J, statically condensed: the Q1/P0 "hybrid" hexahedron,
-  the analogue of Abaqus C3D8H used by the paper). A pure displacement Q1 hex locks at
-  K/mu = 500; the mixed element does not (verified by the tube test against the exact
-  incompressible solution). Reference: felupe docs, "SolidBodyNearlyIncompressible";
-  Simo, Taylor & Pister (1985), CMAME 51.
+* Solid: the Q1/P0 mean-dilatation ("hybrid") hexahedron with the isochoric Neo-Hooke
+  energy psi = mu/2 (I1_bar - 3) + K/2 (J_bar - 1)^2, pressure and dilatation constant per
+  cell (Hu-Washizu u/p/J, Simo, Taylor & Pister 1985, CMAME 51): the formulation of
+  felupe's ``SolidBodyNearlyIncompressible`` and the analogue of Abaqus C3D8H used by the
+  paper. A pure displacement Q1 hex locks at K/mu = 500; the mixed element does not
+  (verified by the tube test against the exact incompressible solution). The element is
+  written in :mod:`softnav.fem.solid` with (p, J_bar) eliminated exactly, so residual and
+  tangent are functions of the displacement alone; it is tested against felupe's
+  implementation (same residual and tangent at the same state, same equilibria).
 * Trusses: geometrically exact linear elastic bars (Biot strain), sharing the solid's nodes.
 * Chamber pressure: a follower load on the deformed chamber walls (t = -p n da) with its
-  consistent (non-symmetric) load stiffness.
+  consistent load stiffness. Element-wise it is not symmetric, but each chamber's wall
+  ends on the clamped base, so the assembled load stiffness on the free dofs is symmetric
+  (it derives from the potential p * V_chamber). ``Model.symmetric`` records this check,
+  made once at build time, and the linear solver then uses a symmetric factorisation.
 * Gravity: a dead body load rho * g on the reference volume.
 """
 
@@ -23,45 +28,27 @@ import numpy as np
 import scipy.sparse as sp
 
 from softnav.config import Robot, Solver
-from softnav.fem import kernels
+from softnav.fem import kernels, solid
 from softnav.mesh.build import Mesh
 
 
 def _dofs(conn: np.ndarray) -> np.ndarray:
-    """(e, k) node ids -> (e, 3k) dof ids (point-major, as felupe)."""
+    """(e, k) node ids -> (e, 3k) dof ids (point-major)."""
     return (3 * conn[:, :, None] + np.arange(3)).reshape(len(conn), 3 * conn.shape[1])
-
-
-def _coo(dofs: np.ndarray, Ke: np.ndarray, n: int) -> sp.csr_matrix:
-    k = dofs.shape[1]
-    rows = np.repeat(dofs, k, axis=1).ravel()
-    cols = np.tile(dofs, (1, k)).ravel()
-    return sp.csr_matrix((Ke.ravel(), (rows, cols)), shape=(n, n))
 
 
 @dataclass
 class Model:
-    """Assembled pieces of the FEM model. Holds felupe objects; numerics live in kernels."""
+    """The assembled model: geometry, sparsity pattern and the current displacement ``u``."""
 
     mesh: Mesh
     robot: Robot
     solver: Solver
-    field: object
-    solid: object
 
     @classmethod
     def build(cls, mesh: Mesh, robot: Robot, solver: Solver, fixed_dofs: np.ndarray | None = None) -> "Model":
         """``fixed_dofs`` (ndof,) bool overrides the default clamp (all dofs of the base nodes)."""
-        import felupe as fem
-
-        fmesh = fem.Mesh(mesh.points.copy(), mesh.hexes.copy(), "hexahedron")
-        region = fem.RegionHexahedron(fmesh)
-        field = fem.FieldContainer([fem.Field(region, dim=3)])
-        m = robot.material
-        solid = fem.SolidBodyNearlyIncompressible(
-            fem.NeoHooke(mu=m.shear_modulus_mpa), field, bulk=m.bulk_modulus_mpa
-        )
-        model = cls(mesh, robot, solver, field, solid)
+        model = cls(mesh, robot, solver)
         model._prepare(fixed_dofs)
         return model
 
@@ -69,12 +56,24 @@ class Model:
         mesh, m, w = self.mesh, self.robot.material, self.robot.wrapping
         self.ndof = 3 * len(mesh.points)
         self.size_mm = float(np.ptp(mesh.points, axis=0).max())
+        self.u = np.zeros((len(mesh.points), 3))
+        self.mu, self.bulk = float(m.shear_modulus_mpa), float(m.bulk_modulus_mpa)
+        self.conn = np.ascontiguousarray(mesh.hexes, dtype=np.int64)
+        self.dNdX, self.dV = solid.hex_gradients(mesh.points[self.conn])
+        self.Vcell = self.dV.sum(1)
+        # mixed-field state: the cell pressures of the tangent's geometric term (see
+        # solid.assemble_residual_tangent), and the cell volumes / volume gradients of the
+        # last evaluation (for the linearised pressure update in ``advance``)
+        self.p_geo = np.zeros(len(self.conn))
+        self._v = self.Vcell.copy()
+        self._g = np.zeros((len(self.conn), 24))
         if fixed_dofs is None:
             fixed = np.zeros(self.ndof, bool)
             fixed[_dofs(mesh.base_nodes[:, None]).ravel()] = True
         else:
             fixed = np.asarray(fixed_dofs, bool)
         self.active = np.flatnonzero(~fixed)
+        self._fixed = fixed
         self.truss_dofs = _dofs(mesh.trusses)
         self.truss_EA = w.fibre_modulus_mpa * mesh.truss_area_mm2
         self.face_dofs = [_dofs(f) for f in mesh.pressure_faces]
@@ -83,46 +82,74 @@ class Model:
         rho_g = m.density_kg_m3 * self.solver.gravity_m_s2 * 1e-9  # N/mm^3
         fe = kernels.hex_body_force(mesh.points[mesh.hexes], rho_g * g)
         self.f_gravity = np.bincount(_dofs(mesh.hexes).ravel(), fe.ravel(), minlength=self.ndof)
+        self._pattern()
+        self.symmetric = self._check_symmetry()
 
     # ------------------------------------------------------------------ state
-    @property
-    def u(self) -> np.ndarray:
-        """(n, 3) float nodal displacements (a view of the felupe field)."""
-        return self.field[0].values
-
     def checkpoint(self):
-        return self.u.copy(), self.solid.checkpoint()
+        return self.u.copy(), self.p_geo.copy()
 
     def restore(self, ck):
         self.u[:] = ck[0]
-        self.solid.restore(ck[1])
+        self.p_geo[:] = ck[1]
+
+    def advance(self, du: np.ndarray) -> None:
+        """u += du, with the cell pressures updated by the linearised volume change
+        p = K ((v + g . du) / V - 1), v and g from the last evaluation (which must have been
+        made at the current u: the Newton loop evaluates, solves, then advances)."""
+        du = np.asarray(du).reshape(-1, 3)
+        dv = np.einsum("hk,hk->h", self._g, du[self.conn].reshape(len(self.conn), 24))
+        self.u += du
+        self.p_geo[:] = self.bulk * ((self._v + dv) / self.Vcell - 1.0)
+
+    def set_displacement(self, u: np.ndarray) -> None:
+        """Set u, with consistent cell pressures p = K (v(u) / V - 1) (an equilibrium state,
+        or the rest state)."""
+        self.u[:] = u
+        r = np.zeros(self.ndof)
+        solid.assemble_residual(self.conn, self.dNdX, self.dV, self.u, self.mu, self.bulk, r, self._v, self._g)
+        self.p_geo[:] = self.bulk * (self._v / self.Vcell - 1.0)
 
     # ------------------------------------------------------------------ assembly
-    def _positions(self, K: sp.csr_matrix, dofs: np.ndarray) -> np.ndarray:
-        """Positions in K.data of the (e, k, k) element entries (all inside the hex pattern:
-        trusses join nodes of one hex, pressure faces are hex faces)."""
-        keys = self._keys
+    def _positions(self, dofs: np.ndarray) -> np.ndarray:
+        """Positions in the CSR data of the (e, k, k) element entries, row-major per element."""
         k = dofs.shape[1]
         q = (np.repeat(dofs, k, axis=1).astype(np.int64) * self.ndof + np.tile(dofs, (1, k))).ravel()
         if q.size == 0:
-            return q
-        pos = np.searchsorted(keys, q)
-        if not np.array_equal(keys[np.minimum(pos, len(keys) - 1)], q):
+            return q.reshape(len(dofs), k * k)
+        pos = np.searchsorted(self._keys, q)
+        if not np.array_equal(self._keys[np.minimum(pos, len(self._keys) - 1)], q):
             raise RuntimeError("element entry outside the solid's sparsity pattern")
-        return pos
+        return pos.reshape(len(dofs), k * k)
 
-    def _pattern(self, K: sp.csr_matrix):
-        K.sort_indices()
-        rows = np.repeat(np.arange(self.ndof), np.diff(K.indptr))
-        self._keys = rows.astype(np.int64) * self.ndof + K.indices
-        self._nnz = K.nnz
-        self._pos_truss = self._positions(K, self.truss_dofs)
-        self._pos_faces = [self._positions(K, d) for d in self.face_dofs]
-        fixed = np.ones(self.ndof, bool)
-        fixed[self.active] = False
-        self._fixed = fixed
-        self._bc_offdiag = (fixed[rows] | fixed[K.indices]) & (rows != K.indices)
-        self._bc_diag = fixed[rows] & (rows == K.indices)
+    def _pattern(self):
+        """The fixed CSR pattern of the hexahedra (trusses join nodes of one hex, pressure
+        faces are hex faces, so they fall inside it) and the scatter positions."""
+        hd = _dofs(self.conn)
+        rows, cols = np.repeat(hd, 24, axis=1).ravel(), np.tile(hd, (1, 24)).ravel()
+        keys = np.unique(rows.astype(np.int64) * self.ndof + cols)
+        r, c = keys // self.ndof, keys % self.ndof
+        self._keys = keys
+        self._indptr = np.concatenate([[0], np.cumsum(np.bincount(r, minlength=self.ndof))]).astype(np.int32)
+        self._indices = c.astype(np.int32)
+        self._nnz = len(keys)
+        self._pos_hex = self._positions(hd)
+        self._pos_truss = self._positions(self.truss_dofs).ravel()
+        self._pos_faces = [self._positions(d).ravel() for d in self.face_dofs]
+        fixed = self._fixed
+        self._bc_offdiag = (fixed[r] | fixed[c]) & (r != c)
+        self._bc_diag = fixed[r] & (r == c)
+        self._upper = c >= r  # the upper triangle, in CSR order (for symmetric factorisation)
+
+    def _check_symmetry(self) -> bool:
+        """Whether the tangent on the free dofs is symmetric: evaluated once at a smooth,
+        non-trivial trial deformation with unit pressure in every chamber."""
+        X = self.mesh.points
+        self.u[:] = 1e-3 * np.sin(X / max(self.size_mm, 1e-9) * 3.0) * (X[:, 2:3] - X[:, 2].min())
+        _, K, _ = self.residual_tangent(np.full(self.mesh.n_chambers, 1e-3), 1.0)
+        self.set_displacement(0.0)
+        A = K[self.active][:, self.active]
+        return bool(abs(A - A.T).max() <= 1e-10 * abs(A).max())
 
     def pressure_loads(self, x: np.ndarray):
         """Per chamber: (load vector per unit pressure (ndof,), element derivatives (f, 12, 12))."""
@@ -132,35 +159,44 @@ class Model:
             out.append((np.bincount(dofs.ravel(), fe.ravel(), minlength=self.ndof), Ke))
         return out
 
-    def residual_tangent(self, p_mpa: np.ndarray, gscale: float):
-        """Residual r = f_int - f_ext and tangent K = dr/du at the current state.
+    def residual(self, p_mpa: np.ndarray, gscale: float, tangent: bool = True):
+        """Residual r = f_int - f_ext and (``tangent``) K = dr/du at the current state.
 
         p_mpa : (N,) chamber pressures in MPa; gscale: gravity load factor. The clamped dofs
         are eliminated by identity rows/columns (r = 0 there), so K keeps one fixed pattern.
-        Returns r (ndof,), K (ndof, ndof) CSR, and the unit-pressure loads (list of (ndof,)).
+        Returns r (ndof,), K (ndof, ndof) CSR or None, and the unit-pressure loads (list of
+        (ndof,)). A non-finite r means some cell inverted (J <= 0): the caller cuts back.
         """
         X = self.mesh.points
         x = X + self.u
-        # felupe's threaded assembly (parallel=True) measured slower here (65 vs 45 ms per
-        # evaluation on the paper mesh, 2 cores): numpy's BLAS threads already share it
-        r = np.asarray(self.solid.assemble.vector(self.field).toarray()).ravel()
-        K = self.solid.assemble.matrix().tocsr()
-        if getattr(self, "_nnz", None) != K.nnz:
-            self._pattern(K)
-        K.sort_indices()
-        data = K.data
+        r = np.zeros(self.ndof)
+        data = np.zeros(self._nnz) if tangent else None
+        if tangent:
+            solid.assemble_residual_tangent(self.conn, self.dNdX, self.dV, self.u, self.mu, self.bulk,
+                                            self.p_geo, self._pos_hex, r, data, self._v, self._g)
+        else:
+            solid.assemble_residual(self.conn, self.dNdX, self.dV, self.u, self.mu, self.bulk, r, self._v, self._g)
         if len(self.mesh.trusses):
             rt, Kt = kernels.truss_force_stiffness(x[self.mesh.trusses], X[self.mesh.trusses], self.truss_EA)
             r += np.bincount(self.truss_dofs.ravel(), rt.ravel(), minlength=self.ndof)
-            data += np.bincount(self._pos_truss, Kt.ravel(), minlength=len(data))
+            if tangent:
+                data += np.bincount(self._pos_truss, Kt.ravel(), minlength=self._nnz)
         loads = self.pressure_loads(x)
         for pk, (fk, Ke), pos in zip(p_mpa, loads, self._pos_faces):
             if pk != 0.0:
                 r -= pk * fk
-                data -= pk * np.bincount(pos, Ke.ravel(), minlength=len(data))
+                if tangent:
+                    data -= pk * np.bincount(pos, Ke.ravel(), minlength=self._nnz)
         r -= gscale * self.f_gravity
         r[self._fixed] = 0.0
-        data[self._bc_offdiag] = 0.0
-        data[self._bc_diag] = 1.0
+        K = None
+        if tangent:
+            data[self._bc_offdiag] = 0.0
+            data[self._bc_diag] = 1.0
+            K = sp.csr_matrix((data, self._indices, self._indptr), shape=(self.ndof, self.ndof))
+            K.has_sorted_indices = True
         return r, K, [fk for fk, _ in loads]
 
+    def residual_tangent(self, p_mpa: np.ndarray, gscale: float):
+        """``residual`` with the tangent (r, K, loads)."""
+        return self.residual(p_mpa, gscale, tangent=True)

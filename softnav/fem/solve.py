@@ -64,34 +64,46 @@ def tip_pose(model: Model, u: np.ndarray | None = None) -> TipPose:
 
 
 class Newton:
-    """Solves the model for a pressure vector, from the model's current state."""
+    """Solves the model for a pressure vector, from the model's current state.
+
+    Plain Newton-Raphson on the mixed (u, p, J_bar) system condensed to u (the cell
+    pressures follow the linearised volume change, ``Model.advance``), one symmetric
+    factorisation per iteration. Measured and rejected: reusing a factorisation for
+    several residual-only iterations ("modified Newton"). The robot's lowest stiffness
+    (the cantilever bending pair, ~2e-6 N/mm per unit mode, halved by gravity: the
+    120 mm robot is at half its self-weight buckling length) changes by a large relative
+    amount between iterates, so chord steps from a stale tangent overshoot along it; on
+    the paper grid near 0 kPa they needed 25-27 iterations per point against 3-5.
+    """
 
     def __init__(self, model: Model, backend: str | None = None):
         self.model = model
         self.backend = backend
         self.timing = {"assembly_s": 0.0, "factorisation_s": 0.0, "solve_s": 0.0}
+        self.counts = {"assemblies": 0, "factorisations": 0}
         self.p_kpa = np.zeros(model.mesh.n_chambers)  # load state of the current solution
         self.gscale = 0.0
-        self.linear = DirectSolver(backend)
+        self.linear = DirectSolver(backend, symmetric=model.symmetric)
 
-    def _iterate(self, p_mpa, gscale, un0: float = np.inf):
+    def _iterate(self, p_mpa, gscale):
         """Newton iterations at a fixed load. Convergence is checked on the residual of the
         updated state, so the tangent assembled there is the converged tangent (kept in
         ``self.converged_system`` for the sensitivities). A diverging iterate (J <= 0 in
         some cell) is detected as a non-finite residual and cut back by the caller, so
         numpy's floating-point warnings are silenced here."""
         with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
-            return self._iterate_raw(p_mpa, gscale, un0)
+            return self._iterate_raw(p_mpa, gscale)
 
-    def _iterate_raw(self, p_mpa, gscale, un0):
+    def _iterate_raw(self, p_mpa, gscale):
         m, s = self.model, self.model.solver
         fext = np.linalg.norm(np.asarray(p_mpa)) + gscale
-        un = un0
+        un = np.inf
         for it in range(s.max_newton + 1):
             t0 = time.perf_counter()
-            r, K, loads = m.residual_tangent(p_mpa, gscale)
+            r, K, loads = m.residual(p_mpa, gscale)
             t1 = time.perf_counter()
             self.timing["assembly_s"] += t1 - t0
+            self.counts["assemblies"] += 1
             rn = float(np.linalg.norm(r))
             if not np.isfinite(rn):
                 return False, it, rn
@@ -101,6 +113,7 @@ class Newton:
             if it == s.max_newton:
                 return False, it, rn
             self.linear.factorize(K)
+            self.counts["factorisations"] += 1
             t2 = time.perf_counter()
             du = -self.linear.solve(r)
             t3 = time.perf_counter()
@@ -109,7 +122,7 @@ class Newton:
             un = float(np.linalg.norm(du))
             if not np.isfinite(un) or un > 1e3 * m.size_mm:
                 return False, it + 1, rn
-            m.u.ravel()[:] += du
+            m.advance(du)
         return False, s.max_newton, rn
 
     def solve(self, p_kpa, increments: int | None = None, with_sensitivity: bool = False) -> SolveResult:
@@ -151,6 +164,7 @@ class Newton:
         )
         if with_sensitivity:
             res.dpos_du, res.daxis_du = self.sensitivity()
+        res.timing = dict(self.timing, **self.counts)
         res.seconds = time.perf_counter() - t0
         return res
 
@@ -165,10 +179,13 @@ class Newton:
         """
         m = self.model
         K, loads = self.converged_system
+        t0 = time.perf_counter()
         self.linear.factorize(K)
+        self.counts["factorisations"] += 1
         F = np.column_stack(loads)
         F[m._fixed] = 0.0
         dU = self.linear.solve(F) * 1e-3  # (ndof, N) per kPa
+        self.timing["factorisation_s"] += time.perf_counter() - t0
         N = F.shape[1]
         dpos, dax = np.zeros((3, N)), np.zeros((3, N))
         h = 1e-3
@@ -182,10 +199,8 @@ class Newton:
 
 
 def reset_to_rest(model: Model) -> None:
-    """Undeformed state: zero displacement and fresh internal (P0) fields of the solid."""
-    model.u[:] = 0.0
-    model.solid.results.state = type(model.solid.results.state)(model.field)
-    model.solid.results.kinematics = model.solid._extract(model.field)
+    """Undeformed state (zero displacement and cell pressures)."""
+    model.set_displacement(0.0)
 
 
 def solve_from_rest(model: Model, p_kpa, increments: int | None = None, with_sensitivity=False) -> SolveResult:

@@ -16,7 +16,7 @@ from softnav.errors import InputError
 
 RESULT_KEYS = ("tip_position_mm", "tip_axis", "tip_rotation", "bending_deg", "steering_deg",
                "dpos_du", "daxis_du", "chamber_volume_mm3")
-STATE_KEYS = ("u", "state_u", "state_p", "state_J", "dU", "pressure_kpa")
+STATE_KEYS = ("u", "dU", "pressure_kpa")  # the model's state is its displacement alone
 
 
 class Journal:

@@ -42,18 +42,8 @@ def _model(config_json: str):
     return hit
 
 
-def _capture(model) -> dict:
-    """The solid's internal P0 fields (felupe's state: last displacement, p, J per cell);
-    plain arrays, light to pickle and to store (felupe's own checkpoint holds the field)."""
-    st = model.solid.results.state
-    return {"state_u": st.u.copy(), "state_p": st.p.copy(), "state_J": st.J.copy()}
-
-
 def _restore(model, start: dict) -> None:
-    model.u[:] = start["u"]
-    st = model.solid.results.state
-    st.u[:], st.p[:], st.J[:] = start["state_u"], start["state_p"], start["state_J"]
-    model.solid.results.kinematics = st.F = model.field.extract(out=model.solid.results.kinematics)
+    model.set_displacement(start["u"])
 
 
 def _predict(model, start, prev, p) -> None:
@@ -63,7 +53,7 @@ def _predict(model, start, prev, p) -> None:
     is small against the first-order one."""
     p0 = np.asarray(start["pressure_kpa"], float)
     dp = p - p0
-    model.u.ravel()[:] += start["dU"] @ dp
+    step = start["dU"] @ dp
     if prev is not None and prev.get("dU") is not None:
         d0 = p0 - np.asarray(prev["pressure_kpa"], float)
         h, hp = float(np.linalg.norm(d0)), float(np.linalg.norm(dp))
@@ -75,7 +65,8 @@ def _predict(model, start, prev, p) -> None:
             # measured: on the paper grid (1.8 kPa steps) it saves 1 of 5 iterations; on
             # the ci grid (14 kPa steps) it costs up to 10x more, hence both conditions
             if h <= FINE_STEP_KPA and np.linalg.norm(second) < 0.1 * np.linalg.norm(start["dU"] @ dp):
-                model.u.ravel()[:] += second
+                step = step + second
+    model.advance(step)  # linearised pressure update along the predictor, as a Newton step
 
 
 def _attempt(model, cfg, newton, p, start, prev=None, increments=None, predictor=True):
@@ -107,7 +98,7 @@ def _result(model, res, index, p, task, attempts, label, t0) -> dict:
             bending_deg=pose.bending_deg, steering_deg=pose.steering_deg,
             dpos_du=res.dpos_du, daxis_du=res.daxis_du,
             chamber_volume_mm3=np.array([chamber_volume(x[f]) for f in model.mesh.pressure_faces]),
-            state={"pressure_kpa": p.copy(), "u": model.u.copy(), **_capture(model)},
+            state={"pressure_kpa": p.copy(), "u": model.u.copy()},
         )
         if task.get("store_displacement"):
             out["displacement_mm"] = model.u.astype(np.float32)

@@ -1,0 +1,167 @@
+"""The same robot model assembled with felupe: the reference implementation.
+
+``FelupeModel`` is the model softnav used before its own solid kernel: felupe's
+``SolidBodyNearlyIncompressible`` (Q1/P0, NeoHooke(mu), bulk K) for the solid, with the
+same truss, follower-pressure and gravity terms as :class:`softnav.fem.model.Model`. It
+offers the same interface to :class:`softnav.fem.solve.Newton`, so the two can be solved
+side by side: the verification tests check that both give the same equilibria, and the
+sweep benchmark times the plain from-rest loop with it (felupe assembly + SciPy SuperLU,
+the loop a user of the library would write first). Not used by the pipeline.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+
+from softnav.config import Robot, Solver
+from softnav.fem import kernels
+from softnav.mesh.build import Mesh
+
+
+def _dofs(conn: np.ndarray) -> np.ndarray:
+    """(e, k) node ids -> (e, 3k) dof ids (point-major, as felupe)."""
+    return (3 * conn[:, :, None] + np.arange(3)).reshape(len(conn), 3 * conn.shape[1])
+
+
+@dataclass
+class FelupeModel:
+    """The model with felupe's solid; numerics of the other terms live in kernels."""
+
+    mesh: Mesh
+    robot: Robot
+    solver: Solver
+    field: object
+    solid: object
+
+    @classmethod
+    def build(cls, mesh: Mesh, robot: Robot, solver: Solver, fixed_dofs: np.ndarray | None = None) -> "FelupeModel":
+        """``fixed_dofs`` (ndof,) bool overrides the default clamp (all dofs of the base nodes)."""
+        import felupe as fem
+
+        fmesh = fem.Mesh(mesh.points.copy(), mesh.hexes.copy(), "hexahedron")
+        region = fem.RegionHexahedron(fmesh)
+        field = fem.FieldContainer([fem.Field(region, dim=3)])
+        m = robot.material
+        solid = fem.SolidBodyNearlyIncompressible(
+            fem.NeoHooke(mu=m.shear_modulus_mpa), field, bulk=m.bulk_modulus_mpa
+        )
+        model = cls(mesh, robot, solver, field, solid)
+        model._prepare(fixed_dofs)
+        model.symmetric = False  # the plain loop: non-symmetric solver, as a first user would
+        return model
+
+    def _prepare(self, fixed_dofs=None):
+        mesh, m, w = self.mesh, self.robot.material, self.robot.wrapping
+        self.ndof = 3 * len(mesh.points)
+        self.size_mm = float(np.ptp(mesh.points, axis=0).max())
+        if fixed_dofs is None:
+            fixed = np.zeros(self.ndof, bool)
+            fixed[_dofs(mesh.base_nodes[:, None]).ravel()] = True
+        else:
+            fixed = np.asarray(fixed_dofs, bool)
+        self.active = np.flatnonzero(~fixed)
+        self.truss_dofs = _dofs(mesh.trusses)
+        self.truss_EA = w.fibre_modulus_mpa * mesh.truss_area_mm2
+        self.face_dofs = [_dofs(f) for f in mesh.pressure_faces]
+        g = np.asarray(self.solver.gravity_direction, float)
+        g = g / np.linalg.norm(g) if np.linalg.norm(g) > 0 else g
+        rho_g = m.density_kg_m3 * self.solver.gravity_m_s2 * 1e-9  # N/mm^3
+        fe = kernels.hex_body_force(mesh.points[mesh.hexes], rho_g * g)
+        self.f_gravity = np.bincount(_dofs(mesh.hexes).ravel(), fe.ravel(), minlength=self.ndof)
+
+    # ------------------------------------------------------------------ state
+    @property
+    def u(self) -> np.ndarray:
+        """(n, 3) float nodal displacements (a view of the felupe field)."""
+        return self.field[0].values
+
+    def checkpoint(self):
+        return self.u.copy(), self.solid.checkpoint()
+
+    def restore(self, ck):
+        self.u[:] = ck[0]
+        self.solid.restore(ck[1])
+
+    def advance(self, du):
+        """u += du; felupe updates its dual fields from the change at the next evaluation."""
+        self.u.ravel()[:] += du
+
+    def set_displacement(self, u):
+        """Set u with fresh dual fields (J_bar = v/V, p = K (J_bar - 1))."""
+        self.u[:] = u
+        self.solid.results.state = type(self.solid.results.state)(self.field)
+        self.solid.results.kinematics = self.solid._extract(self.field)
+
+    # ------------------------------------------------------------------ assembly
+    def _positions(self, K: sp.csr_matrix, dofs: np.ndarray) -> np.ndarray:
+        """Positions in K.data of the (e, k, k) element entries (all inside the hex pattern:
+        trusses join nodes of one hex, pressure faces are hex faces)."""
+        keys = self._keys
+        k = dofs.shape[1]
+        q = (np.repeat(dofs, k, axis=1).astype(np.int64) * self.ndof + np.tile(dofs, (1, k))).ravel()
+        if q.size == 0:
+            return q
+        pos = np.searchsorted(keys, q)
+        if not np.array_equal(keys[np.minimum(pos, len(keys) - 1)], q):
+            raise RuntimeError("element entry outside the solid's sparsity pattern")
+        return pos
+
+    def _pattern(self, K: sp.csr_matrix):
+        K.sort_indices()
+        rows = np.repeat(np.arange(self.ndof), np.diff(K.indptr))
+        self._keys = rows.astype(np.int64) * self.ndof + K.indices
+        self._nnz = K.nnz
+        self._pos_truss = self._positions(K, self.truss_dofs)
+        self._pos_faces = [self._positions(K, d) for d in self.face_dofs]
+        fixed = np.ones(self.ndof, bool)
+        fixed[self.active] = False
+        self._fixed = fixed
+        self._bc_offdiag = (fixed[rows] | fixed[K.indices]) & (rows != K.indices)
+        self._bc_diag = fixed[rows] & (rows == K.indices)
+
+    def pressure_loads(self, x: np.ndarray):
+        """Per chamber: (load vector per unit pressure (ndof,), element derivatives (f, 12, 12))."""
+        out = []
+        for faces, dofs in zip(self.mesh.pressure_faces, self.face_dofs):
+            fe, Ke = kernels.follower_pressure(x[faces])
+            out.append((np.bincount(dofs.ravel(), fe.ravel(), minlength=self.ndof), Ke))
+        return out
+
+    def residual(self, p_mpa: np.ndarray, gscale: float, tangent: bool = True):
+        return self.residual_tangent(p_mpa, gscale)
+
+    def residual_tangent(self, p_mpa: np.ndarray, gscale: float):
+        """Residual r = f_int - f_ext and tangent K = dr/du at the current state.
+
+        p_mpa : (N,) chamber pressures in MPa; gscale: gravity load factor. The clamped dofs
+        are eliminated by identity rows/columns (r = 0 there), so K keeps one fixed pattern.
+        Returns r (ndof,), K (ndof, ndof) CSR, and the unit-pressure loads (list of (ndof,)).
+        """
+        X = self.mesh.points
+        x = X + self.u
+        # felupe's threaded assembly (parallel=True) measured slower here (65 vs 45 ms per
+        # evaluation on the paper mesh, 2 cores): numpy's BLAS threads already share it
+        r = np.asarray(self.solid.assemble.vector(self.field).toarray()).ravel()
+        K = self.solid.assemble.matrix().tocsr()
+        if getattr(self, "_nnz", None) != K.nnz:
+            self._pattern(K)
+        K.sort_indices()
+        data = K.data
+        if len(self.mesh.trusses):
+            rt, Kt = kernels.truss_force_stiffness(x[self.mesh.trusses], X[self.mesh.trusses], self.truss_EA)
+            r += np.bincount(self.truss_dofs.ravel(), rt.ravel(), minlength=self.ndof)
+            data += np.bincount(self._pos_truss, Kt.ravel(), minlength=len(data))
+        loads = self.pressure_loads(x)
+        for pk, (fk, Ke), pos in zip(p_mpa, loads, self._pos_faces):
+            if pk != 0.0:
+                r -= pk * fk
+                data -= pk * np.bincount(pos, Ke.ravel(), minlength=len(data))
+        r -= gscale * self.f_gravity
+        r[self._fixed] = 0.0
+        data[self._bc_offdiag] = 0.0
+        data[self._bc_diag] = 1.0
+        return r, K, [fk for fk, _ in loads]
+

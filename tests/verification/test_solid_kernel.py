@@ -1,0 +1,150 @@
+"""softnav's Q1/P0 Neo-Hooke hexahedron against independent references.
+
+* the numpy reference kernel against finite differences of its own energy and residual
+  (residual = gradient, tangent = Hessian of the reduced potential);
+* the compiled (numba) kernels against the numpy reference;
+* the assembled solid against felupe's SolidBodyNearlyIncompressible at the same state
+  (a second implementation of the same element);
+* whole-robot equilibria and sensitivities against the felupe-assembled model.
+"""
+
+from __future__ import annotations
+
+import felupe as fem
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+from softnav.fem import solid
+from softnav.fem.felupe_model import FelupeModel
+from softnav.fem.model import Model, _dofs
+from softnav.fem.solve import solve_from_rest
+from softnav.mesh.build import build_mesh
+
+MU, BULK = 0.038, 19.0  # the robots' silicone (configs/ci.yaml, configs/paper.yaml)
+
+
+@pytest.fixture(scope="module")
+def mesh(ci_config):
+    m = ci_config.robot.material
+    assert (m.shear_modulus_mpa, m.bulk_modulus_mpa) == (MU, BULK)
+    return build_mesh(ci_config.robot)
+
+
+def _state(mesh, scale=0.05, seed=0):
+    """A smooth bend plus noise: finite strains, no inverted cell."""
+    X = mesh.points
+    rng = np.random.default_rng(seed)
+    z = X[:, 2] / X[:, 2].max()
+    u = np.stack([8.0 * z**2, -3.0 * z**2, 1.5 * z], axis=1) + rng.normal(size=X.shape) * scale
+    return u
+
+
+def test_reference_kernel_is_gradient_and_hessian_of_its_energy(mesh):
+    conn = mesh.hexes[:40]
+    dN, dV = solid.hex_gradients(mesh.points[conn])
+    u = _state(mesh)[conn]
+    r, K, _ = solid.q1p0_neo_hooke(dN, dV, u, MU, BULK)
+    rng = np.random.default_rng(1)
+    d = rng.normal(size=u.shape) * 1e-6
+    rp, _, Ep = solid.q1p0_neo_hooke(dN, dV, u + d, MU, BULK)
+    rm, _, Em = solid.q1p0_neo_hooke(dN, dV, u - d, MU, BULK)
+    dE = (Ep - Em) / 2
+    assert abs(dE - np.sum(r * d.reshape(len(conn), 24))) < 1e-7 * abs(dE)
+    Kd = np.einsum("eij,ej->ei", K, d.reshape(len(conn), 24))
+    assert np.abs((rp - rm) / 2 - Kd).max() < 1e-6 * np.abs(Kd).max()
+    assert np.abs(K - K.transpose(0, 2, 1)).max() < 1e-10 * np.abs(K).max()
+
+
+def test_rest_state_is_stress_free_and_rigid_rotation_too(mesh):
+    conn = mesh.hexes
+    dN, dV = solid.hex_gradients(mesh.points[conn])
+    X = mesh.points[conn]
+    th = 0.7
+    R = np.array([[np.cos(th), -np.sin(th), 0], [np.sin(th), np.cos(th), 0], [0, 0, 1]])
+    for u in (np.zeros_like(X), X @ R.T - X):
+        r, _, E = solid.q1p0_neo_hooke(dN, dV, u, MU, BULK, tangent=False)
+        assert np.abs(r).max() < 1e-12 and abs(E) < 1e-10
+
+
+def test_compiled_kernels_equal_the_reference(mesh, ci_config):
+    m = Model.build(mesh, ci_config.robot, ci_config.solver)
+    u = _state(mesh)
+    rng = np.random.default_rng(2)
+    p_geo = rng.normal(size=len(m.conn)) * 0.01  # any cell pressures in the geometric term
+    r, data = np.zeros(m.ndof), np.zeros(m._nnz)
+    v, g = np.zeros(len(m.conn)), np.zeros((len(m.conn), 24))
+    solid.assemble_residual_tangent(m.conn, m.dNdX, m.dV, u, MU, BULK, p_geo, m._pos_hex, r, data, v, g)
+    re, Ke, _ = solid.q1p0_neo_hooke(m.dNdX, m.dV, u[m.conn], MU, BULK, p_geo=p_geo)
+    hd = _dofs(m.conn)
+    r_ref = np.bincount(hd.ravel(), re.ravel(), minlength=m.ndof)
+    d_ref = np.bincount(m._pos_hex.ravel(), Ke.ravel(), minlength=m._nnz)
+    assert np.abs(r - r_ref).max() < 1e-12 * np.abs(r_ref).max()
+    assert np.abs(data - d_ref).max() < 1e-12 * np.abs(d_ref).max()
+    r2 = np.zeros(m.ndof)
+    solid.assemble_residual(m.conn, m.dNdX, m.dV, u, MU, BULK, r2, v, g)
+    assert np.abs(r2 - r_ref).max() < 1e-12 * np.abs(r_ref).max()
+    # volumes and volume gradients: v = int J dV, g = dv/du
+    d = rng.normal(size=u.shape) * 1e-6
+    vp, vm = np.zeros_like(v), np.zeros_like(v)
+    solid.assemble_residual(m.conn, m.dNdX, m.dV, u + d, MU, BULK, np.zeros(m.ndof), vp, np.zeros_like(g))
+    solid.assemble_residual(m.conn, m.dNdX, m.dV, u - d, MU, BULK, np.zeros(m.ndof), vm, np.zeros_like(g))
+    dv = np.einsum("hk,hk->h", g, d[m.conn].reshape(len(m.conn), 24))
+    assert np.abs((vp - vm) / 2 - dv).max() < 1e-6 * np.abs(dv).max()
+
+
+def test_solid_equals_felupe_nearly_incompressible(mesh, ci_config):
+    """Same state, felupe's dual fields consistent (J_bar = v/V, p = K (J_bar - 1)): the
+    assembled residual and tangent of both implementations agree."""
+    u = _state(mesh)
+    fm = fem.Mesh(mesh.points.copy(), mesh.hexes.copy(), "hexahedron")
+    field = fem.FieldContainer([fem.Field(fem.RegionHexahedron(fm), dim=3)])
+    field[0].values[:] = u
+    body = fem.SolidBodyNearlyIncompressible(fem.NeoHooke(mu=MU), field, bulk=BULK)  # state from u
+    r_ref = np.asarray(body.assemble.vector(field).toarray()).ravel()
+    K_ref = body.assemble.matrix().tocsr()
+
+    m = Model.build(mesh, ci_config.robot, ci_config.solver)
+    r, data = np.zeros(m.ndof), np.zeros(m._nnz)
+    v, g = np.zeros(len(m.conn)), np.zeros((len(m.conn), 24))
+    solid.assemble_residual(m.conn, m.dNdX, m.dV, u, MU, BULK, r, v, g)
+    p = BULK * (v / m.Vcell - 1.0)
+    assert np.abs(p - body.results.state.p).max() < 1e-12 * max(np.abs(p).max(), 1e-30)
+    solid.assemble_residual_tangent(m.conn, m.dNdX, m.dV, u, MU, BULK, p, m._pos_hex, r * 0, data, v, g)
+    K = sp.csr_matrix((data, m._indices, m._indptr), shape=K_ref.shape)
+    assert np.abs(r - r_ref).max() < 1e-10 * np.abs(r_ref).max()
+    assert abs(K - K_ref).max() < 1e-10 * abs(K_ref).max()
+
+
+def test_robot_tangent_is_symmetric_and_consistent(mesh, ci_config):
+    m = Model.build(mesh, ci_config.robot, ci_config.solver)
+    assert m.symmetric  # chamber walls end on the clamped base
+    m.set_displacement(_state(mesh, scale=0.01))
+    pm = np.array([0.03, 0.01, 0.0])
+    r0, K, _ = m.residual(pm, 1.0)
+    A = K[m.active][:, m.active]
+    assert abs(A - A.T).max() < 1e-10 * abs(A).max()
+    rng = np.random.default_rng(4)
+    d = rng.normal(size=m.ndof) * 1e-6
+    d[m._fixed] = 0.0
+    u0 = m.u.copy()
+    m.u[:] = u0 + d.reshape(-1, 3)
+    rp = m.residual(pm, 1.0, tangent=False)[0]
+    m.u[:] = u0 - d.reshape(-1, 3)
+    rm = m.residual(pm, 1.0, tangent=False)[0]
+    assert np.abs((rp - rm) / 2 - K @ d).max() < 1e-6 * np.abs(K @ d).max()
+
+
+def test_robot_equilibrium_equals_felupe_model(mesh, ci_config):
+    """Whole robot (trusses, follower pressure, gravity), from rest: tip pose and exact
+    sensitivities agree with the felupe-assembled model."""
+    out = []
+    for cls in (Model, FelupeModel):
+        model = cls.build(mesh, ci_config.robot, ci_config.solver)
+        res = solve_from_rest(model, [30.0, 10.0, 0.0], with_sensitivity=True)
+        assert res.converged
+        out.append(res)
+    a, b = out
+    assert np.abs(a.pose.position_mm - b.pose.position_mm).max() < 1e-4
+    assert np.abs(a.pose.axis - b.pose.axis).max() < 1e-6
+    assert np.abs(a.dpos_du - b.dpos_du).max() < 1e-4 * np.abs(b.dpos_du).max()
