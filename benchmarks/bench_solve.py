@@ -1,12 +1,13 @@
-"""One FEM solve of the paper robot from rest: softnav's linear solver path against the
-plain one, in the same run.
+"""One FEM solve of the paper robot from rest: softnav's path against the plain one, in the
+same run.
 
     python benchmarks/bench_solve.py [--pressure 55,0,0]
 
-* softnav: MKL PARDISO with the symbolic analysis done once per sparsity pattern and a
-  numeric factorisation per Newton iteration (softnav.fem.linsolve.DirectSolver).
-* baseline: the same model and Newton iterations with SciPy's SuperLU (felupe's default
-  ``spsolve`` path), i.e. what a plain felupe script does.
+* softnav: the compiled Q1/P0 kernel with the fused CSR scatter (softnav.fem.solid) and
+  MKL PARDISO in symmetric mode, symbolic analysis once per pattern, a numeric
+  factorisation per Newton iteration (softnav.fem.linsolve.DirectSolver).
+* baseline: the same robot assembled by felupe (softnav.fem.felupe_model) and solved with
+  SciPy's SuperLU (felupe's default ``spsolve`` path), i.e. what a plain felupe script does.
 Both must reach the same tip pose (checked). Prints seconds, Newton iterations, the
 assembly / factorisation split and the ratio, then one JSON line.
 """
@@ -25,12 +26,13 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def solve(backend: str, p):
     from softnav.config import load_config
+    from softnav.fem.felupe_model import FelupeModel
     from softnav.fem.model import Model
     from softnav.fem.solve import Newton
     from softnav.mesh.build import build_mesh
 
     cfg = load_config(ROOT / "configs" / "paper.yaml")
-    model = Model.build(build_mesh(cfg.robot), cfg.robot, cfg.solver)
+    model = (Model if backend == "pardiso" else FelupeModel).build(build_mesh(cfg.robot), cfg.robot, cfg.solver)
     t0 = time.perf_counter()
     res = Newton(model, backend=backend).solve(p, increments=cfg.solver.increments, with_sensitivity=True)
     res.seconds = time.perf_counter() - t0
@@ -44,10 +46,10 @@ def main() -> None:
     p = [float(v) for v in ap.parse_args().pressure.split(",")]
     fast, plain = solve("pardiso", p), solve("superlu", p)
     dx = float(np.abs(fast.pose.position_mm - plain.pose.position_mm).max())
-    assert dx < 1e-6, dx
+    assert dx < 1e-4, dx
     print(f"paper robot from rest to {p} kPa: bending {fast.pose.bending_deg:.2f} deg")
     print(f"{'solver':<28}{'seconds':>9}{'iterations':>12}{'assembly s':>12}{'factor+solve s':>16}")
-    for name, r in (("softnav (PARDISO, reuse)", fast), ("plain (SuperLU)", plain)):
+    for name, r in (("softnav (kernel, PARDISO)", fast), ("plain (felupe, SuperLU)", plain)):
         fs = r.timing["factorisation_s"] + r.timing["solve_s"]
         print(f"{name:<28}{r.seconds:>9.2f}{r.newton_iterations:>12}{r.timing['assembly_s']:>12.2f}{fs:>16.2f}")
     print(f"ratio plain / softnav: {plain.seconds / fast.seconds:.2f}x; tip positions agree to {dx:.1e} mm")

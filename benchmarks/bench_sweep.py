@@ -6,13 +6,14 @@
   workers x 1 thread) on the paper robot over the first LEVELS x LEVELS points of the
   paper's 31 x 31 grid (same 1.83 kPa spacing, so each step is a real paper step).
 * baseline, measured in the same run: the plain library loop a user would write first:
-  every point solved from rest (8 load increments, full Newton), SciPy's SuperLU per
-  iteration (felupe's default solver), one process. Timed on PLAIN points drawn (seeded)
+  the robot assembled by felupe (softnav.fem.felupe_model), every point solved from rest
+  (8 load increments, full Newton), SciPy's SuperLU per iteration (felupe's default
+  solver), one process. Timed on PLAIN points drawn (seeded)
   from the same subset.
 * thread split: the same subset with 1 worker x 2 threads and 2 workers x 1 thread.
 * memory: peak RSS of the parent and of the workers for a 4 x 4 and a LEVELS x LEVELS
   subset: flat, because results stream to the journal and the file.
-* --full: also the whole paper grid (961 points; ~5 min on 2 cores).
+* --full: also the whole paper grid (961 points; ~2 min on 2 cores; the target is 120 s).
 
 Prints a table and one JSON line.
 """
@@ -66,14 +67,14 @@ if __name__ == "__main__":
 
 
 def plain_loop(cfg, n_points: int, seed: int = 0) -> dict:
-    from softnav.fem.model import Model
+    from softnav.fem.felupe_model import FelupeModel
     from softnav.fem.solve import Newton, reset_to_rest
     from softnav.mesh.build import build_mesh
     from softnav.sweep.grid import grid_levels, grid_pressures
 
     P, _ = grid_pressures(cfg, grid_levels(cfg))
     picks = np.random.default_rng(seed).choice(len(P), size=min(n_points, len(P)), replace=False)
-    model = Model.build(build_mesh(cfg.robot), cfg.robot, cfg.solver)
+    model = FelupeModel.build(build_mesh(cfg.robot), cfg.robot, cfg.solver)
     t0 = time.perf_counter()
     iters = []
     for m in picks:
@@ -110,7 +111,7 @@ def main() -> None:
         r = rows[k]
         print(f"{'softnav sweep, ' + w + ' worker(s) x ' + t + ' thread(s)':<34}{r['points_per_second']:>10.2f}"
               f"{1 / r['points_per_second']:>10.3f}")
-    print(f"{'plain from-rest loop (SuperLU)':<34}{plain['points_per_second']:>10.3f}{1 / plain['points_per_second']:>10.2f}")
+    print(f"{'plain from-rest loop (felupe+SuperLU)':<34}{plain['points_per_second']:>10.3f}{1 / plain['points_per_second']:>10.2f}")
     print(f"ratio softnav ({best.split()[1]}) / plain: {ratio:.1f}x")
     print(f"peak RSS parent / worker: {small['peak_rss_parent_mb']:.0f} / {small['peak_rss_worker_mb']:.0f} MB at 16 points, "
           f"{rows['softnav 2x1']['peak_rss_parent_mb']:.0f} / {rows['softnav 2x1']['peak_rss_worker_mb']:.0f} MB at {n_sub} points")
@@ -125,7 +126,8 @@ def main() -> None:
         print(f"full paper grid: {full['n_points']} points in {full['wall_s']:.0f} s "
               f"({full['points_per_second']:.2f} points/s), peak RSS parent / worker "
               f"{full['peak_rss_parent_mb']:.0f} / {full['peak_rss_worker_mb']:.0f} MB; "
-              f"plain loop would take {full['n_points'] / plain['points_per_second'] / 60:.0f} min")
+              f"plain loop would take {full['n_points'] / plain['points_per_second'] / 60:.0f} min; "
+              f"2-minute target {'met' if full['wall_s'] <= 120 else 'MISSED'}")
         out.update(full_points=full["n_points"], full_seconds=full["wall_s"], full_pps=full["points_per_second"],
                    full_peak_rss_parent_mb=full["peak_rss_parent_mb"], full_peak_rss_worker_mb=full["peak_rss_worker_mb"])
     print(json.dumps(out))

@@ -1,4 +1,5 @@
-"""Pure, vectorised element kernels written here (the solid itself comes from felupe).
+"""Pure, vectorised element kernels of the trusses, pressure and gravity (the solid is in
+softnav.fem.solid).
 
 Units: mm, N, MPa (= N/mm^2). All functions take arrays and return element vectors /
 matrices; assembly into the global system is done by :mod:`softnav.fem.model`.
@@ -52,13 +53,13 @@ def _skew(v):
     )
 
 
-def follower_pressure(x: np.ndarray):
+def follower_pressure(x: np.ndarray, tangent: bool = True):
     """Load of a unit follower pressure on bilinear quad faces and its configuration derivative.
 
     x : (f, 4, 3) float deformed face nodes, ordered so that the right-hand normal points
     out of the solid. The traction of a pressure p is t = -p n da (Nanson, deformed area).
     Returns f : (f, 12) the nodal load per unit pressure, f_a = -int N_a (x_xi x x_eta) dxi deta,
-    and Kp : (f, 12, 12) = d f / d x (not symmetric element-wise).
+    and Kp : (f, 12, 12) = d f / d x (not symmetric element-wise), or None if not ``tangent``.
     """
     f = np.zeros((len(x), 4, 3))
     K = np.zeros((len(x), 4, 3, 4, 3))
@@ -68,11 +69,13 @@ def follower_pressure(x: np.ndarray):
         b = np.einsum("b,fbi->fi", deta, x)  # x_eta
         nda = np.cross(a, b)
         f -= N[None, :, None] * nda[:, None, :]
+        if not tangent:
+            continue
         # d(a x b)/dx_c = dxi_c * (-skew(b)) + deta_c * skew(a)
         Sa, Sb = _skew(a), _skew(b)
         dn = -dxi[None, :, None, None] * Sb[:, None] + deta[None, :, None, None] * Sa[:, None]  # (f, c, i, j)
         K -= N[None, :, None, None, None] * dn.transpose(0, 2, 1, 3)[:, None]  # (f, a, i, c, j)
-    return f.reshape(len(x), 12), K.reshape(len(x), 12, 12)
+    return f.reshape(len(x), 12), (K.reshape(len(x), 12, 12) if tangent else None)
 
 
 def hex_body_force(X: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -8,8 +8,9 @@ Physics choices (and why):
   felupe's ``SolidBodyNearlyIncompressible`` and the analogue of Abaqus C3D8H used by the
   paper. A pure displacement Q1 hex locks at K/mu = 500; the mixed element does not
   (verified by the tube test against the exact incompressible solution). The element is
-  written in :mod:`softnav.fem.solid` with (p, J_bar) eliminated exactly, so residual and
-  tangent are functions of the displacement alone; it is tested against felupe's
+  written in :mod:`softnav.fem.solid` (a compiled loop fused with the CSR scatter); the
+  residual is a function of the displacement alone, the tangent's geometric term uses the
+  cell pressures ``p_geo`` carried by Newton (``advance``). It is tested against felupe's
   implementation (same residual and tangent at the same state, same equilibria).
 * Trusses: geometrically exact linear elastic bars (Biot strain), sharing the solid's nodes.
 * Chamber pressure: a follower load on the deformed chamber walls (t = -p n da) with its
@@ -151,11 +152,12 @@ class Model:
         A = K[self.active][:, self.active]
         return bool(abs(A - A.T).max() <= 1e-10 * abs(A).max())
 
-    def pressure_loads(self, x: np.ndarray):
-        """Per chamber: (load vector per unit pressure (ndof,), element derivatives (f, 12, 12))."""
+    def pressure_loads(self, x: np.ndarray, tangent=None):
+        """Per chamber: (load vector per unit pressure (ndof,), element derivatives (f, 12, 12)
+        or None). ``tangent``: per chamber, whether to compute the derivatives (default all)."""
         out = []
-        for faces, dofs in zip(self.mesh.pressure_faces, self.face_dofs):
-            fe, Ke = kernels.follower_pressure(x[faces])
+        for k, (faces, dofs) in enumerate(zip(self.mesh.pressure_faces, self.face_dofs)):
+            fe, Ke = kernels.follower_pressure(x[faces], tangent=True if tangent is None else bool(tangent[k]))
             out.append((np.bincount(dofs.ravel(), fe.ravel(), minlength=self.ndof), Ke))
         return out
 
@@ -181,7 +183,7 @@ class Model:
             r += np.bincount(self.truss_dofs.ravel(), rt.ravel(), minlength=self.ndof)
             if tangent:
                 data += np.bincount(self._pos_truss, Kt.ravel(), minlength=self._nnz)
-        loads = self.pressure_loads(x)
+        loads = self.pressure_loads(x, tangent=[tangent and pk != 0.0 for pk in p_mpa])
         for pk, (fk, Ke), pos in zip(p_mpa, loads, self._pos_faces):
             if pk != 0.0:
                 r -= pk * fk

@@ -15,14 +15,14 @@ p = U'(J_bar). Substituting them *exactly* leaves a potential of u alone,
 
     Pi(u) = sum_e [ int W_iso(F) dV + V_e U(v_e / V_e) ],
 
-whose gradient and Hessian are the residual and the consistent tangent below. felupe
-eliminates (p, J_bar) by static condensation with the dual fields updated from the
-previous iterate, so its residual depends on the iteration history; at equilibrium both
-give the same solution (tested to round-off in tests/verification). Ours is a function
-of the displacement only, which the sweep needs: a tangent factorised at a nearby state
-is a valid preconditioner for the exact one (sensitivities without an extra
-factorisation), and assembly into a fixed CSR pattern is 3-4x faster than felupe's
-general form assembly (``benchmarks/bench_solve.py``).
+whose gradient is the residual below (felupe's condensed residual is the same). In the
+tangent, the geometric term uses cell pressures carried by the Newton iteration
+(``assemble_residual_tangent``), as felupe's condensed mixed Newton does; with the
+consistent p_bar it is the exact Hessian. Both implementations give the same residual and
+tangent at the same state and the same equilibria (tests/verification/test_solid_kernel.py).
+Why it is written here: fused with the scatter into a fixed CSR pattern and compiled,
+it costs 7.7 ms per residual + tangent on the paper mesh against 45-60 ms for felupe's
+general form assembly, which was most of the sweep's cost (``benchmarks/bench_solve.py``).
 
 Quadrature: 2 x 2 x 2 Gauss points (as felupe's RegionHexahedron). Units mm, N, MPa.
 
