@@ -141,13 +141,14 @@ class Solver(_Model):
     increments: PosInt = 8
     max_increments: PosInt = 256
     max_newton: PosInt = 25
-    # Convergence: |r| < tol_force * max(1, |f_ext| * 1e3) N and |du| < tol_displacement_mm
-    # (norm over all 4629 dofs of the paper mesh). Newton converges quadratically here:
-    # measured on the paper robot, corrections of 1.5e-4 and 3.6e-4 mm were followed by
-    # 1.9e-8 and 6.4e-7 mm, so stopping at |du| < 1e-3 mm leaves an error of ~1e-5 mm,
-    # a thousandth of the 0.01 mm the lookup table needs.
+    # Convergence (softnav.fem.solve.Newton): at the state u_n, |r| < tol_force * max(1,
+    # |f_ext| * 1e3) N and the Newton correction |du_n| < tol_displacement_mm (norm over
+    # all 4629 dofs of the paper mesh); du_n is then applied, so the remaining error is
+    # ~C |du_n|^2. Measured on the paper grid: corrections of 1.35e-3 and 2.15e-3 mm were
+    # followed by 1.3e-6 and 3.9e-6 mm (C ~ 0.8 /mm; up to ~5 /mm from rest), so 3e-3 mm
+    # leaves <= ~5e-5 mm, a two-hundredth of the 0.01 mm the lookup table needs.
     tol_force: Positive = 1e-6
-    tol_displacement_mm: Positive = 1e-3
+    tol_displacement_mm: Positive = 3e-3
 
 
 class Sweep(_Model):

@@ -29,7 +29,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from softnav.config import Robot, Solver
-from softnav.fem import kernels, solid
+from softnav.fem import compiled, kernels, solid
 from softnav.mesh.build import Mesh
 
 
@@ -135,8 +135,11 @@ class Model:
         self._indices = c.astype(np.int32)
         self._nnz = len(keys)
         self._pos_hex = self._positions(hd)
-        self._pos_truss = self._positions(self.truss_dofs).ravel()
-        self._pos_faces = [self._positions(d).ravel() for d in self.face_dofs]
+        self._pos_truss = self._positions(self.truss_dofs)
+        self._pos_faces = [self._positions(d) for d in self.face_dofs]
+        self._lines = np.ascontiguousarray(self.mesh.trusses, dtype=np.int64).reshape(-1, 2)
+        self._faces = [np.ascontiguousarray(f, dtype=np.int64) for f in self.mesh.pressure_faces]
+        self._no_pos = np.zeros((0, 144), np.int64)
         fixed = self._fixed
         self._bc_offdiag = (fixed[r] | fixed[c]) & (r != c)
         self._bc_diag = fixed[r] & (r == c)
@@ -170,7 +173,6 @@ class Model:
         (ndof,)). A non-finite r means some cell inverted (J <= 0): the caller cuts back.
         """
         X = self.mesh.points
-        x = X + self.u
         r = np.zeros(self.ndof)
         data = np.zeros(self._nnz) if tangent else None
         if tangent:
@@ -178,17 +180,18 @@ class Model:
                                             self.p_geo, self._pos_hex, r, data, self._v, self._g)
         else:
             solid.assemble_residual(self.conn, self.dNdX, self.dV, self.u, self.mu, self.bulk, r, self._v, self._g)
-        if len(self.mesh.trusses):
-            rt, Kt = kernels.truss_force_stiffness(x[self.mesh.trusses], X[self.mesh.trusses], self.truss_EA)
-            r += np.bincount(self.truss_dofs.ravel(), rt.ravel(), minlength=self.ndof)
-            if tangent:
-                data += np.bincount(self._pos_truss, Kt.ravel(), minlength=self._nnz)
-        loads = self.pressure_loads(x, tangent=[tangent and pk != 0.0 for pk in p_mpa])
-        for pk, (fk, Ke), pos in zip(p_mpa, loads, self._pos_faces):
+        sink = data if tangent else np.zeros(0)
+        if len(self._lines):
+            compiled.assemble_trusses(self.u, X, self._lines, self.truss_EA, self._pos_truss, r, sink, tangent)
+        loads = []
+        for pk, faces, pos in zip(p_mpa, self._faces, self._pos_faces):
+            fk = np.zeros(self.ndof)
+            pk = float(pk)
+            compiled.assemble_pressure(self.u, X, faces, pk, pos if (tangent and pk != 0.0) else self._no_pos,
+                                       fk, sink)
             if pk != 0.0:
                 r -= pk * fk
-                if tangent:
-                    data -= pk * np.bincount(pos, Ke.ravel(), minlength=self._nnz)
+            loads.append(fk)
         r -= gscale * self.f_gravity
         r[self._fixed] = 0.0
         K = None
@@ -197,7 +200,7 @@ class Model:
             data[self._bc_diag] = 1.0
             K = sp.csr_matrix((data, self._indices, self._indptr), shape=(self.ndof, self.ndof))
             K.has_sorted_indices = True
-        return r, K, [fk for fk, _ in loads]
+        return r, K, loads
 
     def residual_tangent(self, p_mpa: np.ndarray, gscale: float):
         """``residual`` with the tangent (r, K, loads)."""

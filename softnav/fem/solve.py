@@ -1,11 +1,12 @@
 """Quasi-static Newton-Raphson with load increments, automatic cut-back, tip pose and
 exact pose sensitivities.
 
-Convergence (tolerances in ``Solver``): an increment converges when the residual norm on
-the free dofs is below ``tol_force`` (N) times max(1, |f_ext|) AND the last Newton
-correction is below ``tol_displacement_mm``. With the defaults (1e-6, 1e-3 mm) the tip
-position is converged far below the 0.01 mm the sweep needs (quadratic convergence: the
-correction after a ~3e-4 mm one is ~6e-7 mm; see ``softnav.config.Solver``). A diverging or stalling
+Convergence (tolerances in ``Solver``): an increment converges when, at the current
+state, the residual norm on the free dofs is below ``tol_force`` (N) times max(1, |f_ext|)
+AND the Newton correction computed there is below ``tol_displacement_mm``; that last
+correction is applied, so with quadratic convergence the remaining error is ~C |du|^2
+(measured C ~ 0.8-5 /mm: <= ~5e-5 mm with the default 3e-3 mm, far below the 0.01 mm the
+sweep needs; see ``softnav.config.Solver``). A diverging or stalling
 increment is undone and halved; a point that still fails is returned with
 ``converged=False`` and its residual, never as a result.
 """
@@ -86,19 +87,23 @@ class Newton:
         self.linear = DirectSolver(backend, symmetric=model.symmetric)
 
     def _iterate(self, p_mpa, gscale):
-        """Newton iterations at a fixed load. Convergence is checked on the residual of the
-        updated state, so the tangent assembled there is the converged tangent (kept in
-        ``self.converged_system`` for the sensitivities). A diverging iterate (J <= 0 in
-        some cell) is detected as a non-finite residual and cut back by the caller, so
-        numpy's floating-point warnings are silenced here."""
+        """Newton iterations at a fixed load. A diverging iterate (J <= 0 in some cell) is
+        detected as a non-finite residual and cut back by the caller, so numpy's
+        floating-point warnings are silenced here."""
         with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
             return self._iterate_raw(p_mpa, gscale)
 
     def _iterate_raw(self, p_mpa, gscale):
+        """Converged when, at the current state u_n, the residual is below ``tol_force``
+        and the Newton correction du_n = -K(u_n)^-1 r(u_n) is below ``tol_displacement_mm``;
+        du_n is then applied, so the remaining error is second order in |du_n| (quadratic
+        convergence). The factorisation of K(u_n) is kept for the sensitivities
+        (``converged_system``): u_n differs from the returned state by |du_n| < 1e-3 mm."""
         m, s = self.model, self.model.solver
         fext = np.linalg.norm(np.asarray(p_mpa)) + gscale
-        un = np.inf
-        for it in range(s.max_newton + 1):
+        rtol = s.tol_force * max(1.0, fext * 1e3)
+        self.converged_system = None
+        for it in range(s.max_newton):
             t0 = time.perf_counter()
             r, K, loads = m.residual(p_mpa, gscale)
             t1 = time.perf_counter()
@@ -106,11 +111,6 @@ class Newton:
             self.counts["assemblies"] += 1
             rn = float(np.linalg.norm(r))
             if not np.isfinite(rn):
-                return False, it, rn
-            if un < s.tol_displacement_mm and rn < s.tol_force * max(1.0, fext * 1e3):
-                self.converged_system = (K, loads)
-                return True, it, rn
-            if it == s.max_newton:
                 return False, it, rn
             self.linear.factorize(K)
             self.counts["factorisations"] += 1
@@ -123,6 +123,9 @@ class Newton:
             if not np.isfinite(un) or un > 1e3 * m.size_mm:
                 return False, it + 1, rn
             m.advance(du)
+            if un < s.tol_displacement_mm and rn < rtol:
+                self.converged_system = (K, loads)  # K(u_n), factorised in self.linear
+                return True, it + 1, rn
         return False, s.max_newton, rn
 
     def solve(self, p_kpa, increments: int | None = None, with_sensitivity: bool = False) -> SolveResult:
@@ -168,24 +171,51 @@ class Newton:
         res.seconds = time.perf_counter() - t0
         return res
 
+    #: Relative residual to which the sensitivity systems are solved.
+    SENSITIVITY_RTOL = 1e-9
+
     def sensitivity(self):
         """Exact d(tip position)/du and d(tip axis)/du (per kPa) at the converged state.
 
-        K dU/dp_k = f_k (the chamber's unit-pressure follower load), with K the converged
-        tangent: one factorisation and one back-substitution per chamber. The pose
-        derivative of the Kabsch fit is a central difference of the (cheap, smooth) fit
-        along the linearised displacement, step 1e-3 kPa. Also returns dU/du (ndof, N)
-        per kPa, the tangent predictor for continuation.
+        K dU/dp_k = f_k (the chamber's unit-pressure follower load), with K and f_k
+        assembled at the converged state. Solved with the factorisation of the last Newton
+        iteration (whose state is within the last correction, < tol_displacement_mm, so
+        it differs from K by ~1e-4 relative) plus iterative refinement on the exact K to a
+        relative residual of SENSITIVITY_RTOL: one assembly and a few back-substitutions
+        instead of another factorisation. If the refinement contracts by less than 10x
+        per step, K itself is factorised. The pose derivative of the Kabsch fit is a
+        central difference of the (cheap, smooth) fit along the linearised displacement,
+        step 1e-3 kPa. Also returns dU/du (ndof, N) per kPa, the tangent predictor for
+        continuation.
         """
         m = self.model
-        K, loads = self.converged_system
         t0 = time.perf_counter()
-        self.linear.factorize(K)
-        self.counts["factorisations"] += 1
+        r, K, loads = m.residual(self.p_kpa * 1e-3, self.gscale)
+        self.counts["assemblies"] += 1
+        self.final_residual = float(np.linalg.norm(r))
+        t1 = time.perf_counter()
+        self.timing["assembly_s"] += t1 - t0
         F = np.column_stack(loads)
         F[m._fixed] = 0.0
-        dU = self.linear.solve(F) * 1e-3  # (ndof, N) per kPa
-        self.timing["factorisation_s"] += time.perf_counter() - t0
+        fn = np.linalg.norm(F, axis=0)
+        if self.converged_system is None:  # no factorisation of a nearby state held
+            self.linear.factorize(K)
+            self.counts["factorisations"] += 1
+        X = self.linear.solve(F)
+        prev = np.inf
+        for _ in range(8):
+            rel = float(np.max(np.linalg.norm(F - K @ X, axis=0) / fn))
+            if rel < self.SENSITIVITY_RTOL:
+                break
+            if rel > 0.1 * prev:
+                self.linear.factorize(K)  # the kept factorisation is too far from K
+                self.counts["factorisations"] += 1
+                X = self.linear.solve(F)
+                break
+            X += self.linear.solve(F - K @ X)
+            prev = rel
+        self.timing["factorisation_s"] += time.perf_counter() - t1
+        dU = X * 1e-3  # (ndof, N) per kPa
         N = F.shape[1]
         dpos, dax = np.zeros((3, N)), np.zeros((3, N))
         h = 1e-3

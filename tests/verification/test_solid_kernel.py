@@ -148,3 +148,28 @@ def test_robot_equilibrium_equals_felupe_model(mesh, ci_config):
     assert np.abs(a.pose.position_mm - b.pose.position_mm).max() < 1e-4
     assert np.abs(a.pose.axis - b.pose.axis).max() < 1e-6
     assert np.abs(a.dpos_du - b.dpos_du).max() < 1e-4 * np.abs(b.dpos_du).max()
+
+
+def test_compiled_truss_and_pressure_equal_numpy_kernels(mesh, ci_config):
+    """The model's compiled truss / follower-pressure assembly against the numpy kernels
+    (the ones verified against felupe's TrussBody and SolidBodyPressure)."""
+    from softnav.fem import compiled, kernels
+
+    m = Model.build(mesh, ci_config.robot, ci_config.solver)
+    u = _state(mesh)
+    x = mesh.points + u
+    r, data = np.zeros(m.ndof), np.zeros(m._nnz)
+    compiled.assemble_trusses(u, mesh.points, m._lines, m.truss_EA, m._pos_truss, r, data, True)
+    rt, Kt = kernels.truss_force_stiffness(x[mesh.trusses], mesh.points[mesh.trusses], m.truss_EA)
+    r_ref = np.bincount(m.truss_dofs.ravel(), rt.ravel(), minlength=m.ndof)
+    d_ref = np.bincount(m._pos_truss.ravel(), Kt.ravel(), minlength=m._nnz)
+    assert np.abs(r - r_ref).max() < 1e-12 * np.abs(r_ref).max()
+    assert np.abs(data - d_ref).max() < 1e-12 * np.abs(d_ref).max()
+    for k, (faces, pos) in enumerate(zip(m._faces, m._pos_faces)):
+        f, data = np.zeros(m.ndof), np.zeros(m._nnz)
+        compiled.assemble_pressure(u, mesh.points, faces, 0.02, pos, f, data)
+        fe, Ke = kernels.follower_pressure(x[faces])
+        f_ref = np.bincount(m.face_dofs[k].ravel(), fe.ravel(), minlength=m.ndof)
+        d_ref = -0.02 * np.bincount(pos.ravel(), Ke.ravel(), minlength=m._nnz)
+        assert np.abs(f - f_ref).max() < 1e-12 * np.abs(f_ref).max()
+        assert np.abs(data - d_ref).max() < 1e-12 * np.abs(d_ref).max()

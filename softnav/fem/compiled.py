@@ -1,0 +1,125 @@
+"""Compiled (numba) assembly of the truss and follower-pressure terms, fused with the
+scatter into the global vector and the fixed CSR pattern of the model.
+
+They compute exactly what the readable numpy kernels in :mod:`softnav.fem.kernels`
+compute (``truss_force_stiffness``, ``follower_pressure``; those are the ones verified
+against felupe), and are tested against them (tests/verification/test_solid_kernel.py).
+Why: the numpy versions plus their ``np.bincount`` scatters cost ~9 ms per assembly on
+the paper mesh, as much as the whole compiled solid.
+"""
+
+from __future__ import annotations
+
+import numba as nb
+import numpy as np
+
+_G = 1 / np.sqrt(3.0)
+_QG = np.array([[-_G, -_G], [_G, -_G], [_G, _G], [-_G, _G]])
+_QN = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]], float)
+
+
+@nb.njit(cache=True)
+def assemble_trusses(u, X, lines, EA, pos, r, data, tangent):
+    """r (ndof,) += truss forces; data (nnz,) += truss tangents at pos (t, 36) if tangent.
+    N = EA (l/L - 1), r = N [-n, n], K_EE = EA/L n n^T + N/l (I - n n^T)."""
+    n = np.empty(3)
+    kee = np.empty((3, 3))
+    for t in range(lines.shape[0]):
+        a, b = lines[t, 0], lines[t, 1]
+        l2 = 0.0
+        L2 = 0.0
+        for i in range(3):
+            dx = X[b, i] + u[b, i] - X[a, i] - u[a, i]
+            dX = X[b, i] - X[a, i]
+            n[i] = dx
+            l2 += dx * dx
+            L2 += dX * dX
+        l, L = np.sqrt(l2), np.sqrt(L2)
+        for i in range(3):
+            n[i] /= l
+        N = EA[t] * (l / L - 1.0)
+        for i in range(3):
+            r[3 * a + i] -= N * n[i]
+            r[3 * b + i] += N * n[i]
+        if not tangent:
+            continue
+        for i in range(3):
+            for j in range(3):
+                kee[i, j] = (EA[t] / L - N / l) * n[i] * n[j] + (N / l if i == j else 0.0)
+        p = pos[t]
+        for i in range(3):
+            for j in range(3):
+                k = kee[i, j]
+                data[p[6 * i + j]] += k
+                data[p[6 * i + j + 3]] -= k
+                data[p[6 * (i + 3) + j]] -= k
+                data[p[6 * (i + 3) + j + 3]] += k
+
+
+@nb.njit(cache=True)
+def assemble_pressure(u, X, faces, scale, pos, f_out, data):
+    """Follower pressure on bilinear quads (normals out of the solid), t = -p n da.
+
+    f_out (ndof,) += the load per unit pressure, f_a = -sum_q N_a (x_xi x x_eta); if
+    ``pos`` has rows, data (nnz,) -= scale * d f / d x at pos (f, 144) (the residual is
+    r = f_int - p f, so its tangent gets -p df/dx)."""
+    xe = np.empty((4, 3))
+    Ke = np.empty((12, 12))
+    for f in range(faces.shape[0]):
+        for c in range(4):
+            for i in range(3):
+                xe[c, i] = X[faces[f, c], i] + u[faces[f, c], i]
+        Ke[:, :] = 0.0
+        for q in range(4):
+            xi, eta = _QG[q, 0], _QG[q, 1]
+            Nq = np.empty(4)
+            dxi = np.empty(4)
+            deta = np.empty(4)
+            for c in range(4):
+                Nq[c] = 0.25 * (1 + _QN[c, 0] * xi) * (1 + _QN[c, 1] * eta)
+                dxi[c] = 0.25 * _QN[c, 0] * (1 + _QN[c, 1] * eta)
+                deta[c] = 0.25 * _QN[c, 1] * (1 + _QN[c, 0] * xi)
+            a = np.zeros(3)
+            b = np.zeros(3)
+            for c in range(4):
+                for i in range(3):
+                    a[i] += dxi[c] * xe[c, i]
+                    b[i] += deta[c] * xe[c, i]
+            nda0 = a[1] * b[2] - a[2] * b[1]
+            nda1 = a[2] * b[0] - a[0] * b[2]
+            nda2 = a[0] * b[1] - a[1] * b[0]
+            for c in range(4):
+                n3 = 3 * faces[f, c]
+                f_out[n3] -= Nq[c] * nda0
+                f_out[n3 + 1] -= Nq[c] * nda1
+                f_out[n3 + 2] -= Nq[c] * nda2
+            if pos.shape[0] == 0:
+                continue
+            # d(a x b)_i / d x_cj = dxi_c (-skew(b))_ij + deta_c skew(a)_ij
+            for c in range(4):
+                for i in range(3):
+                    for j in range(3):
+                        sb = 0.0
+                        sa = 0.0
+                        # skew(v)_ij = -eps_ijk v_k
+                        if i == 0 and j == 1:
+                            sb, sa = -b[2], -a[2]
+                        elif i == 0 and j == 2:
+                            sb, sa = b[1], a[1]
+                        elif i == 1 and j == 0:
+                            sb, sa = b[2], a[2]
+                        elif i == 1 and j == 2:
+                            sb, sa = -b[0], -a[0]
+                        elif i == 2 and j == 0:
+                            sb, sa = -b[1], -a[1]
+                        elif i == 2 and j == 1:
+                            sb, sa = b[0], a[0]
+                        dn = -dxi[c] * sb + deta[c] * sa
+                        for e in range(4):
+                            Ke[3 * e + i, 3 * c + j] -= Nq[e] * dn
+        if pos.shape[0] == 0:
+            continue
+        p = pos[f]
+        for m in range(12):
+            for k in range(12):
+                data[p[12 * m + k]] -= scale * Ke[m, k]
