@@ -107,6 +107,17 @@ def _result(model, res, index, p, task, attempts, label, t0) -> dict:
 
 
 def _peak_rss_mb() -> float:
+    """Peak resident memory of this process image (MB). Linux: VmHWM, the high-water mark
+    of the current address space; getrusage's ru_maxrss would also count the image of
+    the process this one was forked from before its exec (a big benchmark parent made a
+    fresh sweep process look 258 MB instead of 89 MB)."""
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024.0  # kB
+    except OSError:  # pragma: no cover - not Linux
+        pass
     import resource
 
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: kB
