@@ -18,12 +18,8 @@ import scipy.sparse as sp
 
 from softnav.config import Robot, Solver
 from softnav.fem import kernels
+from softnav.fem.model import prepare_loads
 from softnav.mesh.build import Mesh
-
-
-def _dofs(conn: np.ndarray) -> np.ndarray:
-    """(e, k) node ids -> (e, 3k) dof ids (point-major, as felupe)."""
-    return (3 * conn[:, :, None] + np.arange(3)).reshape(len(conn), 3 * conn.shape[1])
 
 
 @dataclass
@@ -54,23 +50,7 @@ class FelupeModel:
         return model
 
     def _prepare(self, fixed_dofs=None):
-        mesh, m, w = self.mesh, self.robot.material, self.robot.wrapping
-        self.ndof = 3 * len(mesh.points)
-        self.size_mm = float(np.ptp(mesh.points, axis=0).max())
-        if fixed_dofs is None:
-            fixed = np.zeros(self.ndof, bool)
-            fixed[_dofs(mesh.base_nodes[:, None]).ravel()] = True
-        else:
-            fixed = np.asarray(fixed_dofs, bool)
-        self.active = np.flatnonzero(~fixed)
-        self.truss_dofs = _dofs(mesh.trusses)
-        self.truss_EA = w.fibre_modulus_mpa * mesh.truss_area_mm2
-        self.face_dofs = [_dofs(f) for f in mesh.pressure_faces]
-        g = np.asarray(self.solver.gravity_direction, float)
-        g = g / np.linalg.norm(g) if np.linalg.norm(g) > 0 else g
-        rho_g = m.density_kg_m3 * self.solver.gravity_m_s2 * 1e-9  # N/mm^3
-        fe = kernels.hex_body_force(mesh.points[mesh.hexes], rho_g * g)
-        self.f_gravity = np.bincount(_dofs(mesh.hexes).ravel(), fe.ravel(), minlength=self.ndof)
+        prepare_loads(self, fixed_dofs)
 
     # ------------------------------------------------------------------ state
     @property

@@ -38,6 +38,30 @@ def _dofs(conn: np.ndarray) -> np.ndarray:
     return (3 * conn[:, :, None] + np.arange(3)).reshape(len(conn), 3 * conn.shape[1])
 
 
+def prepare_loads(model, fixed_dofs=None) -> None:
+    """The parts a model shares with :class:`softnav.fem.felupe_model.FelupeModel`: dof
+    count and size, the clamp (all dofs of the base nodes unless ``fixed_dofs`` (ndof,)
+    bool says otherwise), truss and pressure-face dofs, and the gravity load."""
+    mesh, m, w = model.mesh, model.robot.material, model.robot.wrapping
+    model.ndof = 3 * len(mesh.points)
+    model.size_mm = float(np.ptp(mesh.points, axis=0).max())
+    if fixed_dofs is None:
+        fixed = np.zeros(model.ndof, bool)
+        fixed[_dofs(mesh.base_nodes[:, None]).ravel()] = True
+    else:
+        fixed = np.asarray(fixed_dofs, bool)
+    model.active = np.flatnonzero(~fixed)
+    model._fixed = fixed
+    model.truss_dofs = _dofs(mesh.trusses)
+    model.truss_EA = w.fibre_modulus_mpa * mesh.truss_area_mm2
+    model.face_dofs = [_dofs(f) for f in mesh.pressure_faces]
+    g = np.asarray(model.solver.gravity_direction, float)
+    g = g / np.linalg.norm(g) if np.linalg.norm(g) > 0 else g
+    rho_g = m.density_kg_m3 * model.solver.gravity_m_s2 * 1e-9  # N/mm^3
+    fe = kernels.hex_body_force(mesh.points[mesh.hexes], rho_g * g)
+    model.f_gravity = np.bincount(_dofs(mesh.hexes).ravel(), fe.ravel(), minlength=model.ndof)
+
+
 @dataclass
 class Model:
     """The assembled model: geometry, sparsity pattern and the current displacement ``u``."""
@@ -54,9 +78,7 @@ class Model:
         return model
 
     def _prepare(self, fixed_dofs=None):
-        mesh, m, w = self.mesh, self.robot.material, self.robot.wrapping
-        self.ndof = 3 * len(mesh.points)
-        self.size_mm = float(np.ptp(mesh.points, axis=0).max())
+        mesh, m = self.mesh, self.robot.material
         self.u = np.zeros((len(mesh.points), 3))
         self.mu, self.bulk = float(m.shear_modulus_mpa), float(m.bulk_modulus_mpa)
         self.conn = np.ascontiguousarray(mesh.hexes, dtype=np.int64)
@@ -68,21 +90,7 @@ class Model:
         self.p_geo = np.zeros(len(self.conn))
         self._v = self.Vcell.copy()
         self._g = np.zeros((len(self.conn), 24))
-        if fixed_dofs is None:
-            fixed = np.zeros(self.ndof, bool)
-            fixed[_dofs(mesh.base_nodes[:, None]).ravel()] = True
-        else:
-            fixed = np.asarray(fixed_dofs, bool)
-        self.active = np.flatnonzero(~fixed)
-        self._fixed = fixed
-        self.truss_dofs = _dofs(mesh.trusses)
-        self.truss_EA = w.fibre_modulus_mpa * mesh.truss_area_mm2
-        self.face_dofs = [_dofs(f) for f in mesh.pressure_faces]
-        g = np.asarray(self.solver.gravity_direction, float)
-        g = g / np.linalg.norm(g) if np.linalg.norm(g) > 0 else g
-        rho_g = m.density_kg_m3 * self.solver.gravity_m_s2 * 1e-9  # N/mm^3
-        fe = kernels.hex_body_force(mesh.points[mesh.hexes], rho_g * g)
-        self.f_gravity = np.bincount(_dofs(mesh.hexes).ravel(), fe.ravel(), minlength=self.ndof)
+        prepare_loads(self, fixed_dofs)
         self._pattern()
         self.symmetric = self._check_symmetry()
 

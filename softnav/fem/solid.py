@@ -211,42 +211,17 @@ def _cell_point(f, Jq, dNq, hq, fq):
     return I1
 
 
-@_nb.njit(cache=True, fastmath=False)
 def assemble_residual(conn, dNdX, dV, u, mu, bulk, r, v_out, g_out):
     """r (ndof,) += internal forces of all cells; v_out (h,) the deformed cell volumes and
     g_out (h, 24) their gradients d v / d u (for the linearised pressure update). Returns
     the strain energy."""
-    F = np.empty((8, 3, 3))
-    J = np.empty(8)
-    ue = np.empty((8, 3))
-    hq = np.empty((8, 3))
-    fq = np.empty((8, 3))
-    energy = 0.0
-    for e in range(conn.shape[0]):
-        for a in range(8):
-            for i in range(3):
-                ue[a, i] = u[conn[e, a], i]
-        v, V = _cell_kinematics(ue, dNdX[e], dV[e], F, J)
-        v_out[e] = v
-        pbar = bulk * (v / V - 1.0)
-        energy += 0.5 * bulk * V * (v / V - 1.0) ** 2
-        for m in range(24):
-            g_out[e, m] = 0.0
-        for q in range(8):
-            I1 = _cell_point(F[q], J[q], dNdX[e, q], hq, fq)
-            J23 = J[q] ** (2.0 / 3.0)
-            w = dV[e, q] * mu / J23
-            energy += 0.5 * w * (I1 - 3.0 * J23)
-            cp = pbar * J[q] * dV[e, q] - w * I1 / 3.0
-            for a in range(8):
-                n = 3 * conn[e, a]
-                for i in range(3):
-                    r[n + i] += w * fq[a, i] + cp * hq[a, i]
-                    g_out[e, 3 * a + i] += J[q] * dV[e, q] * hq[a, i]
-    return energy
+    return _assemble(conn, dNdX, dV, u, mu, bulk, v_out, _NO_POS, r, _NO_DATA, v_out, g_out, False)
 
 
-@_nb.njit(cache=True, fastmath=False)
+_NO_POS = np.zeros((0, 576), np.int64)
+_NO_DATA = np.zeros(0)
+
+
 def assemble_residual_tangent(conn, dNdX, dV, u, mu, bulk, p_geo, pos, r, data, v_out, g_out):
     """As ``assemble_residual``, and data (nnz,) += cell tangents at positions pos (h, 576)
     (row-major (24 x 24) cell matrices, dofs 3 * node + i).
@@ -258,6 +233,12 @@ def assemble_residual_tangent(conn, dNdX, dV, u, mu, bulk, p_geo, pos, r, data, 
     O(|du|^2) volume error is amplified by K/mu = 500 and spoils the Newton steps of this
     soft, nearly buckling structure. With p_geo = p_bar(u) K is the exact Hessian of the
     reduced potential; both agree at equilibrium. Returns the strain energy."""
+    return _assemble(conn, dNdX, dV, u, mu, bulk, p_geo, pos, r, data, v_out, g_out, True)
+
+
+@_nb.njit(cache=True, fastmath=False)
+def _assemble(conn, dNdX, dV, u, mu, bulk, p_geo, pos, r, data, v_out, g_out, tangent):
+    """The element loop of both assemblies (``tangent``: also the cell tangents)."""
     F = np.empty((8, 3, 3))
     J = np.empty(8)
     ue = np.empty((8, 3))
@@ -274,7 +255,8 @@ def assemble_residual_tangent(conn, dNdX, dV, u, mu, bulk, p_geo, pos, r, data, 
         v_out[e] = v
         pbar = bulk * (v / V - 1.0)
         energy += 0.5 * bulk * V * (v / V - 1.0) ** 2
-        Ke[:, :] = 0.0
+        if tangent:
+            Ke[:, :] = 0.0
         g[:, :] = 0.0
         for q in range(8):
             dNq = dNdX[e, q]
@@ -292,6 +274,8 @@ def assemble_residual_tangent(conn, dNdX, dV, u, mu, bulk, p_geo, pos, r, data, 
                 for i in range(3):
                     r[n + i] += w * fq[a, i] + cp * hq[a, i]
                     g[a, i] += J[q] * dV[e, q] * hq[a, i]
+            if not tangent:
+                continue
             for a in range(8):
                 for b in range(a, 8):
                     s = w * (dNq[a, 0] * dNq[b, 0] + dNq[a, 1] * dNq[b, 1] + dNq[a, 2] * dNq[b, 2])
@@ -303,10 +287,12 @@ def assemble_residual_tangent(conn, dNdX, dV, u, mu, bulk, p_geo, pos, r, data, 
                             if i == k:
                                 val += s
                             Ke[3 * a + i, 3 * b + k] += val
-        kv = bulk / V
         for a in range(8):
             for i in range(3):
                 g_out[e, 3 * a + i] = g[a, i]
+        if not tangent:
+            continue
+        kv = bulk / V
         for a in range(8):
             for i in range(3):
                 for b in range(a, 8):
