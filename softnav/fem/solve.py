@@ -98,11 +98,11 @@ class Newton:
         and the Newton correction du_n = -K(u_n)^-1 r(u_n) is below ``tol_displacement_mm``;
         du_n is then applied, so the remaining error is second order in |du_n| (quadratic
         convergence). The factorisation of K(u_n) is kept for the sensitivities
-        (``converged_system``): u_n differs from the returned state by |du_n| < 1e-3 mm."""
+        (``factorised_near_solution``): u_n differs from the returned state by |du_n|."""
         m, s = self.model, self.model.solver
         fext = np.linalg.norm(np.asarray(p_mpa)) + gscale
         rtol = s.tol_force * max(1.0, fext * 1e3)
-        self.converged_system = None
+        self.factorised_near_solution = False
         for it in range(s.max_newton):
             t0 = time.perf_counter()
             r, K, loads = m.residual(p_mpa, gscale)
@@ -124,7 +124,7 @@ class Newton:
                 return False, it + 1, rn
             m.advance(du)
             if un < s.tol_displacement_mm and rn < rtol:
-                self.converged_system = (K, loads)  # K(u_n), factorised in self.linear
+                self.factorised_near_solution = True  # self.linear holds K(u_n)
                 return True, it + 1, rn
         return False, s.max_newton, rn
 
@@ -167,6 +167,7 @@ class Newton:
         )
         if with_sensitivity:
             res.dpos_du, res.daxis_du = self.sensitivity()
+            res.residual = self.final_residual
         res.timing = dict(self.timing, **self.counts)
         res.seconds = time.perf_counter() - t0
         return res
@@ -192,13 +193,13 @@ class Newton:
         t0 = time.perf_counter()
         r, K, loads = m.residual(self.p_kpa * 1e-3, self.gscale)
         self.counts["assemblies"] += 1
-        self.final_residual = float(np.linalg.norm(r))
+        self.final_residual = float(np.linalg.norm(r))  # at the returned state
         t1 = time.perf_counter()
         self.timing["assembly_s"] += t1 - t0
         F = np.column_stack(loads)
         F[m._fixed] = 0.0
         fn = np.linalg.norm(F, axis=0)
-        if self.converged_system is None:  # no factorisation of a nearby state held
+        if not getattr(self, "factorised_near_solution", False):  # none of a nearby state held
             self.linear.factorize(K)
             self.counts["factorisations"] += 1
         X = self.linear.solve(F)
