@@ -230,9 +230,12 @@ def assemble_residual_tangent(conn, dNdX, dV, u, mu, bulk, p_geo, pos, r, data, 
     the mixed (u, p, J_bar) Newton iteration carries p as an unknown updated by the
     *linearised* volume change, p_(k+1) = K ((v_k + g_k . du_k) / V - 1) (felupe's
     SolidBodyNearlyIncompressible does the same), instead of the nonlinear p_bar(u), whose
-    O(|du|^2) volume error is amplified by K/mu = 500 and spoils the Newton steps of this
-    soft, nearly buckling structure. With p_geo = p_bar(u) K is the exact Hessian of the
-    reduced potential; both agree at equilibrium. Returns the strain energy."""
+    O(|du|^2) volume error is amplified by K/mu = 500. With p_geo = p_bar(u) K is the exact
+    Hessian of the reduced potential; both agree at equilibrium. Measured on the paper
+    robot from rest to [30,10,0], [55,0,0], [20,20,0] kPa: 102 / 201 / 87 Newton
+    iterations with the carried p against 171 / 349 / 140 (and 2-2.5x the cut-back
+    increments) with p_bar; with continuation on the sweep grid 3.5 against 3.7 per
+    point. Returns the strain energy."""
     return _assemble(conn, dNdX, dV, u, mu, bulk, p_geo, pos, r, data, v_out, g_out, True)
 
 
