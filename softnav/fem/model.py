@@ -158,19 +158,10 @@ class Model:
         non-trivial trial deformation with unit pressure in every chamber."""
         X = self.mesh.points
         self.u[:] = 1e-3 * np.sin(X / max(self.size_mm, 1e-9) * 3.0) * (X[:, 2:3] - X[:, 2].min())
-        _, K, _ = self.residual_tangent(np.full(self.mesh.n_chambers, 1e-3), 1.0)
+        _, K, _ = self.residual(np.full(self.mesh.n_chambers, 1e-3), 1.0)
         self.set_displacement(0.0)
         A = K[self.active][:, self.active]
         return bool(abs(A - A.T).max() <= 1e-10 * abs(A).max())
-
-    def pressure_loads(self, x: np.ndarray, tangent=None):
-        """Per chamber: (load vector per unit pressure (ndof,), element derivatives (f, 12, 12)
-        or None). ``tangent``: per chamber, whether to compute the derivatives (default all)."""
-        out = []
-        for k, (faces, dofs) in enumerate(zip(self.mesh.pressure_faces, self.face_dofs)):
-            fe, Ke = kernels.follower_pressure(x[faces], tangent=True if tangent is None else bool(tangent[k]))
-            out.append((np.bincount(dofs.ravel(), fe.ravel(), minlength=self.ndof), Ke))
-        return out
 
     def residual(self, p_mpa: np.ndarray, gscale: float, tangent: bool = True):
         """Residual r = f_int - f_ext and (``tangent``) K = dr/du at the current state.
@@ -209,7 +200,3 @@ class Model:
             K = sp.csr_matrix((data, self._indices, self._indptr), shape=(self.ndof, self.ndof))
             K.has_sorted_indices = True
         return r, K, loads
-
-    def residual_tangent(self, p_mpa: np.ndarray, gscale: float):
-        """``residual`` with the tangent (r, K, loads)."""
-        return self.residual(p_mpa, gscale, tangent=True)
