@@ -86,3 +86,8 @@ plant:
   deviations: {}                   # the documented defaults (softnav.config.RigDeviations)
   # the truth is solved on every sector (no symmetry copies): 3 x 7 x 7 points
   points_per_axis: 7
+probe:
+  # the calibration run on the fake clock (the same firmware and protocol clients, no
+  # waiting; docs/probe.md): reproducible bit for bit, so the calibrated model and its
+  # tables are too; the closed loop (track) stays in real time
+  realtime: false

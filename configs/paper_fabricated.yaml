@@ -86,3 +86,8 @@ plant:
   # every sector solved (no symmetry copies): 3 x 13 x 13 = 507 points, about half the
   # model's 31 x 31 sweep (interpolation error of this grid: docs/probe.md)
   points_per_axis: 13
+probe:
+  # the calibration run on the fake clock (the same firmware and protocol clients, no
+  # waiting; docs/probe.md): reproducible bit for bit, so the calibrated model and its
+  # tables are too; the closed loop (track) stays in real time
+  realtime: false

@@ -285,11 +285,24 @@ def report(
     sweep_file: Path = typer.Option(..., "--sweep", help="sweep.h5 (Fig. 6 angle maps, Fig. 7 shapes)."),
     track_file: Path = typer.Option(..., "--track", help="track.h5 of a run (Figs. 8, 9 and the statistics)."),
     output: Path = typer.Option(..., "-o", "--output", help="Output folder: PNG + PDF figures, stats.json, stats.md."),
+    open_loop: Path | None = typer.Option(
+        None, "--open-loop-track", help="track.h5 of the open-loop run of the same table (track --open-loop)."
+    ),
+    nominal: Path | None = typer.Option(
+        None, "--nominal", help="Folder of the nominal model's runs (track.h5, track_open.h5; stage nominal)."
+    ),
+    calibration: Path | None = typer.Option(
+        None, "--calibration", help="Output folder of softnav calibrate: the track is then the calibrated model's."
+    ),
 ):
-    """The paper's figures 6-9 and error statistics."""
+    """The paper's figures 6-9 and error statistics; with the optional runs, the nominal and
+    calibrated model, open and closed loop, side by side (stats.json ``closed_loop_nominal``,
+    ``open_loop_nominal``, ``closed_loop_calibrated``, ``open_loop_calibrated``; fig_models)."""
     from softnav.stages import REPORT
 
     inputs = {"sweep": sweep_file, "track": track_file}
+    extra = {"open_loop": open_loop, "nominal": nominal, "calibrate": calibration}
+    inputs |= {k: v for k, v in extra.items() if v is not None}
     typer.echo(REPORT.run(_load(config), inputs, output, _ctx(config)).line())
 
 

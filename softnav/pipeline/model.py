@@ -73,6 +73,9 @@ class StudyFile(_File):
     stages: Annotated[tuple[StageName, ...], Field(min_length=1)] = ("sweep", "lookup", "track", "report")
     results: str | None = None
     cache: str = "results/cache"
+    #: list mode: one name per variant for its folder and table row (instead of the values,
+    #: which may be whole sections)
+    labels: tuple[str, ...] | None = None
 
 
 def _format(path: Path, err: ValidationError) -> str:
@@ -113,6 +116,10 @@ def load_study(path: str | Path) -> tuple[StudyFile, Path, Path]:
     if s.mode == "list" and len({len(v) for v in s.vary.values()}) > 1:
         lens = {k: len(v) for k, v in s.vary.items()}
         raise ConfigError(f"{path}: vary: mode 'list' needs lists of equal length, got {lens}")
+    if s.labels is not None:
+        n = len(variant_values(s))
+        if s.mode != "list" or len(s.labels) != n or len(set(s.labels)) != n:
+            raise ConfigError(f"{path}: labels: needs mode 'list' and {n} distinct names, one per variant")
     return s, _existing(path, "base", s.base), Path(s.results or f"results/studies/{s.name}")
 
 
@@ -153,8 +160,9 @@ def absolutise_files(data: dict, base_dir: Path) -> dict:
 
 
 def variant_label(index: int, overrides: dict) -> str:
-    """A folder name: ``003_points_per_axis-17_jacobian-analytic``."""
-    parts = [f"{k.rsplit('.', 1)[-1]}-{v}" for k, v in overrides.items()]
+    """A folder name: ``003_points_per_axis-17_jacobian-analytic`` (``{"variant": name}``:
+    ``003_name``)."""
+    parts = [v if k == "variant" else f"{k.rsplit('.', 1)[-1]}-{v}" for k, v in overrides.items()]
     return re.sub(r"[^A-Za-z0-9_.=+-]", "_", f"{index:03d}_" + "_".join(parts))
 
 
@@ -183,6 +191,6 @@ def study_variants(study: StudyFile, base_path: Path, study_path: Path) -> list[
     base = absolutise_files(read_yaml(base_path), base_path.parent)
     out = []
     for i, ov in enumerate(variant_values(study)):
-        label = variant_label(i, ov)
+        label = variant_label(i, ov if study.labels is None else {"variant": study.labels[i]})
         out.append((label, ov, make_variant(base, ov, f"{study.name}/{label}", study_path, study.fixed)))
     return out

@@ -159,6 +159,8 @@ def _inputs(stage: Stage, outputs: dict, results: Path, registry: Mapping[str, S
         if not p.exists():
             raise InputError(f"stage {stage.name} needs {p} (output of stage {name}, which is not in this pipeline)")
         paths[name] = p
+    # optional inputs come from this run only: a stale file of another pipeline is never read
+    paths.update({name: outputs[name] for name in stage.optional_inputs if name in outputs})
     return paths
 
 

@@ -77,7 +77,28 @@ def run_variant(
     out["stages"] = {k: v.status for k, v in done.items()}
     if "track" in done:
         out.update(_track_stats(done["track"].output))
+    if "report" in done:
+        out["columns"] = report_columns(Path(done["report"].output) / "stats.json")
     return out
+
+
+def report_columns(stats_path: Path) -> dict:
+    """Extra table columns from a report's stats.json: the RMS and true RMS of each run of
+    the path (``closed_loop_nominal``, ``open_loop_calibrated``, ...) and the calibration's
+    held-out prediction RMS before and after, where the variant ran them."""
+    from softnav.report.stats import RUN_KEYS
+
+    doc = json.loads(stats_path.read_text())
+    cols: dict = {}
+    for key in (*RUN_KEYS, "open_loop"):
+        if isinstance(doc.get(key), dict):
+            cols[f"{key}_rms_mm"] = doc[key].get("error_rms_mm")
+            cols[f"{key}_true_rms_mm"] = doc[key].get("true_error_rms_mm")
+    rms = (doc.get("calibration") or {}).get("prediction_rms_mm") or {}
+    for k in ("held_out_before", "held_out_after"):
+        if k in rms:
+            cols[f"calibration_{k}_mm"] = rms[k]
+    return cols
 
 
 def _track_stats(path: Path) -> dict:
@@ -161,9 +182,14 @@ def study_table(payloads: list[dict], results: list[dict]) -> list[dict]:
     """One row per variant: label, each varied value, status, the statistics."""
     rows = []
     for p, r in zip(payloads, results):
-        row = {"variant": p["label"], **p["overrides"], "status": r["status"]}
+        scalars = {k: v for k, v in p["overrides"].items() if not isinstance(v, (dict, list))}
+        row = {"variant": p["label"], **scalars, "status": r["status"]}
         row.update({k: r.get(k) for k in TABLE_STATS})
         rows.append(row)
+    # the report's columns, in the order first met, blank for a variant without them
+    extra = list(dict.fromkeys(k for r in results for k in r.get("columns", {})))
+    for row, r in zip(rows, results):
+        row.update({k: r.get("columns", {}).get(k) for k in extra})
     return rows
 
 
@@ -210,7 +236,7 @@ def run_study(
     _write(results / "study.md", table_markdown(rows, study.name))
     _write(results / "study.json", json.dumps(rows, indent=2) + "\n")
     ok = [r for r in rows if r["status"] == "ok" and r.get(TABLE_STATS[0]) is not None]
-    if ok:
+    if ok and all(k in ok[0] for k in study.vary):  # a plot over the varied values, when they are numbers or names
         from softnav.report.figures import save_figure, study_plot
 
         save_figure(study_plot(ok, list(study.vary), list(TABLE_STATS), study.name), results, "study")

@@ -227,6 +227,30 @@ def fig9_error(time_s, error_mm, band_mm: float = 10.0, title: str = ""):
     return fig
 
 
+def fig_model_comparison(runs: dict, title: str = ""):
+    """Tracking error over time of several runs of one path: ``runs`` is {label: (time_s,
+    error_mm, true_error_mm)}; the measured error solid, the simulated robot's true error
+    (where finite) dotted in the same colour."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(8.0, 3.8), constrained_layout=True)
+    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for k, (label, (t, e, te)) in enumerate(runs.items()):
+        t, e, te = (np.asarray(x, float) for x in (t, e, te))
+        c = colours[k % len(colours)]
+        rms = float(np.sqrt(np.nanmean(e**2)))
+        ax.plot(t - t[0], e, color=c, linewidth=0.9, label=f"{label}: RMS {rms:.2f} mm")
+        if np.isfinite(te).any():
+            ax.plot(t - t[0], te, color=c, linewidth=0.8, linestyle=":")
+    ax.set_xlabel("time since tracking start (s)")
+    ax.set_ylabel("pointing error (mm)")
+    ax.set_ylim(bottom=0)
+    ax.legend(loc="upper right", fontsize=8)
+    ax.grid(alpha=0.3)
+    head = "Nominal and calibrated model, open and closed loop (dotted: the robot's true error)"
+    ax.set_title(f"{head}: {title}" if title else head, fontsize=9)
+    return fig
+
+
 # ----------------------------------------------------------------------------- studies
 
 

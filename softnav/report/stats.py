@@ -96,6 +96,37 @@ def true_error_stats(true_error_mm) -> dict:
     }
 
 
+#: the runs of one path ``report`` sets side by side (stats.json keys, issue 13)
+RUN_KEYS = ("closed_loop_nominal", "open_loop_nominal", "closed_loop_calibrated", "open_loop_calibrated")
+RUN_LABELS = {
+    "closed_loop_nominal": "closed loop, nominal model",
+    "open_loop_nominal": "open loop, nominal model",
+    "closed_loop_calibrated": "closed loop, calibrated model",
+    "open_loop_calibrated": "open loop, calibrated model",
+    "closed_loop": "closed loop",
+    "open_loop": "open loop",
+}
+#: the statistics of each run in that table
+RUN_STATS = (
+    "error_rms_mm",
+    "error_p95_mm",
+    "error_max_mm",
+    "true_error_rms_mm",
+    "true_error_p95_mm",
+    "true_error_max_mm",
+)
+
+
+def runs_markdown(runs: dict) -> str:
+    """A Markdown table of {run key: statistics} (the RUN_STATS of each)."""
+    head = "| run | RMS (mm) | p95 (mm) | max (mm) | true RMS (mm) | true p95 (mm) | true max (mm) |"
+    rows = [head, "|---|---:|---:|---:|---:|---:|---:|"]
+    for key, st in runs.items():
+        cells = ["-" if st.get(k) is None else f"{st[k]:.3f}" for k in RUN_STATS]
+        rows.append(f"| {RUN_LABELS.get(key, key)} | " + " | ".join(cells) + " |")
+    return "\n".join(rows) + "\n"
+
+
 def paper_comparison(stats: dict) -> dict:
     """For each statistic the paper reports: its claim and whether ours meets it."""
     out = {}

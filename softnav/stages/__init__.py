@@ -12,6 +12,8 @@ from softnav.stages.base import RunContext, Stage, Summary
 from softnav.stages.calibrate import CalibrateStage
 from softnav.stages.lookup import LookupStage
 from softnav.stages.mesh import MeshStage
+from softnav.stages.nominal import NominalStage
+from softnav.stages.open_loop import OpenLoopStage
 from softnav.stages.probe import ProbeStage
 from softnav.stages.report import ReportStage
 from softnav.stages.rom import RomStage
@@ -26,6 +28,10 @@ LOOKUP = LookupStage()
 TRUTH = TruthStage()
 PROBE = ProbeStage()  # the calibration run (issue 13): needs the truth, feeds calibrate
 TRACK = TrackStage()
+# the feedforward run of the controller's table (track --open-loop), after track
+OPEN_LOOP = OpenLoopStage()
+# the uncalibrated model's sweep, lookup, closed- and open-loop runs: before calibrate
+NOMINAL = NominalStage()
 REPORT = ReportStage()
 VIEW = ViewStage()  # after track: renders a run (also nameable in a pipeline)
 TELEOP = TeleopStage()  # interactive: a command, not in STAGES (as pump-sim)
@@ -36,8 +42,11 @@ ROM = RomStage()  # the reduced model of the sweep (softnav rom); a command, not
 #: stage name -> stage, in pipeline order
 #: pipeline order: the simulated robot (truth) and its calibration run (probe, calibrate)
 #: come before the controller's sweep, which then uses the calibrated config
-#: (``CalibrateStage.config_output``) when a pipeline names calibrate
-STAGES: dict[str, Stage] = {s.name: s for s in (MESH, TRUTH, PROBE, CALIBRATE, SWEEP, LOOKUP, TRACK, REPORT, VIEW)}
+#: (``CalibrateStage.config_output``) when a pipeline names calibrate; ``nominal`` runs
+#: before calibrate, so it sees the config as written (the uncalibrated model)
+STAGES: dict[str, Stage] = {
+    s.name: s for s in (MESH, TRUTH, PROBE, NOMINAL, CALIBRATE, SWEEP, LOOKUP, TRACK, OPEN_LOOP, REPORT, VIEW)
+}
 #: the stages a pipeline or study file may name (implicit ones run when needed)
 PIPELINE_STAGES: tuple[str, ...] = tuple(name for name, s in STAGES.items() if not s.implicit)
 
@@ -53,6 +62,8 @@ __all__ = [
     "TRUTH",
     "PROBE",
     "TRACK",
+    "OPEN_LOOP",
+    "NOMINAL",
     "REPORT",
     "VIEW",
     "TELEOP",

@@ -6,7 +6,8 @@ declares
 * ``sections``: the config sections it depends on (dotted names, see
   :func:`softnav.hashing.section_hashes`); their hash is the ``config_sha256`` its output
   records and part of its cache key;
-* ``inputs``: the upstream stages whose outputs it reads (by stage name);
+* ``inputs``: the upstream stages whose outputs it reads (by stage name), and
+  ``optional_inputs``: those it reads only when the same pipeline runs them;
 * ``output``: the name of the file or folder it writes (in a results folder);
 * :meth:`Stage.files`: the files the config refers to that it reads;
 * :meth:`Stage.run`: ``run(cfg, inputs, output, ctx) -> Summary``, a typed, frozen
@@ -98,6 +99,9 @@ class Stage(ABC):
     output: ClassVar[str]
     sections: ClassVar[tuple[str, ...]]
     inputs: ClassVar[tuple[str, ...]] = ()
+    #: upstream stages it reads when the pipeline runs them, and does without otherwise
+    #: (``report``: the open-loop run, the nominal model's runs, the calibration)
+    optional_inputs: ClassVar[tuple[str, ...]] = ()
     #: run whenever a listed stage needs it (not named in pipeline files)
     implicit: ClassVar[bool] = False
     #: a config file inside this stage's output that the later stages of a pipeline run

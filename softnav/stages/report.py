@@ -15,6 +15,7 @@ from softnav.errors import InputError
 from softnav.hashing import content_hash
 from softnav.io import schema
 from softnav.io.files import write_text
+from softnav.report import stats as stats_mod
 from softnav.stages.base import RunContext, Stage, Summary, config_files, need
 
 log = logging.getLogger(__name__)
@@ -131,6 +132,8 @@ class ReportStage(Stage):
     output = "report"
     sections = ("config",)
     inputs = ("sweep", "track")
+    #: side by side when the pipeline runs them (stats.json ``closed_loop_nominal``, ...)
+    optional_inputs = ("open_loop", "nominal", "calibrate")
     solve_missing = True
 
     def files(self, cfg: Config, base_dir: Path | None = None) -> dict[str, Path]:
@@ -139,26 +142,17 @@ class ReportStage(Stage):
     def run(self, cfg: Config, inputs: Mapping[str, Path], output: Path, ctx: RunContext) -> ReportSummary:
         from softnav.mesh.build import build_mesh
         from softnav.report import figures
-        from softnav.report import stats as stats_mod
 
         sweep_path, track_path, out = need(inputs, "sweep", self.name), need(inputs, "track", self.name), Path(output)
         data = schema.read_sweep(sweep_path, displacements=True)
         mesh = build_mesh(cfg.robot)
         _check_sweep(cfg, data, sweep_path, mesh)
-        from softnav.control.loop import tracking_mask
-
-        track = schema.read_track(track_path).steps
-        # the approach phase (status "approach") is left out of the statistics, its length reported
-        keep = tracking_mask(track["status"])
-        if not keep.any():
-            raise InputError(f"{track_path}: every step is of the approach phase; no tracking to report")
-        st = stats_mod.error_stats(track["error_mm"][keep], track["time_s"][keep])
-        st.update(stats_mod.true_error_stats(track["true_error_mm"][keep]))
-        t_app = track["time_s"][~keep]
-        st["approach_steps"] = int((~keep).sum())
-        st["approach_duration_s"] = float(track["time_s"][keep][0] - t_app[0]) if t_app.size and keep.any() else 0.0
+        st, track = track_stats(track_path)
+        runs, curves = self._runs(inputs, st, track)
         out.mkdir(parents=True, exist_ok=True)
         title = short_title(cfg)
+        if len(curves) > 1:
+            figures.save_figure(figures.fig_model_comparison(curves, title), out, "fig_models")
         p, bend, steer = _fig6_samples(data)
         figures.save_figure(figures.fig6_angle_maps(p, bend, steer, cfg.sweep.chambers[:2], title), out, "fig6_angles")
         shapes = deformed_shapes(cfg, data, mesh, self.solve_missing)
@@ -174,6 +168,94 @@ class ReportStage(Stage):
             figures.fig9_error(track["time_s"], track["error_mm"], stats_mod.BAND_MM, title), out, "fig9_error"
         )
         doc = dict(st, config=cfg.name, config_sha256=self.config_sha256(cfg), paper=stats_mod.paper_comparison(st))
+        doc.update(runs)
+        md = stats_mod.stats_markdown(st, f"Tracking statistics: {title}")
+        if len(runs) > 1:
+            md += "\n## The runs of this path\n\n" + stats_mod.runs_markdown(runs)
+        calibration = inputs.get("calibrate")
+        if calibration is not None:
+            doc["calibration"] = _calibration_summary(Path(calibration))
+            md += _calibration_markdown(doc["calibration"])
         write_text(out / "stats.json", json.dumps(doc, indent=2, sort_keys=True) + "\n")
-        write_text(out / "stats.md", stats_mod.stats_markdown(st, f"Tracking statistics: {title}"))
+        write_text(out / "stats.md", md)
         return ReportSummary(output=out, name=cfg.name, stats=st)
+
+    @staticmethod
+    def _runs(inputs: Mapping[str, Path], st: dict, track) -> tuple[dict, dict]:
+        """({stats.json key: statistics}, {figure label: (t, error, true error)}) of the main
+        run and of the optional ones: the open-loop run of the same table, the nominal
+        model's closed- and open-loop runs. With a calibration in the pipeline the main
+        model is the calibrated one (keys ``*_calibrated``; issue 13), else ``closed_loop``,
+        ``open_loop``."""
+        from softnav.control.loop import tracking_mask
+
+        suffix = "_calibrated" if "calibrate" in inputs else ""
+        found: list[tuple[str, Path | None]] = [(f"closed_loop{suffix}", None)]
+        if inputs.get("open_loop") is not None:
+            found.append((f"open_loop{suffix}", Path(inputs["open_loop"])))
+        nominal = inputs.get("nominal")
+        if nominal is not None:
+            found += [("closed_loop_nominal", Path(nominal) / "track.h5")]
+            found += [("open_loop_nominal", Path(nominal) / "track_open.h5")]
+        runs, curves = {}, {}
+        for key, path in found:
+            one, steps = (st, track) if path is None else track_stats(path)
+            runs[key] = {k: one[k] for k in (*stats_mod.STAT_KEYS, *stats_mod.TRUE_KEYS)}
+            keep = tracking_mask(steps["status"])
+            label = stats_mod.RUN_LABELS[key]
+            curves[label] = (steps["time_s"][keep], steps["error_mm"][keep], steps["true_error_mm"][keep])
+        return runs, curves
+
+
+def track_stats(track_path: Path) -> tuple[dict, dict]:
+    """(statistics, steps) of a track.h5: the error and true-error statistics of its
+    tracking phase; the approach phase (status "approach") is left out, its length reported."""
+    from softnav.control.loop import tracking_mask
+
+    track = schema.read_track(track_path).steps
+    keep = tracking_mask(track["status"])
+    if not keep.any():
+        raise InputError(f"{track_path}: every step is of the approach phase; no tracking to report")
+    st = stats_mod.error_stats(track["error_mm"][keep], track["time_s"][keep])
+    st.update(stats_mod.true_error_stats(track["true_error_mm"][keep]))
+    t_app = track["time_s"][~keep]
+    st["approach_steps"] = int((~keep).sum())
+    st["approach_duration_s"] = float(track["time_s"][keep][0] - t_app[0]) if t_app.size else 0.0
+    return st, track
+
+
+def _calibration_summary(folder: Path) -> dict:
+    """The calibration's prediction errors and (simulated robot) recovered-parameter errors
+    from its calibration.json."""
+    path = folder / "calibration.json"
+    try:
+        cal = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise InputError(f"{path}: cannot read the calibration ({exc})") from None
+    out = {k: cal.get(k) for k in ("prediction_rms_mm", "prediction_rms_axis_deg", "registration_only_rms_mm")}
+    out["parameters"] = {
+        name: {k: p.get(k) for k in ("initial", "value", "std", "truth", "relative_error") if k in p}
+        for name, p in cal.get("parameters", {}).items()
+    }
+    reg = cal.get("registration", {})
+    out["registration_error"] = {k: v for k, v in reg.items() if k.endswith("_error_mm") or k.endswith("_error_deg")}
+    out["seconds"] = cal.get("seconds")
+    return out
+
+
+def _calibration_markdown(c: dict) -> str:
+    r = c.get("prediction_rms_mm") or {}
+
+    def f(v) -> str:
+        return "-" if v is None else f"{v:.3f}"
+
+    lines = [
+        "",
+        "## Calibration (tip position prediction RMS, mm)",
+        "",
+        "| | before | after |",
+        "|---|---:|---:|",
+        f"| fit points | {f(r.get('fit_before'))} | {f(r.get('fit_after'))} |",
+        f"| held-out points | {f(r.get('held_out_before'))} | {f(r.get('held_out_after'))} |",
+    ]
+    return "\n".join(lines) + "\n"
