@@ -86,6 +86,10 @@ plant:
   # every sector solved (no symmetry copies): 3 x 13 x 13 = 507 points, about half the
   # model's 31 x 31 sweep (interpolation error of this grid: docs/probe.md)
   points_per_axis: 13
+  # common-mode layers (every chamber pressurised; docs/probe.md "The truth sweep"): the
+  # two-chamber grids alone reach such states by a first-order rule, measured on the ci
+  # robot up to 4.5 mm / 8 deg off a direct FEM solve; with 5 levels 0.20 mm / 0.34 deg
+  common_levels: 5
 probe:
   # the calibration run on the fake clock (the same firmware and protocol clients, no
   # waiting; docs/probe.md): reproducible bit for bit, so the calibrated model and its

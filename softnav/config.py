@@ -358,6 +358,18 @@ class Sweep(_Model):
     levels_kpa: tuple[NonNeg, ...] | None = None
     store_displacements: bool = False
     symmetry_copies: bool = True
+    #: a pressure added to every chamber at every grid point (kPa): the grid spans
+    #: c 1 + [0, upper]^2 on the swept chambers; the simulated robot's truth sweep solves
+    #: such layers (``plant.common_levels``) to cover states with every chamber pressurised
+    common_kpa: NonNeg = 0.0
+
+    @model_serializer(mode="wrap")
+    def _dump(self, handler):
+        # an unset common pressure stays out of dumps: existing configs keep their hashes
+        d = handler(self)
+        if not d.get("common_kpa"):
+            d.pop("common_kpa", None)
+        return d
 
 
 class Cavity(_Model):
@@ -530,12 +542,19 @@ class Plant(_Model):
     # tracker and pump-side errors (None: an ideal rig)
     robot: Robot | None = None
     deviations: RigDeviations | None = None
+    #: the truth sweep's common-mode layers (softnav.plant.fem_plant, docs/probe.md): None
+    #: solves the two-chamber grids only, and a state with every chamber pressurised is
+    #: reached from its residual by the first-order common-mode rule (measured on the ci
+    #: robot: up to 4.5 mm and 8 deg off a direct FEM solve at random pressures); L solves
+    #: every sector at the L - 1 common pressures u_max j / (L - 1), j < L - 1, too, and the
+    #: plant interpolates between them (cubic Hermite with the FEM sensitivities)
+    common_levels: Annotated[int, Field(ge=2)] | None = None
 
     @model_serializer(mode="wrap")
     def _dump(self, handler):
         # unset new keys stay out of dumps: existing configs keep their section hashes
         d = handler(self)
-        for key in ("robot", "deviations"):
+        for key in ("robot", "deviations", "common_levels"):
             if d.get(key) is None:
                 d.pop(key, None)
         if self.robot is not None:  # a factor on the model: meaningless (and refused) then
@@ -772,6 +791,11 @@ class Config(_Model):
         umax, s = self.robot.u_max_kpa, self.sweep
         if s.upper_kpa is not None and s.upper_kpa > umax:
             raise ValueError(f"sweep.upper_kpa = {s.upper_kpa}: above robot.u_max_kpa = {umax}")
+        top = (umax if s.upper_kpa is None else s.upper_kpa) if s.levels_kpa is None else max(s.levels_kpa)
+        if s.common_kpa and s.common_kpa + top > umax * (1 + 1e-12):
+            raise ValueError(
+                f"sweep.common_kpa = {s.common_kpa}: with the grid's top {top} kPa above robot.u_max_kpa = {umax}"
+            )
         if s.levels_kpa is not None and max(s.levels_kpa) > umax:
             raise ValueError(f"sweep.levels_kpa: {max(s.levels_kpa)} kPa is above robot.u_max_kpa = {umax}")
         n = self.robot.geometry.n_chambers

@@ -80,6 +80,8 @@ def probe_set(cfg: Config, data, path="probe.h5") -> ProbeSet:
             truth = json.loads(str(a["truth"]))
         except ValueError:
             raise InputError(f"{path}: attribute truth is not JSON") from None
+    if truth is None and a.get("true_deviations_json"):
+        truth = rig_truth(str(a["true_deviations_json"]), path)
     tp = np.asarray(pts["true_tip_position_mm"], float)[rows]
     return ProbeSet(
         np.clip(p[rows], 0.0, None),
@@ -89,6 +91,40 @@ def probe_set(cfg: Config, data, path="probe.h5") -> ProbeSet:
         truth,
         tp if np.all(np.isfinite(tp)) else None,
     )
+
+
+def rig_truth(text: str, path="probe.h5") -> dict | None:
+    """The calibration's quantities in the simulated rig's truth (probe.h5's
+    ``true_deviations_json``, :func:`softnav.plant.deviations.truth_record`): the composite
+    tracker-from-robot-base transform as a rotation vector (deg) and translation (mm), the
+    coil offset, and the small-strain shear modulus of the robot's law (mu0 = 2 (C10 + C01)
+    for Mooney-Rivlin and Yeoh, mu for Neo-Hooke). None when the rig had no deviations."""
+    import json
+
+    from scipy.spatial.transform import Rotation
+
+    try:
+        rec = json.loads(text)
+    except ValueError:
+        raise InputError(f"{path}: attribute true_deviations_json is not JSON") from None
+    out: dict = {}
+    tfr = rec.get("tracker_from_robot")
+    if tfr is not None:
+        w = Rotation.from_matrix(np.asarray(tfr["rotation"], float)).as_rotvec(degrees=True)
+        out.update({f"rotation_{a}_deg": float(v) for a, v in zip("xyz", w)})
+        out.update({f"translation_{a}_mm": float(v) for a, v in zip("xyz", tfr["translation_mm"])})
+        out["coil_offset_mm"] = float(rec.get("coil_offset_mm", 0.0))
+    m = (rec.get("robot") or {}).get("material")
+    if m:
+        law = m.get("law", "neo_hooke")
+        mu0 = (
+            m.get("shear_modulus_mpa")
+            if law == "neo_hooke"
+            else 2.0 * ((m.get("c10_mpa") or 0) + (m.get("c01_mpa") or 0))
+        )
+        if mu0:  # the name calibration.json gives it: Neo-Hooke's mu, the other laws' mu0
+            out["shear_modulus_mpa"] = out["initial_shear_modulus_mpa"] = float(mu0)
+    return out or None
 
 
 def split(m: int, fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:

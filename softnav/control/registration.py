@@ -4,14 +4,25 @@ A tracker reports its sensor coil in its own frame: x_tracker = R (x + c a) + t,
 the tip (the centre of the tip face, robot base frame), a the tip axis, c the coil's offset
 along it, R = exp([w]_x) the rotation vector w and t the translation of the registration
 (the convention of :mod:`softnav.calibrate.rigid` and of the simulated tracker,
-:mod:`softnav.plant.deviations`). The host inverts it before the controller sees a reading:
-a = R^T a_tracker, x = R^T (x_tracker - t) - c a.
+:mod:`softnav.plant.deviations`).
+
+The frames. The cavity and the path are known in the lab's frame, the tracker's (the lab
+registers the patient, or the phantom, to its tracker; what is left of that registration
+is an error no probe of the robot can see). The robot's base sits somewhere in it: R, t is
+where, and what ``softnav calibrate`` fits. So the host carries the *model* into the
+tracker frame, not the readings into the base frame: ``lookup`` casts the calibrated
+model's tip rays (:meth:`Registration.model_to_lab`) onto the cavity, and the readings the
+controller sees are the tracker's with only the coil offset taken off
+(:meth:`Registration.reading`: x = x_tracker - c a). Carrying the readings into the base
+frame instead would put the path in the base frame, and the base's mounting error onto the
+cavity (measured on ci_fabricated: true closed-loop RMS 4.8 mm that way, against 2.6 mm for
+the uncalibrated model; docs/calibration.md).
 
 The values are the config's ``calibrate.registration_rotation_deg``,
 ``calibrate.registration_translation_mm`` and ``calibrate.coil_offset_mm``: zero (the
 identity) in a config that was never calibrated, the fitted ones in the
 ``calibrated.yaml`` that ``softnav calibrate`` writes. ``softnav probe`` records raw
-tracker readings (the calibration fits this map); ``track`` and ``teleop`` apply it.
+tracker readings (the calibration fits this map).
 """
 
 from __future__ import annotations
@@ -50,14 +61,33 @@ class Registration:
         x = self.R.T @ (np.asarray(x_tracker, float) - self.t) - self.coil_mm * a
         return x, a
 
+    @property
+    def is_rigid_identity(self) -> bool:
+        return bool(np.array_equal(self.R, np.eye(3)) and not np.any(self.t))
+
     def reading(self, pose):
         """A tracker reading (any dataclass with ``position_mm`` and ``axis``, e.g. the
-        protocol's ``Pose``) in the robot base frame; the reading itself when the registration
-        is the identity."""
-        if self.is_identity:
+        protocol's ``Pose``) as the tip's pose in the tracker (lab) frame: the coil offset
+        taken off along the measured axis; the reading itself when the offset is zero."""
+        if self.coil_mm == 0.0:
             return pose
-        x, a = self.to_robot(pose.position_mm, pose.axis)
-        return dataclasses.replace(pose, position_mm=x, axis=a)
+        a = np.asarray(pose.axis, float)
+        return dataclasses.replace(pose, position_mm=np.asarray(pose.position_mm, float) - self.coil_mm * a)
+
+    def model_to_lab(self, samples: dict) -> dict:
+        """The model's samples (``tip_position_mm``, ``tip_axis`` (M, 3) and, if present,
+        ``dpos_du``, ``daxis_du`` (M, 3, N); robot base frame) in the tracker frame:
+        x -> R x + t, a -> R a, d/du -> R d/du. A copy; the samples themselves when R, t
+        are the identity."""
+        if self.is_rigid_identity:
+            return samples
+        out = dict(samples)
+        out["tip_position_mm"] = np.asarray(samples["tip_position_mm"], float) @ self.R.T + self.t
+        out["tip_axis"] = np.asarray(samples["tip_axis"], float) @ self.R.T
+        for key in ("dpos_du", "daxis_du"):
+            if samples.get(key) is not None:
+                out[key] = np.einsum("ij,mjn->min", self.R, np.asarray(samples[key], float))
+        return out
 
     def to_tracker(self, x: np.ndarray, a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The inverse of :meth:`to_robot`: what the tracker reports for the tip (x, a)."""

@@ -132,12 +132,41 @@ def truth_config(cfg: Config) -> Config:
     return cfg.model_copy(update={"robot": robot, "solver": solver, "sweep": cfg.sweep.model_copy(update=sweep)})
 
 
-def sector_configs(cfg: Config) -> list[Config]:
+def sector_configs(cfg: Config, common_levels: int | None = None) -> list[Config]:
     """One sweep config per sector (chambers k, k+1) of a truth config whose robot is not
-    N-fold symmetric: every sector solved, none copied (N = 2: the one grid)."""
+    N-fold symmetric: every sector solved, none copied (N = 2: the one grid).
+
+    With ``common_levels`` L (``plant.common_levels``, N >= 3) every sector is also solved
+    on the layers c_j 1 + [0, u_max - c_j]^2, c_j = u_max j / (L - 1) for j = 1 .. L - 2,
+    each with about the grid spacing of the first layer (:func:`common_layers`)."""
     n = cfg.robot.geometry.n_chambers
     sectors = [(0, 1)] if n == 2 else [(k, (k + 1) % n) for k in range(n)]
-    return [cfg.model_copy(update={"sweep": cfg.sweep.model_copy(update={"chambers": s})}) for s in sectors]
+    layers = [{}] if common_levels is None or n < 3 else common_layers(cfg, common_levels)
+    return [
+        cfg.model_copy(update={"sweep": cfg.sweep.model_copy(update={"chambers": s, **layer})})
+        for layer in layers
+        for s in sectors
+    ]
+
+
+def common_layers(cfg: Config, levels: int) -> list[dict]:
+    """The sweep-section updates of the common-mode layers (see :func:`sector_configs`):
+    layer j's grid spans [0, u_max - c_j] with round((n - 1) (u_max - c_j) / u_max) + 1
+    points per axis (n = ``sweep.points_per_axis``, at least 3), so the spacing stays about
+    that of the first layer. The top point u_max 1 is no layer (a single state)."""
+    umax, n = cfg.robot.u_max_kpa, cfg.sweep.points_per_axis
+    if cfg.sweep.levels_kpa is not None or cfg.sweep.upper_kpa is not None:
+        from softnav.errors import ConfigError
+
+        raise ConfigError("plant.common_levels: needs a uniform truth grid (no sweep.levels_kpa or sweep.upper_kpa)")
+    out: list[dict] = [{}]
+    for j in range(1, levels - 1):
+        c = umax * j / (levels - 1)
+        upper = umax - c
+        # at least 3 x 3 points: the plant's sector interpolant needs 6
+        pts = max(3, int(math.floor((n - 1) * upper / umax + 0.5)) + 1)
+        out.append({"common_kpa": c, "upper_kpa": upper, "points_per_axis": pts})
+    return out
 
 
 def line_volume(p: np.ndarray, dev: RigDeviations) -> np.ndarray:

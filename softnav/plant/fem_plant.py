@@ -63,6 +63,8 @@ log = logging.getLogger(__name__)
 PV_TABLE_POINTS = 2001
 #: Two pressures closer than this (kPa) are the same grid point.
 SAME_POINT_KPA = 1e-9
+#: rows whose min(u) differ by less than this (kPa) are of one common-mode layer
+LAYER_TOL_KPA = 1e-6
 
 
 def plant_config(cfg):
@@ -102,6 +104,16 @@ class _Sector:
     interp: Callable[[np.ndarray], np.ndarray]  # scipy.interpolate.RBFInterpolator
     scale: float
     n_samples: int
+
+
+@dataclass
+class _Layer:
+    """The sector interpolants of one common-mode layer: rows with min(u) = ``common_kpa``,
+    their residuals reaching ``upper_kpa``."""
+
+    common_kpa: float
+    upper_kpa: float
+    sectors: list[_Sector]
 
 
 @dataclass
@@ -161,12 +173,23 @@ class FemPlant:
         if not self.upper_kpa > 0:
             raise ValueError("the truth sweep has no converged sample with a non-zero pressure")
         outputs, has_sens = _outputs(samples, ok)
-        self._sectors = [self._fit_sector(u[ok], outputs[ok], k, kernel) for k in range(self._n_sectors)]
+        # the common-mode layers (plant.common_levels): rows grouped by their min(u)
+        low = u.min(axis=1) if self.n_chambers >= 3 else np.zeros(len(u))
+        self._layers: list[_Layer] = []
+        for c in np.unique(np.round(low[ok], 6)):
+            rows = ok & (np.abs(low - c) <= LAYER_TOL_KPA)
+            r = u[rows] - (c if c > 0 else 0.0)
+            sectors = [self._fit_sector(r, outputs[rows], k, kernel) for k in range(self._n_sectors)]
+            self._layers.append(_Layer(float(c), float(r.max()), sectors))
+        if len(self._layers) > 1 and not has_sens:
+            raise ValueError("a truth sweep with common-mode layers needs its sensitivities (dpos_du, daxis_du)")
+        self._sectors = self._layers[0].sectors
         self._pv = [
             _pv_curve(u[ok], np.asarray(samples["chamber_volume_mm3"], float)[ok], k) for k in range(self.n_chambers)
         ]
         self.info = {
             "samples_per_sector": [s.n_samples for s in self._sectors],
+            "common_layers_kpa": [ly.common_kpa for ly in self._layers],
             "common_mode_sensitivities": has_sens,
             "pv_coupling": _pv_coupling(u[ok], np.asarray(samples["chamber_volume_mm3"], float)[ok], self._pv),
             "upper_kpa": self.upper_kpa,
@@ -204,11 +227,45 @@ class FemPlant:
         """Tip position (3,) mm and unit axis (3,) for chamber pressures ``p`` (N,) kPa."""
         u = check_vector(p, self.n_chambers, "p")
         m, k, a, b = split_common_mode(u)
-        sector = self._sectors[k]
-        out = sector.interp(np.array([[a, b]]) / sector.scale)[0]
-        position = out[0:3] + m * out[6:9]
-        axis = out[3:6] + m * out[9:12]
-        return position, axis / np.linalg.norm(axis)
+        x = self._common_mode(m, k, np.array([[a, b]]))
+        return x[0:3], x[3:6] / np.linalg.norm(x[3:6])
+
+    def _at(self, j: int, k: int, ab: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(pose (6,), its derivative along the common mode (6,)) of layer j, sector k."""
+        sector = self._layers[j].sectors[k]
+        out = sector.interp(ab / sector.scale)[0]
+        return out[:6], out[6:]
+
+    def _common_mode(self, m: float, k: int, ab: np.ndarray) -> np.ndarray:
+        """Position and (unnormalised) axis (6,) at m 1 + the residual ``ab`` of sector k.
+
+        One layer: the first-order rule x(r) + m dx/dm(r). Layers c_0 = 0 < c_1 < ...: with
+        c_j <= m < c_j+1, the cubic Hermite interpolant in m of the two layers' values and
+        common-mode derivatives (the FEM sensitivities summed), exact to O(h^4); where the
+        residual lies outside layer j+1's smaller grid (a band below the workspace's upper
+        faces) or above the top layer, the second-order Taylor step from layer j, its second
+        derivative the difference of the derivatives of layers j-1 and j."""
+        layers = self._layers
+        if len(layers) == 1:
+            x, dx = self._at(0, k, ab)
+            return x + m * dx
+        cs = [ly.common_kpa for ly in layers]
+        j = max(0, int(np.searchsorted(cs, m, side="right")) - 1)
+        x0, d0 = self._at(j, k, ab)
+        if j + 1 < len(layers) and float(ab.max()) <= layers[j + 1].upper_kpa + LAYER_TOL_KPA:
+            x1, d1 = self._at(j + 1, k, ab)
+            h = cs[j + 1] - cs[j]
+            t = (m - cs[j]) / h
+            t2, t3 = t * t, t * t * t
+            return (
+                (2 * t3 - 3 * t2 + 1) * x0 + (t3 - 2 * t2 + t) * h * d0 + (-2 * t3 + 3 * t2) * x1 + (t3 - t2) * h * d1
+            )
+        step = m - cs[j]
+        if j == 0:
+            return x0 + step * d0
+        _, dm = self._at(j - 1, k, ab)
+        curvature = (d0 - dm) / (cs[j] - cs[j - 1])
+        return x0 + step * d0 + 0.5 * step * step * curvature
 
     def volume_from_pressure(self, p: np.ndarray) -> np.ndarray:
         """Displaced volumes (N,) mm^3 holding chamber pressures ``p`` (N,) kPa."""

@@ -41,7 +41,9 @@ class LookupStage(Stage):
 
     name = "lookup"
     output = "lookup.h5"
-    sections = ("cavity",)
+    #: the calibrated registration carries the model into the tracker (lab) frame, where
+    #: the cavity is known (softnav.control.registration)
+    sections = ("cavity", "calibrate.registration_rotation_deg", "calibrate.registration_translation_mm")
     inputs = ("sweep",)
 
     def files(self, cfg: Config, base_dir: Path | None = None) -> dict[str, Path]:
@@ -58,8 +60,12 @@ class LookupStage(Stage):
         for key in ("config_sha256", "mesh_sha256", "u_max_kpa", "n_chambers"):
             if key not in sweep.attrs:
                 raise InputError(f"{sweep_path}: sweep file lacks attribute {key!r}")
-        flags = compute_targets(sweep.samples, cavity)
-        samples = {name: np.asarray(sweep.samples[name]) for name in CARRIED}
+        from softnav.control.registration import Registration
+
+        # the model's samples in the frame of the cavity: the tracker's (identity unless calibrated)
+        lab = Registration.from_config(cfg).model_to_lab(sweep.samples)
+        flags = compute_targets(lab, cavity)
+        samples = {name: np.asarray(lab[name]) for name in CARRIED}
         samples.update(flags)
         attrs = {
             "config_sha256": self.config_sha256(cfg),

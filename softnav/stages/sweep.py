@@ -89,26 +89,32 @@ class TruthStage(Stage):
     implicit = True
 
     def key_sections(self, cfg: Config) -> dict[str, str]:
-        from softnav.hashing import section_hashes
+        from softnav.hashing import content_hash, section_hashes
         from softnav.plant.fem_plant import plant_config
 
-        return section_hashes(plant_config(cfg), SWEEP_SECTIONS)
+        keys = section_hashes(plant_config(cfg), SWEEP_SECTIONS)
+        if cfg.plant.common_levels is not None:  # only when set: existing truth caches keep their keys
+            keys["plant.common_levels"] = content_hash(cfg.plant.common_levels)
+        return keys
 
     def run(self, cfg: Config, inputs: Mapping[str, Path], output: Path, ctx: RunContext) -> SweepSummary:
         from softnav.plant.fem_plant import plant_config
 
-        if cfg.plant.robot is not None:  # the absolute simulated robot: not N-fold symmetric
-            return sector_sweep(plant_config(cfg), output, ctx)
+        if cfg.plant.robot is not None or cfg.plant.common_levels is not None:
+            # the absolute simulated robot is not N-fold symmetric; common-mode layers are
+            # solved per sector
+            return sector_sweep(plant_config(cfg), output, ctx, cfg.plant.common_levels)
         return sweep(plant_config(cfg), output, ctx)
 
 
-def sector_sweep(cfg: Config, output: Path, ctx: RunContext) -> SweepSummary:
-    """The sweep of every sector of ``cfg``'s robot, none copied (softnav.sweep.sectors)."""
+def sector_sweep(cfg: Config, output: Path, ctx: RunContext, common_levels: int | None = None) -> SweepSummary:
+    """The sweep of every sector of ``cfg``'s robot, none copied (softnav.sweep.sectors),
+    with the common-mode layers of ``common_levels`` (the truth sweep's)."""
     from softnav.plant.deviations import sector_configs
     from softnav.sweep.sectors import run_sector_sweeps
 
     s = run_sector_sweeps(
-        sector_configs(cfg),
+        sector_configs(cfg, common_levels),
         output,
         resume=ctx.resume,
         progress=ctx.progress,

@@ -35,7 +35,8 @@ def grid_levels(cfg: Config) -> np.ndarray:
 
 
 def grid_pressures(cfg: Config, levels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(P (n*n, N) kPa, ij (n*n, 2) level indices) of the solved grid, row-major in i."""
+    """(P (n*n, N) kPa, ij (n*n, 2) level indices) of the solved grid, row-major in i;
+    ``sweep.common_kpa`` is added to every chamber."""
     chambers = cfg.sweep.chambers
     N = cfg.robot.geometry.n_chambers
     if len(chambers) != 2 or len(set(chambers)) != 2 or not all(0 <= c < N for c in chambers):
@@ -46,7 +47,7 @@ def grid_pressures(cfg: Config, levels: np.ndarray) -> tuple[np.ndarray, np.ndar
     P = np.zeros((n * n, N))
     P[:, chambers[0]] = levels[ij[:, 0]]
     P[:, chambers[1]] = levels[ij[:, 1]]
-    return P, ij
+    return P + cfg.sweep.common_kpa, ij
 
 
 def predecessor(i: int, j: int) -> tuple[int, int] | None:

@@ -82,7 +82,14 @@ def test_run_writes_targets_on_s_and_flags(tmp_path, sweep_file, ci_config):
         np.testing.assert_array_equal(s[name][hit], data.samples[name][hit])
     a = lk.attrs
     assert a["kind"] == "lookup" and a["schema_version"] == schema.SCHEMA_VERSION
-    assert a["config_sha256"] == content_hash({"cavity": content_hash(cfg.cavity)})
+    c = cfg.calibrate
+    assert a["config_sha256"] == content_hash(
+        {
+            "cavity": content_hash(cfg.cavity),
+            "calibrate.registration_rotation_deg": content_hash(c.registration_rotation_deg),
+            "calibrate.registration_translation_mm": content_hash(c.registration_translation_mm),
+        }
+    )
     assert a["sweep_config_sha256"] == "x" and a["sweep_mesh_sha256"] == "y"
     assert a["cavity_sha256"] == Sphere(np.array(CENTER), 150.0).sha256()
     assert lk.cavity == {"type": "sphere", "center_mm": list(CENTER), "radius_mm": 150.0}

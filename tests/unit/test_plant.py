@@ -244,3 +244,88 @@ def test_plant_safety_keys_validated(ci_config, key, value, match):
     data["plant"][key] = value
     with pytest.raises(ValueError, match=match):
         Config.model_validate(data)
+
+
+def _layered_samples(f, grad, umax: float, levels: int, n: int) -> dict:
+    """Samples of an analytic pose map f(u) -> (6,) on the truth sweep's layout: every
+    sector (k, k+1) on the common-mode layers of softnav.plant.deviations.common_layers,
+    with exact sensitivities (grad(u) -> (6, 3))."""
+    from softnav.plant.deviations import common_layers
+
+    cfg = Config.model_validate(
+        {
+            "name": "t",
+            "robot": {
+                "geometry": {
+                    "outer_radius_mm": 11,
+                    "chamber_inner_radius_mm": 2,
+                    "chamber_outer_radius_mm": 4,
+                    "pitch_radius_mm": 5.5,
+                    "length_mm": 60,
+                    "tip_cap_mm": 6,
+                },
+                "material": {"shear_modulus_mpa": 0.038, "bulk_modulus_mpa": 19},
+                "u_max_kpa": umax,
+            },
+            "sweep": {"points_per_axis": n},
+        }
+    )
+    rows = set()
+    for layer in common_layers(cfg, levels):
+        c, upper, pts = layer.get("common_kpa", 0.0), layer.get("upper_kpa", umax), layer.get("points_per_axis", n)
+        for k in range(3):
+            for a in np.linspace(0, upper, pts):
+                for b in np.linspace(0, upper, pts):
+                    u = np.full(3, c)
+                    u[k] += a
+                    u[(k + 1) % 3] += b
+                    rows.add(tuple(np.round(u, 9)))
+    u = np.array(sorted(rows))
+    out = np.array([f(x) for x in u])
+    g = np.array([grad(x) for x in u])
+    m = len(u)
+    return {
+        "pressure_kpa": u,
+        "tip_position_mm": out[:, :3],
+        "tip_axis": out[:, 3:],
+        "dpos_du": g[:, :3],
+        "daxis_du": g[:, 3:],
+        "chamber_volume_mm3": 100.0 + 2.0 * u,
+        "converged": np.ones(m, bool),
+    }
+
+
+def test_common_mode_layers_reach_the_interior():
+    """A smooth map with curvature along the common mode (which the first-order rule of one
+    layer cannot follow): with plant.common_levels' layers the plant's cubic Hermite in the
+    common mode is exact to O(h^4), checked at random interior pressures against the map."""
+    umax = 55.0
+    A = np.random.default_rng(0).normal(size=(6, 3))
+
+    def f(u):
+        s = u / umax
+        return np.concatenate([30 * np.sin(A[:3] @ s), np.cos(A[3:] @ s)]) + 5 * s.sum() ** 2
+
+    def grad(u):
+        s = u / umax
+        g = np.vstack([30 * np.cos(A[:3] @ s)[:, None] * A[:3], -np.sin(A[3:] @ s)[:, None] * A[3:]])
+        return (g + 10 * s.sum()) / umax
+
+    one = FemPlant(_layered_samples(f, grad, umax, 2, 9))  # the two-chamber grids only
+    layered = FemPlant(_layered_samples(f, grad, umax, 5, 9))
+    assert layered.info["common_layers_kpa"] == [0.0, 13.75, 27.5, 41.25]
+    rng = np.random.default_rng(1)
+    err_one, err_layered, band = [], [], []
+    for _ in range(60):
+        u = rng.uniform(0, umax, 3)
+        want = f(u)
+        # the band below the upper faces, where the residual leaves the next layer's grid
+        # (max(u) - min(u) above u_max - the next layer): a Taylor step there, not Hermite
+        band.append(u.max() > umax - 13.75 * (np.floor(u.min() / 13.75) + 1))
+        for plant, errs in ((one, err_one), (layered, err_layered)):
+            x, _ = plant.tip_pose(u)
+            errs.append(np.linalg.norm(x - want[:3]))
+    e1, e5, band = np.array(err_one), np.array(err_layered), np.array(band)
+    assert (~band).sum() >= 15 and e1[~band].max() > 1.0  # the first-order rule is mm off inside the cube
+    assert e5[~band].max() < 0.02 * e1[~band].max()  # Hermite between layers
+    assert np.median(e5[band]) < 0.5 * np.median(e1[band])  # the band: at least better

@@ -39,3 +39,41 @@ def test_host_registration_inverts_the_simulated_tracker():
 def test_an_uncalibrated_config_has_the_identity():
     cfg = load_config(Path(__file__).resolve().parents[2] / "configs" / "ci.yaml")
     assert Registration.from_config(cfg).is_identity
+
+
+def test_the_model_carried_into_the_lab_frame_meets_the_coil_corrected_reading():
+    """lookup puts the calibrated model into the tracker frame and the loop takes only the
+    coil offset off a reading: both must land on the same pose, checked against the
+    simulated tracker's own code (SensorFrame), sensitivities by finite differences."""
+    from dataclasses import dataclass
+
+    rot, trans, coil = (0.8, -1.2, 0.5), (2.0, -1.0, 4.0), 2.0
+    cfg = load_config(Path(__file__).resolve().parents[2] / "configs" / "ci.yaml")
+    cfg = cfg.model_copy(
+        update={
+            "calibrate": cfg.calibrate.model_copy(
+                update={"registration_rotation_deg": rot, "registration_translation_mm": trans, "coil_offset_mm": coil}
+            )
+        }
+    )
+    reg = Registration.from_config(cfg)
+    tracker = SensorFrame(rotation(rot), np.array(trans), coil)
+    rng = np.random.default_rng(2)
+    x = rng.normal(size=(4, 3)) * 20 + [0, 0, 60]
+    a = rng.normal(size=(4, 3))
+    a /= np.linalg.norm(a, axis=1, keepdims=True)
+    J = rng.normal(size=(4, 3, 3))
+    lab = reg.model_to_lab({"tip_position_mm": x, "tip_axis": a, "dpos_du": J, "daxis_du": J})
+
+    @dataclass
+    class Pose:
+        position_mm: np.ndarray
+        axis: np.ndarray
+
+    for i in range(4):
+        got = reg.reading(Pose(*tracker(x[i], a[i])))
+        np.testing.assert_allclose(got.position_mm, lab["tip_position_mm"][i], atol=1e-12)
+        np.testing.assert_allclose(got.axis, lab["tip_axis"][i], atol=1e-14)
+        h = 1e-6  # d/du of the tracker's view of x + J du, along chamber 0
+        xp = tracker(x[i] + h * J[i][:, 0], a[i])[0] - coil * tracker(x[i], a[i])[1]
+        np.testing.assert_allclose((xp - lab["tip_position_mm"][i]) / h, lab["dpos_du"][i][:, 0], atol=1e-6)
