@@ -94,10 +94,18 @@ def report_columns(stats_path: Path) -> dict:
         if isinstance(doc.get(key), dict):
             cols[f"{key}_rms_mm"] = doc[key].get("error_rms_mm")
             cols[f"{key}_true_rms_mm"] = doc[key].get("true_error_rms_mm")
-    rms = (doc.get("calibration") or {}).get("prediction_rms_mm") or {}
+    cal = doc.get("calibration") or {}
+    rms = cal.get("prediction_rms_mm") or {}
     for k in ("held_out_before", "held_out_after"):
         if k in rms:
             cols[f"calibration_{k}_mm"] = rms[k]
+    # against the simulated robot's truth, where the probe carried it
+    for k, v in (cal.get("registration_error") or {}).items():
+        cols[f"calibration_{k}"] = abs(v)
+    for name in ("shear_modulus_mpa", "initial_shear_modulus_mpa"):
+        rel = (cal.get("parameters") or {}).get(name, {}).get("relative_error")
+        if rel is not None:
+            cols["calibration_shear_modulus_relative_error"] = rel
     return cols
 
 

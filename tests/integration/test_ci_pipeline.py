@@ -1,13 +1,17 @@
-"""The whole chain (mesh -> sweep -> lookup -> truth -> track -> report) on the ci config,
-checked against the committed reference results/reference/ci/report/stats.json.
+"""The whole chain on the ci pipeline (mesh, truth, probe, nominal, calibrate, sweep,
+lookup, track, open_loop, report: the ci robot against the fabricated simulated robot,
+with the model calibrated first), checked against the committed reference
+results/reference/ci/report/stats.json.
 
 The reference is a run of this same pipeline; what makes it a check rather than a
-tautology: the track stage runs in real time against a separately seeded, stiffer plant,
-so a regression anywhere upstream (FEM, symmetry copies, targeting points, Jacobian, QP,
-protocol, control) moves the statistics out of the tolerances in softnav.report.stats
-(relative rules set from a measured run-to-run spread, tight enough for a 20 % change of
-the RMS), and the paper's own claims (std < 6 mm, most errors within +-10 mm) are
-asserted directly.
+tautology: the track stage runs in real time against a separately seeded plant, so a
+regression anywhere upstream (FEM, calibration, targeting points, Jacobian, QP, protocol,
+control) moves the statistics out of the tolerances in softnav.report.stats (relative
+rules set from a measured run-to-run spread, tight enough for a 20 % change of the RMS),
+and claims that do not depend on our reference are asserted directly: the paper's (std <
+6 mm, most errors within +-10 mm) and issue 13's for calibration (held-out prediction
+error at least 3x below the nominal model's and below 0.5 mm; the open-loop error of the
+calibrated model well below the nominal's).
 """
 
 from __future__ import annotations
@@ -23,7 +27,18 @@ ROOT = Path(__file__).resolve().parents[2]
 
 def test_ci_pipeline_reproduces_reference(tmp_path):
     done = run_mod.run_pipeline(ROOT / "pipelines" / "ci.yaml", results=tmp_path, echo=lambda s: None)
-    assert list(done) == ["mesh", "truth", "sweep", "lookup", "track", "report"]
+    assert list(done) == [
+        "mesh",
+        "truth",
+        "probe",
+        "nominal",
+        "calibrate",
+        "sweep",
+        "lookup",
+        "track",
+        "open_loop",
+        "report",
+    ]
     stats = json.loads((tmp_path / "report" / "stats.json").read_text())
     reference = run_mod.read_reference(ROOT / "results" / "reference" / "ci" / "report" / "stats.json")
     assert run_mod.check_against(done, reference) == []
@@ -37,6 +52,16 @@ def test_ci_pipeline_reproduces_reference(tmp_path):
     # the paper's claims (Section V), independent of our reference
     assert stats["error_std_mm"] < 6.0
     assert stats["within_10mm_fraction"] > 0.5
-    for fig in ("fig6_angles", "fig7_shapes", "fig8_trajectory", "fig9_error"):
+    # the four runs side by side, and the calibration (issue 13)
+    runs = {
+        k: stats[k]
+        for k in ("closed_loop_nominal", "open_loop_nominal", "closed_loop_calibrated", "open_loop_calibrated")
+    }
+    assert runs["closed_loop_calibrated"]["error_rms_mm"] == stats["error_rms_mm"]
+    held = stats["calibration"]["prediction_rms_mm"]
+    assert held["held_out_after"] < 0.5 and held["held_out_after"] < held["held_out_before"] / 3
+    for key in ("error_rms_mm", "true_error_rms_mm"):
+        assert runs["open_loop_calibrated"][key] < runs["open_loop_nominal"][key] / 2.5
+    for fig in ("fig6_angles", "fig7_shapes", "fig8_trajectory", "fig9_error", "fig_models"):
         assert (tmp_path / "report" / f"{fig}.png").stat().st_size > 10_000
         assert (tmp_path / "report" / f"{fig}.pdf").read_bytes()[:4] == b"%PDF"

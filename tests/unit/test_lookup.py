@@ -229,3 +229,37 @@ def test_compute_targets_flags_a_missing_ray():
         "outside": 1,
         "not_converged": 0,
     }
+
+
+def test_a_calibrated_registration_casts_the_model_in_the_tracker_frame(tmp_path, sweep_file, ci_config):
+    """With calibrate.registration_* set (a calibrated.yaml), lookup carries each sample
+    into the tracker frame (x -> R x + t, a -> R a) before casting it onto the cavity,
+    which is known in that frame; checked against a rotation built here (scipy)."""
+    from scipy.spatial.transform import Rotation
+
+    path, data = sweep_file
+    rot, trans = (0.9, -0.4, 1.3), (1.5, -2.0, 0.7)
+    cfg = ci_config.model_copy(
+        update={
+            "cavity": CavityCfg(diameter_mm=300.0, center_mm=CENTER),
+            "calibrate": ci_config.calibrate.model_copy(
+                update={"registration_rotation_deg": rot, "registration_translation_mm": trans}
+            ),
+        }
+    )
+    LOOKUP.run(cfg, {"sweep": path}, tmp_path / "lookup.h5", RunContext())
+    s = schema.read_lookup(tmp_path / "lookup.h5").samples
+    R = Rotation.from_rotvec(rot, degrees=True).as_matrix()
+    ok = s["converged"].astype(bool)
+    x = data.samples["tip_position_mm"][ok] @ R.T + np.array(trans)
+    a = data.samples["tip_axis"][ok] @ R.T
+    np.testing.assert_allclose(s["tip_position_mm"][ok], x, atol=1e-9)
+    np.testing.assert_allclose(s["tip_axis"][ok], a, atol=1e-12)
+    np.testing.assert_allclose(s["dpos_du"][ok], np.einsum("ij,mjn->min", R, data.samples["dpos_du"][ok]), atol=1e-12)
+    hit = s["hit"]
+    radial = np.linalg.norm(s["target_point_mm"][hit] - CENTER, axis=1)
+    assert hit.sum() > 0 and np.abs(radial - 150.0).max() < 1e-6
+    t = s["target_distance_mm"][hit]
+    np.testing.assert_allclose(
+        s["target_point_mm"][hit], s["tip_position_mm"][hit] + t[:, None] * s["tip_axis"][hit], atol=1e-9
+    )
