@@ -383,8 +383,13 @@ Weighting = Literal["none", "inverse_du", "gaussian_du", "inverse_image"]
 #: "fitted": the paper's eq. 5 on the FOV neighbours; "analytic": the sweep's exact
 #: sensitivities interpolated at the current pressures; "fem_async": the full FEM solved in a
 #: background process at the current pressures (softnav.control.async_fem), the table's
-#: sensitivities until its first result
-JacobianMode = Literal["fitted", "analytic", "fem_async"]
+#: sensitivities until its first result; "online": the reduced model of the controller's
+#: sweep (rom.h5) solved at every control step at the current pressures, warm-started from
+#: the previous step, its exact tip sensitivities (softnav.control.online)
+JacobianMode = Literal["fitted", "analytic", "fem_async", "online"]
+#: the simulated robot's kinematics (softnav.plant): "table" the RBF interpolant of its truth
+#: sweep (FemPlant), "rom" its own reduced model solved at every new pressure state (RomPlant)
+PlantModel = Literal["table", "rom"]
 
 
 class Controller(_Model):
@@ -508,7 +513,13 @@ class Plant(_Model):
     107 kPa/s in results/reference/ci/track.h5, and 0 -> 55 kPa in 0.22 s);
     ``pv_tolerance_kpa`` is how far a reading may sit from the pressure the piston volume
     implies before SENSOR_PV latches (default 5 kPa: 100 x the sensor noise, about 9 % of
-    u_max); ``tracker_timeout_s`` closes a tracker session with no request for that long."""
+    u_max); ``tracker_timeout_s`` closes a tracker session with no request for that long.
+
+    ``model`` (docs/rom.md): ``table`` interpolates the truth sweep (FemPlant); ``rom`` solves
+    the plant's own reduced model (the ``truth_rom`` stage: ``softnav rom`` of the plant's
+    config on its truth sweep, which must then store displacements) whenever the body
+    pressures moved by more than ``rom_tolerance_kpa`` (any chamber) since the last solve,
+    warm-started from it (softnav.plant.rom_plant)."""
 
     shear_modulus_scale: Positive = 1.1
     points_per_axis: Annotated[int, Field(ge=2)] | None = None
@@ -530,6 +541,10 @@ class Plant(_Model):
     # tracker and pump-side errors (None: an ideal rig)
     robot: Robot | None = None
     deviations: RigDeviations | None = None
+    model: PlantModel = "table"
+    # 0.05 kPa: the pump's sensor noise (sensor_noise_kpa); a pose error of ~0.1 mm at the
+    # paper robot's largest sensitivity (~2 mm/kPa)
+    rom_tolerance_kpa: NonNeg = 0.05
 
     @model_serializer(mode="wrap")
     def _dump(self, handler):
@@ -538,6 +553,9 @@ class Plant(_Model):
         for key in ("robot", "deviations"):
             if d.get(key) is None:
                 d.pop(key, None)
+        if self.model == "table":
+            d.pop("model", None)
+            d.pop("rom_tolerance_kpa", None)
         if self.robot is not None:  # a factor on the model: meaningless (and refused) then
             d.pop("shear_modulus_scale", None)
         return d
@@ -814,6 +832,23 @@ class Config(_Model):
             )
         if c.du_max_kpa is not None and c.du_max_kpa > umax:
             raise ValueError(f"controller.du_max_kpa = {c.du_max_kpa}: above robot.u_max_kpa = {umax}")
+        return self
+
+    @model_validator(mode="after")
+    def _reduced_models(self) -> "Config":
+        # a reduced model is built from its sweep's displacement snapshots (softnav rom); the
+        # truth sweep takes its sweep section from this one (plant_config)
+        if not self.sweep.store_displacements:
+            if self.controller.jacobian == "online":
+                raise ValueError(
+                    "controller.jacobian = 'online': needs the reduced model of the controller's sweep, "
+                    "built from its displacements; set sweep.store_displacements: true"
+                )
+            if self.plant.model == "rom":
+                raise ValueError(
+                    "plant.model = 'rom': needs the reduced model of the truth sweep, built from its "
+                    "displacements; set sweep.store_displacements: true"
+                )
         return self
 
     def referenced_files(self) -> dict[str, str]:

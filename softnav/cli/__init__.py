@@ -202,6 +202,14 @@ def track(
     open_loop: bool = typer.Option(
         False, "--open-loop", help="Feedforward: command the model's inverse, no tracker feedback (docs/probe.md)."
     ),
+    rom: Path | None = typer.Option(
+        None, "--rom", help="rom.h5 of the controller's model (`softnav rom`): needed by controller.jacobian: online."
+    ),
+    truth_rom: Path | None = typer.Option(
+        None,
+        "--truth-rom",
+        help="rom.h5 of the simulated robot with plant.model: rom (default: built from its truth sweep, beside -o).",
+    ),
 ):
     """Closed-loop figure-eight tracking against the simulated robot over the pump protocol.
 
@@ -213,6 +221,7 @@ def track(
 
     cfg = _load(config)
     inputs = {"lookup": lookup_file} | ({"truth": truth} if truth is not None else {})
+    inputs |= ({"rom": rom} if rom is not None else {}) | ({"truth_rom": truth_rom} if truth_rom is not None else {})
     ctx = _ctx(
         config, port=port, trajectory=trajectory, progress=progress, reset_fault=reset_fault, open_loop=open_loop
     )

@@ -78,8 +78,11 @@ class ControllerParams:
         Largest |dy| per step (image units).
     focal_mm : float
         Focal length of the virtual camera (1: normalised image plane).
-    jacobian : {"fitted", "analytic"}
-        Least-squares fit on FOV neighbours, or chain rule on interpolated sensitivities.
+    jacobian : {"fitted", "analytic", "fem_async", "online"}
+        Least-squares fit on FOV neighbours, or chain rule on sensitivities: interpolated
+        from the table (analytic), from the background full FEM (fem_async) or from the
+        reduced model solved at the current pressures (online; the Controller's
+        ``sensitivities`` provider).
     sensitivity_k : int
         Neighbours in pressure space for the sensitivity interpolation.
     eq_tol : float
@@ -227,7 +230,8 @@ class Controller:
     sensitivities : callable, optional
         ``sensitivities(u) -> (dpos_du (3, N), daxis_du (3, N)) | None``: tip sensitivities
         at the pressures ``u`` from a live model (``jacobian: fem_async``,
-        :class:`softnav.control.async_fem.AsyncFemSensitivities`); None, or a None result,
+        :class:`softnav.control.async_fem.AsyncFemSensitivities`; ``jacobian: online``,
+        :class:`softnav.control.online.OnlineRomSensitivities`); None, or a None result,
         falls back to the table's interpolated sensitivities.
 
     Raises
@@ -328,7 +332,7 @@ class Controller:
         )
 
     def _linearise(self, u, p, rot, pointing, normal) -> _Linearisation:
-        if self.params.jacobian in ("analytic", "fem_async"):
+        if self.params.jacobian in ("analytic", "fem_async", "online"):
             return self._analytic(u, p, rot, pointing, normal)
         return self._fitted(u, p, rot)
 
@@ -359,13 +363,17 @@ class Controller:
         live = self.sensitivities(u) if self.sensitivities is not None else None
         if live is not None:
             dpos, daxis = live
-        else:
+        elif self.table.has_sensitivities:
             dpos, daxis = interpolate_sensitivities(self.table, u, self.params.sensitivity_k)
+        else:  # online, before the reduced model's first success, on a table without them
+            n = u.size
+            return _Linearisation(np.full((2, n), np.nan), np.nan, np.nan, 0, 0, np.nan, "no sensitivities yet")
         jac = analytic_jacobian(dpos, daxis, p, rot[:, 2], pointing, rot, normal, self.params.focal_mm)
         sv = np.linalg.svd(jac, compute_uv=False)
         rank = int(np.sum(sv > sv[0] * 1e-12)) if sv[0] > 0 else 0
         cond = float(sv[0] / sv[-1]) if rank == sv.size else float("inf")
-        k = min(self.params.sensitivity_k, self.table.n_samples)
+        online = live is not None and self.params.jacobian == "online"  # no table samples used
+        k = 0 if online else min(self.params.sensitivity_k, self.table.n_samples)
         return _Linearisation(jac, cond, 0.0, rank, k, float("nan"))
 
     def hold(self, u_current: np.ndarray, status: str, reason: str) -> StepResult:

@@ -149,9 +149,9 @@ def _skipper(options: RunOptions) -> Callable[[Path, str], bool]:
     return skip
 
 
-def _inputs(stage: Stage, outputs: dict, results: Path, registry: Mapping[str, Stage]) -> dict:
+def _inputs(stage: Stage, cfg: Config, outputs: dict, results: Path, registry: Mapping[str, Stage]) -> dict:
     paths = {}
-    for name in stage.inputs:
+    for name in stage.inputs_for(cfg):
         if name in outputs:
             paths[name] = outputs[name]
             continue
@@ -162,12 +162,12 @@ def _inputs(stage: Stage, outputs: dict, results: Path, registry: Mapping[str, S
     return paths
 
 
-def _with_implicit(stages: list, registry: Mapping[str, Stage]) -> list:
-    """``stages`` plus the implicit stages they need, in registry order."""
+def _with_implicit(stages: list, registry: Mapping[str, Stage], cfg: Config) -> list:
+    """``stages`` plus the implicit stages they need for ``cfg``, in registry order."""
     want = set(stages)
     for name in reversed(list(registry)):
         if name in want:
-            want.update(n for n in registry[name].inputs if registry[n].implicit)
+            want.update(n for n in registry[name].inputs_for(cfg) if registry[n].implicit)
     return [s for s in registry if s in want]
 
 
@@ -210,9 +210,9 @@ def _run_all(
     skip = _skipper(options)
     outputs: dict[str, Path] = {}
     done: dict[str, StageResult] = {}
-    for name in _with_implicit(list(stages), registry):
+    for name in _with_implicit(list(stages), registry, cfg):
         stage = registry[name]
-        paths = _inputs(stage, outputs, results, registry)
+        paths = _inputs(stage, cfg, outputs, results, registry)
         if cache_root is None:
             res = run_cached(stage, cfg, paths, results / stage.output, ctx, skip, echo)
         else:

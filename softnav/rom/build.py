@@ -40,13 +40,16 @@ def rom_hash(cfg: Config) -> str:
     return sections_hash(cfg, ROM_SECTIONS)
 
 
-def interior_points(u_max: float, levels: int, n_chambers: int) -> np.ndarray:
+def interior_points(u_max: float, levels: int, n_chambers: int, orbits: bool = True) -> np.ndarray:
     """(m, N) kPa: one representative per rotation orbit of the grid u_max * {1..levels}/levels
-    in every chamber (all chambers pressurised)."""
+    in every chamber (all chambers pressurised); ``orbits`` False (a model without rotation
+    copies): every point of that grid."""
     if levels <= 0:
         return np.zeros((0, n_chambers))
     lv = u_max * np.arange(1, levels + 1) / levels
     idx = np.stack(np.meshgrid(*[np.arange(levels)] * n_chambers, indexing="ij"), -1).reshape(-1, n_chambers)
+    if not orbits:
+        return np.array([lv[list(i)] for i in idx], float)
     reps = {min(tuple(np.roll(i, k)) for k in range(n_chambers)) for i in map(tuple, idx)}
     return np.array([lv[list(r)] for r in sorted(reps)], float)
 
@@ -154,16 +157,43 @@ class RomBuild:
     validation_axis_error_deg: np.ndarray
     interior_pressure_kpa: np.ndarray
     timing: dict = field(default_factory=dict)
+    rotation_copies: bool = True
+
+
+def rotation_copies(cfg: Config, points: np.ndarray):
+    """The node maps of the rotation copies (:func:`softnav.rom.basis.rotation_maps`), or
+    None: no copies when the config's sweep makes none (``sweep.symmetry_copies: false``:
+    unequal chamber gains, the fabricated plant's truth config with its tilted gravity and
+    per-chamber deviations) or when the mesh is not N-fold symmetric."""
+    from softnav.rom.basis import rotation_maps
+
+    if not cfg.sweep.symmetry_copies:
+        return None
+    return rotation_maps(points, cfg.robot.geometry.n_chambers)
+
+
+def sweep_hashes(cfg: Config) -> set[str]:
+    """The ``config_sha256`` a sweep of ``cfg`` may carry: the one sweep's, and without
+    symmetry copies (3+ chambers) the merged sector sweeps' (softnav.sweep.sectors; the
+    fabricated plant's truth sweep)."""
+    from softnav.hashing import content_hash
+    from softnav.sweep.engine import sweep_hash
+
+    out = {sweep_hash(cfg)}
+    if not cfg.sweep.symmetry_copies and cfg.robot.geometry.n_chambers > 2:
+        from softnav.plant.deviations import sector_configs
+
+        out.add(content_hash([sweep_hash(c) for c in sector_configs(cfg)]))
+    return out
 
 
 def read_snapshots(sweep_path: Path, cfg: Config):
     """(P (m, N) kPa, U (m, n, 3) mm) of the sweep's solved, converged samples; refuses a
     sweep of another config or without displacements."""
     from softnav.io import schema
-    from softnav.sweep.engine import sweep_hash
 
     data = schema.read_sweep(sweep_path, displacements=True)
-    if str(data.attrs.get("config_sha256")) != sweep_hash(cfg):
+    if str(data.attrs.get("config_sha256")) not in sweep_hashes(cfg):
         raise InputError(
             f"{sweep_path}: made from another config (its config_sha256 differs from the robot, solver and "
             f"sweep sections of {cfg.name!r}); run `softnav sweep` with this config"
@@ -185,7 +215,7 @@ def build_rom(cfg: Config, sweep_path: Path, progress=None) -> RomBuild:
     """The reduced model of ``cfg`` from the snapshots of ``sweep_path`` (see module doc)."""
     from softnav.fem.model import Model
     from softnav.mesh.build import build_mesh
-    from softnav.rom.basis import pod, rotation_maps
+    from softnav.rom.basis import pod
     from softnav.rom.ecsw import nnls_sparse
     from softnav.rom.sampled import FaceFamily, SolidFamily, TrussFamily
 
@@ -197,13 +227,15 @@ def build_rom(cfg: Config, sweep_path: Path, progress=None) -> RomBuild:
     N = model.mesh.n_chambers
     if U.shape[1:] != model.u.shape:
         raise InputError(f"{sweep_path}: displacements of shape {U.shape[1:]}, the mesh has {model.u.shape}")
-    maps = rotation_maps(model.mesh.points, N)
+    maps = rotation_copies(cfg, model.mesh.points)
+    if maps is None:
+        log.info("rom %s: no rotation copies (sweep.symmetry_copies false or an asymmetric mesh)", cfg.name)
     snaps = SnapshotSet(P, U, maps)
     timing = {"read_s": time.perf_counter() - t0}
 
     # 1. interior training solves and held-out validation solves (full FEM)
     t = time.perf_counter()
-    P_int = interior_points(cfg.robot.u_max_kpa, rc.interior_levels, N)
+    P_int = interior_points(cfg.robot.u_max_kpa, rc.interior_levels, N, orbits=maps is not None)
     interior = _fem_states(model, snaps, P_int, progress, "interior")
     rng = np.random.default_rng(rc.seed)
     P_val = rng.uniform(0.0, cfg.robot.u_max_kpa, size=(rc.validation_points, N))
@@ -271,7 +303,7 @@ def build_rom(cfg: Config, sweep_path: Path, progress=None) -> RomBuild:
         interior_axis_error_max_deg=float(int_ax.max(initial=0.0)),
     )
     timing["total_s"] = time.perf_counter() - t0
-    return RomBuild(basis, sv, sample, errors, P_val, val_pos, val_ax, P_int, timing)
+    return RomBuild(basis, sv, sample, errors, P_val, val_pos, val_ax, P_int, timing, maps is not None)
 
 
 def _tangents(model, basis, Q, P) -> list:

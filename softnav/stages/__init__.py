@@ -14,7 +14,7 @@ from softnav.stages.lookup import LookupStage
 from softnav.stages.mesh import MeshStage
 from softnav.stages.probe import ProbeStage
 from softnav.stages.report import ReportStage
-from softnav.stages.rom import RomStage
+from softnav.stages.rom import RomStage, TruthRomStage
 from softnav.stages.sweep import SweepStage, TruthStage
 from softnav.stages.teleop import TeleopStage
 from softnav.stages.track import TrackStage
@@ -31,13 +31,18 @@ VIEW = ViewStage()  # after track: renders a run (also nameable in a pipeline)
 TELEOP = TeleopStage()  # interactive: a command, not in STAGES (as pump-sim)
 # probe.h5 -> calibrated config (issue 13): in STAGES after probe, before the controller's sweep
 CALIBRATE = CalibrateStage()
-ROM = RomStage()  # the reduced model of the sweep (softnav rom); a command, not in STAGES
+ROM = RomStage()  # the reduced model of the sweep (softnav rom); implicit: track's online Jacobian
+TRUTH_ROM = TruthRomStage()  # the simulated robot's reduced model; implicit: the rom plant
 
 #: stage name -> stage, in pipeline order
 #: pipeline order: the simulated robot (truth) and its calibration run (probe, calibrate)
 #: come before the controller's sweep, which then uses the calibrated config
 #: (``CalibrateStage.config_output``) when a pipeline names calibrate
-STAGES: dict[str, Stage] = {s.name: s for s in (MESH, TRUTH, PROBE, CALIBRATE, SWEEP, LOOKUP, TRACK, REPORT, VIEW)}
+#: the implicit reduced models follow their sweeps: truth_rom (plant.model: rom) and rom
+#: (controller.jacobian: online), run only when a stage's ``inputs_for(cfg)`` names them
+STAGES: dict[str, Stage] = {
+    s.name: s for s in (MESH, TRUTH, TRUTH_ROM, PROBE, CALIBRATE, SWEEP, ROM, LOOKUP, TRACK, REPORT, VIEW)
+}
 #: the stages a pipeline or study file may name (implicit ones run when needed)
 PIPELINE_STAGES: tuple[str, ...] = tuple(name for name, s in STAGES.items() if not s.implicit)
 
@@ -58,4 +63,5 @@ __all__ = [
     "TELEOP",
     "CALIBRATE",
     "ROM",
+    "TRUTH_ROM",
 ]

@@ -7,6 +7,9 @@ declares
   :func:`softnav.hashing.section_hashes`); their hash is the ``config_sha256`` its output
   records and part of its cache key;
 * ``inputs``: the upstream stages whose outputs it reads (by stage name);
+  :meth:`Stage.inputs_for` gives them for one config (default ``inputs``): a stage that reads
+  an input only in some modes (``track`` reads the controller's reduced model only with
+  ``controller.jacobian: online``) adds it there;
 * ``output``: the name of the file or folder it writes (in a results folder);
 * :meth:`Stage.files`: the files the config refers to that it reads;
 * :meth:`Stage.run`: ``run(cfg, inputs, output, ctx) -> Summary``, a typed, frozen
@@ -103,6 +106,10 @@ class Stage(ABC):
     #: a config file inside this stage's output that the later stages of a pipeline run
     #: with (``calibrate``: ``calibrated.yaml``, the model fitted to the robot)
     config_output: ClassVar[str | None] = None
+
+    def inputs_for(self, cfg: Config) -> tuple[str, ...]:
+        """The upstream stages whose outputs this stage reads for ``cfg`` (default ``inputs``)."""
+        return self.inputs
 
     def files(self, cfg: Config, base_dir: Path | None = None) -> dict[str, Path]:
         """``{config key: path}`` of the files named in the config that this stage reads."""

@@ -81,6 +81,10 @@ class ProbeStage(Stage):
     sections = ("robot.u_max_kpa", "robot.geometry.n_chambers", "plant", "probe", "track")
     inputs = ("truth",)
 
+    def inputs_for(self, cfg: Config) -> tuple[str, ...]:
+        """``truth``, plus ``truth_rom`` with ``plant.model: rom`` (the plant's reduced model)."""
+        return self.inputs + (("truth_rom",) if cfg.plant.model == "rom" else ())
+
     def run(self, cfg: Config, inputs: Mapping[str, Path], output: Path, ctx: RunContext) -> ProbeSummary:
         from softnav.control.probe import ProbeRun, probe_sequence, run_probe
         from softnav.plant.clients import PumpClient, TrackerClient
@@ -126,8 +130,13 @@ class ProbeStage(Stage):
             return stack.enter_context(open_link(ctx.port)), None, time.monotonic, time.sleep, ctx.port, ""
         from softnav.stages.track import simulated_robot, truth_plant
 
-        truth = inputs.get("truth")
-        plant, truth_sha = truth_plant(cfg, Path(truth) if truth else None, output.parent, ctx)
+        truth, trom = inputs.get("truth"), inputs.get("truth_rom")
+        rom = Path(trom) if trom else None
+        plant, truth_sha = truth_plant(
+            cfg, Path(truth) if truth else None, output.parent, ctx, rom, blocking=not cfg.probe.realtime
+        )
+        if hasattr(plant, "close"):
+            stack.callback(plant.close)
         if cfg.probe.realtime:
             robot = stack.enter_context(simulated_robot(cfg, plant))
             link = stack.enter_context(open_link(robot.path))

@@ -1,6 +1,11 @@
 """Stage ``rom``: sweep.h5 (with displacement snapshots) -> rom.h5, the hyper-reduced model
-(softnav.rom, docs/rom.md); and the loader of a rom.h5 for a config (``softnav solve
---rom``, the ``rom`` plant, the online Jacobian)."""
+(softnav.rom, docs/rom.md); stage ``truth_rom``: the same for the simulated robot
+(``plant_config(cfg)`` on its truth sweep), read by the ``rom`` plant; and the loader of a
+rom.h5 for a config (``softnav solve --rom``, the ``rom`` plant, the online Jacobian).
+
+Both are implicit stages of a pipeline: ``rom`` runs when ``track`` needs it
+(``controller.jacobian: online``), ``truth_rom`` when ``track`` or ``probe`` do
+(``plant.model: rom``); ``softnav rom`` is the command of the first."""
 
 from __future__ import annotations
 
@@ -20,7 +25,7 @@ from softnav.stages.base import RunContext, Stage, Summary, need
 if TYPE_CHECKING:
     from softnav.rom.model import RomResult
 
-__all__ = ["RomStage", "RomSummary", "load_rom", "rom_solve"]
+__all__ = ["RomStage", "RomSummary", "TruthRomStage", "build_rom_file", "load_rom", "rom_solve"]
 
 
 @dataclass(frozen=True)
@@ -65,57 +70,86 @@ class RomStage(Stage):
     output = "rom.h5"
     sections = ("robot", "solver", "sweep", "rom")
     inputs = ("sweep",)
+    implicit = True
 
     def run(self, cfg: Config, inputs: Mapping[str, Path], output: Path, ctx: RunContext) -> RomSummary:
-        from softnav.hashing import file_hash
-        from softnav.io import schema
-        from softnav.mesh.build import build_mesh
-        from softnav.rom.build import build_rom, interior_points, rom_hash
+        return build_rom_file(cfg, need(inputs, "sweep", self.name), output, ctx)
 
-        sweep_path = need(inputs, "sweep", self.name)
-        n_int = len(interior_points(cfg.robot.u_max_kpa, cfg.rom.interior_levels, cfg.robot.geometry.n_chambers))
-        update, stop = _progress(ctx.progress, n_int + cfg.rom.validation_points + 3 + cfg.robot.geometry.n_chambers)
-        try:
-            b = build_rom(cfg, sweep_path, progress=update)
-        finally:
-            stop()
-        s = b.sample
-        attrs = {
-            "config_sha256": rom_hash(cfg),
-            "sweep_sha256": file_hash(sweep_path),
-            "mesh_sha256": schema.mesh_sha256(build_mesh(cfg.robot)),
-            "element": cfg.robot.element,
-            "law": cfg.robot.material.law,
-            "n_chambers": cfg.robot.geometry.n_chambers,
-            "basis_size": int(b.basis.shape[1]),
-            "ecsw_tolerance": float(cfg.rom.ecsw_tolerance),
-            "errors_json": json.dumps(dict(b.errors, **{f"timing_{k}": v for k, v in b.timing.items()})),
-        }
-        arrays = {
-            "basis": b.basis,
-            "offset_mm": np.zeros(b.basis.shape[0]),
-            "singular_values": b.singular_values,
-            "hexes": s.hexes,
-            "hex_weights": s.hex_w,
-            "trusses": s.trusses,
-            "truss_weights": s.truss_w,
-            "validation_pressure_kpa": b.validation_pressure_kpa,
-            "validation_tip_error_mm": b.validation_tip_error_mm,
-            "validation_axis_error_deg": b.validation_axis_error_deg,
-            "interior_pressure_kpa": b.interior_pressure_kpa,
-        }
-        schema.write_rom(output, schema.RomData(arrays, list(s.faces), list(s.face_w), attrs))
-        return RomSummary(
-            output=Path(output),
-            name=cfg.name,
-            basis_size=int(b.basis.shape[1]),
-            hexes=len(s.hexes),
-            trusses=len(s.trusses),
-            faces=int(sum(len(f) for f in s.faces)),
-            validation_tip_error_max_mm=float(b.errors["validation_tip_error_max_mm"]),
-            validation_axis_error_max_deg=float(b.errors["validation_axis_error_max_deg"]),
-            seconds=float(b.timing["total_s"]),
-        )
+
+class TruthRomStage(Stage):
+    """The simulated robot's own reduced model: ``softnav rom`` of ``plant_config(cfg)`` on
+    the truth sweep (the ``rom`` plant, ``plant.model: rom``)."""
+
+    name = "truth_rom"
+    output = "truth_rom.h5"
+    sections = ("robot", "solver", "sweep", "plant", "rom")
+    inputs = ("truth",)
+    implicit = True
+
+    def key_sections(self, cfg: Config) -> dict[str, str]:
+        from softnav.hashing import section_hashes
+        from softnav.plant.fem_plant import plant_config
+
+        return section_hashes(plant_config(cfg), RomStage.sections)
+
+    def run(self, cfg: Config, inputs: Mapping[str, Path], output: Path, ctx: RunContext) -> RomSummary:
+        from softnav.plant.fem_plant import plant_config
+
+        return build_rom_file(plant_config(cfg), need(inputs, "truth", self.name), output, ctx)
+
+
+def build_rom_file(cfg: Config, sweep_path: Path, output: Path, ctx: RunContext) -> RomSummary:
+    """rom.h5 of ``cfg`` at ``output`` from the snapshots of ``sweep_path`` (softnav.rom.build)."""
+    from softnav.hashing import file_hash
+    from softnav.io import schema
+    from softnav.mesh.build import build_mesh
+    from softnav.rom.build import build_rom, interior_points, rom_hash
+
+    n = cfg.robot.geometry.n_chambers
+    n_int = len(interior_points(cfg.robot.u_max_kpa, cfg.rom.interior_levels, n, orbits=cfg.sweep.symmetry_copies))
+    update, stop = _progress(ctx.progress, n_int + cfg.rom.validation_points + 3 + cfg.robot.geometry.n_chambers)
+    try:
+        b = build_rom(cfg, sweep_path, progress=update)
+    finally:
+        stop()
+    s = b.sample
+    attrs = {
+        "config_sha256": rom_hash(cfg),
+        "sweep_sha256": file_hash(sweep_path),
+        "mesh_sha256": schema.mesh_sha256(build_mesh(cfg.robot)),
+        "element": cfg.robot.element,
+        "law": cfg.robot.material.law,
+        "n_chambers": cfg.robot.geometry.n_chambers,
+        "basis_size": int(b.basis.shape[1]),
+        "ecsw_tolerance": float(cfg.rom.ecsw_tolerance),
+        "rotation_copies": bool(b.rotation_copies),
+        "errors_json": json.dumps(dict(b.errors, **{f"timing_{k}": v for k, v in b.timing.items()})),
+    }
+    arrays = {
+        "basis": b.basis,
+        "offset_mm": np.zeros(b.basis.shape[0]),
+        "singular_values": b.singular_values,
+        "hexes": s.hexes,
+        "hex_weights": s.hex_w,
+        "trusses": s.trusses,
+        "truss_weights": s.truss_w,
+        "validation_pressure_kpa": b.validation_pressure_kpa,
+        "validation_tip_error_mm": b.validation_tip_error_mm,
+        "validation_axis_error_deg": b.validation_axis_error_deg,
+        "interior_pressure_kpa": b.interior_pressure_kpa,
+    }
+    schema.write_rom(output, schema.RomData(arrays, list(s.faces), list(s.face_w), attrs))
+    return RomSummary(
+        output=Path(output),
+        name=cfg.name,
+        basis_size=int(b.basis.shape[1]),
+        hexes=len(s.hexes),
+        trusses=len(s.trusses),
+        faces=int(sum(len(f) for f in s.faces)),
+        validation_tip_error_max_mm=float(b.errors["validation_tip_error_max_mm"]),
+        validation_axis_error_max_deg=float(b.errors["validation_axis_error_max_deg"]),
+        seconds=float(b.timing["total_s"]),
+    )
 
 
 def load_rom(cfg: Config, path: Path):

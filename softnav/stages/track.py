@@ -100,10 +100,22 @@ def reference_path(cfg: Config, cavity, trajectory: Path | None = None, base_dir
         raise InputError(f"trajectory: {exc}") from None
 
 
-def truth_plant(cfg: Config, truth_path: Path | None, cache_dir: Path, ctx: RunContext = RunContext()):
-    """(FemPlant, sha256 of its sweep file): from ``truth_path``, or from the truth sweep of
-    ``plant_config(cfg)`` run through the stage cache as ``cache_dir/truth_sweep.h5``
-    (the same stage and key as ``softnav run``'s implicit ``truth`` stage)."""
+def truth_plant(
+    cfg: Config,
+    truth_path: Path | None,
+    cache_dir: Path,
+    ctx: RunContext = RunContext(),
+    rom_path: Path | None = None,
+    blocking: bool = False,
+):
+    """(plant, sha256 of its sweep file): the FemPlant of the truth sweep at ``truth_path``,
+    or of the truth sweep of ``plant_config(cfg)`` run through the stage cache as
+    ``cache_dir/truth_sweep.h5`` (the same stage and key as ``softnav run``'s implicit
+    ``truth`` stage). With ``plant.model: rom`` the plant is a
+    :class:`softnav.plant.rom_plant.RomPlant` on the reduced model at ``rom_path`` (default:
+    the ``truth_rom`` stage run through the same cache as ``cache_dir/truth_rom.h5``),
+    solving inside ``tip_pose`` when ``blocking`` (a fake clock), else in its own thread
+    (close it when done)."""
     from softnav.hashing import file_hash
     from softnav.plant.fem_plant import FemPlant
     from softnav.stages import TRUTH
@@ -120,7 +132,33 @@ def truth_plant(cfg: Config, truth_path: Path | None, cache_dir: Path, ctx: RunC
         raise InputError(f"{truth_path}: cannot build the plant ({exc})") from None
     if plant.n_chambers != cfg.robot.geometry.n_chambers:
         raise InputError(f"{truth_path}: {plant.n_chambers} chambers, config has {cfg.robot.geometry.n_chambers}")
+    if cfg.plant.model == "rom":
+        return rom_plant(cfg, plant, Path(truth_path), cache_dir, ctx, rom_path, blocking), file_hash(truth_path)
     return plant, file_hash(truth_path)
+
+
+def rom_plant(cfg: Config, table, truth_path: Path, cache_dir: Path, ctx: RunContext, rom_path, blocking: bool):
+    """The RomPlant of ``plant.model: rom``: the plant config's reduced model (``rom_path``,
+    or the ``truth_rom`` stage on ``truth_path`` through the cache in ``cache_dir``) with the
+    P-V curve of the truth sweep's ``table`` plant."""
+    from softnav.hashing import file_hash
+    from softnav.plant.fem_plant import plant_config
+    from softnav.plant.rom_plant import RomPlant
+    from softnav.stages import TRUTH_ROM
+    from softnav.stages.cache import run_cached
+    from softnav.stages.rom import load_rom
+
+    if rom_path is None:
+        rom_path = Path(cache_dir) / TRUTH_ROM.output
+        run_cached(TRUTH_ROM, cfg, {"truth": truth_path}, rom_path, ctx)
+    pcfg = plant_config(cfg)
+    rom, _, _ = load_rom(pcfg, Path(rom_path))
+    try:
+        rp = RomPlant(rom, pcfg.solver, table, cfg.plant.rom_tolerance_kpa, blocking=blocking)
+    except ValueError as exc:
+        raise InputError(f"{rom_path}: cannot build the rom plant ({exc})") from None
+    rp.source_sha256 = file_hash(rom_path)
+    return rp
 
 
 @dataclass
@@ -151,6 +189,11 @@ class TrackStage(Stage):
     output = "track.h5"
     sections = ("robot", "cavity", "controller", "trajectory", "plant", "track")
     inputs = ("lookup", "truth")
+
+    def inputs_for(self, cfg: Config) -> tuple[str, ...]:
+        """``lookup`` and ``truth``, plus ``truth_rom`` (``plant.model: rom``) and ``rom``
+        (``controller.jacobian: online``)."""
+        return self.inputs + model_inputs(cfg)
 
     def files(self, cfg: Config, base_dir: Path | None = None) -> dict[str, Path]:
         return config_files(cfg, ("cavity.mesh_file", "trajectory.csv_file"), base_dir)
@@ -193,9 +236,19 @@ class TrackStage(Stage):
         truth_sha = ""
         with contextlib.ExitStack() as stack:
             robot, fake = None, None
+            plant = None
             if ctx.port is None:
-                truth = inputs.get("truth")
-                plant, truth_sha = truth_plant(cfg, Path(truth) if truth else None, output.parent, ctx)
+                truth, trom = inputs.get("truth"), inputs.get("truth_rom")
+                plant, truth_sha = truth_plant(
+                    cfg,
+                    Path(truth) if truth else None,
+                    output.parent,
+                    ctx,
+                    Path(trom) if trom else None,
+                    blocking=not cfg.track.realtime,
+                )
+                if hasattr(plant, "close"):
+                    stack.callback(plant.close)
                 if cfg.track.realtime:
                     robot = stack.enter_context(simulated_robot(cfg, plant))
                 else:  # the same firmware and clients on a fake clock (softnav.plant.direct)
@@ -210,16 +263,11 @@ class TrackStage(Stage):
                 "unreachable_points": unreachable,
                 "open_loop": bool(ctx.open_loop),
             }
-            extra = None
-            if cfg.controller.jacobian == "fem_async":
-                from softnav.control.async_fem import AsyncFemSensitivities
-
-                fem = stack.enter_context(AsyncFemSensitivities(cfg))
-                controller.sensitivities = fem
-
-                def extra() -> dict:
-                    return {f"fem_async_{k}": v for k, v in fem.stats().items()}
-
+            if cfg.controller.jacobian == "online":
+                attrs["rom_sha256"] = file_hash(inputs["rom"]) if "rom" in inputs else ""
+            if getattr(plant, "source_sha256", None):
+                attrs["truth_rom_sha256"] = plant.source_sha256  # type: ignore[union-attr]
+            extra = live_models(cfg, controller, inputs, stack, plant, robot)
             summary = _run_on_link(cfg, controller, cavity, ref, n_steps, url, robot, ctx, output, attrs, fake, extra)
         summary = replace(summary, unreachable_points=unreachable)
         if summary.status not in ("completed", "interrupted"):
@@ -229,6 +277,56 @@ class TrackStage(Stage):
                 summary,
             )
         return summary
+
+
+def model_inputs(cfg: Config) -> tuple[str, ...]:
+    """The reduced models a run of ``cfg`` against the simulated robot reads: ``truth_rom``
+    (``plant.model: rom``) and ``rom`` (``controller.jacobian: online``)."""
+    return (("truth_rom",) if cfg.plant.model == "rom" else ()) + (
+        ("rom",) if cfg.controller.jacobian == "online" else ()
+    )
+
+
+def live_models(cfg: Config, controller, inputs: Mapping[str, Path], stack, plant, robot):
+    """Wire the live Jacobian of ``controller.jacobian`` (fem_async: the background full
+    FEM; online: the controller's reduced model, rom.h5 of the ``rom`` stage) into
+    ``controller``; returns ``extra() -> dict`` of track.h5 attributes measured over the
+    run (``fem_async_*``, ``online_*``, and with the rom plant ``plant_rom_*`` and the
+    device server's tick statistics), or None."""
+    parts = []
+    if cfg.controller.jacobian == "fem_async":
+        from softnav.control.async_fem import AsyncFemSensitivities
+
+        fem = stack.enter_context(AsyncFemSensitivities(cfg))
+        controller.sensitivities = fem
+        parts.append(lambda: {f"fem_async_{k}": v for k, v in fem.stats().items()})
+    if cfg.controller.jacobian == "online":
+        from softnav.control.online import OnlineRomSensitivities
+        from softnav.stages.rom import load_rom
+
+        if "rom" not in inputs:
+            raise InputError(
+                "controller.jacobian = 'online': needs the controller's reduced model (softnav rom CONFIG "
+                "--sweep SWEEP -o rom.h5, then --rom rom.h5; softnav run builds it)"
+            )
+        rom, _, _ = load_rom(cfg, Path(inputs["rom"]))
+        online = OnlineRomSensitivities(rom, cfg.solver)
+        controller.sensitivities = online
+        parts.append(lambda: {f"online_{k}": v for k, v in online.stats().items()})
+    if plant is not None and hasattr(plant, "stats"):
+        parts.append(lambda: {f"plant_rom_{k}": v for k, v in plant.stats().items()})
+        server = getattr(robot, "server", None)
+        if server is not None and hasattr(server, "tick_s"):
+            parts.append(
+                lambda: {
+                    "device_tick_s": server.tick_s,
+                    "device_ticks": server.stats.ticks,
+                    "device_max_tick_gap_s": server.stats.max_tick_gap_s,
+                }
+            )
+    if not parts:
+        return None
+    return lambda: {k: v for part in parts for k, v in part().items()}
 
 
 def fake_clock_robot(cfg: Config, plant):

@@ -1,0 +1,203 @@
+"""The reduced model live (issue 12 items 3-4): the ``rom`` plant and the ``online`` Jacobian
+on a tiny ci reduced model (3 x 3 sweep, 12 modes: built in a few seconds), against
+independent references: reduced solves from rest (the plant's warm-started sequence),
+the analytic mode's camera projection of the same sensitivities, central finite
+differences of reduced solves; and the config refusals and the pipeline's wiring."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from softnav.config import Config, load_config
+from softnav.errors import ConfigError
+
+ROOT = Path(__file__).resolve().parents[2]
+#: a short path through the interior of [0, u_max]^3 (all chambers pressurised on the way)
+PATH_KPA = np.array([[0.0, 0.0, 0.0], [8.0, 2.0, 0.0], [16.0, 6.0, 3.0], [22.0, 14.0, 6.0], [15.0, 20.0, 9.0]])
+
+
+def _tiny_raw() -> dict:
+    raw = yaml.safe_load((ROOT / "configs" / "ci.yaml").read_text())
+    raw["sweep"] = {"points_per_axis": 3, "store_displacements": True}
+    raw["rom"] = {
+        "basis_size": 12,
+        "ecsw_tolerance": 1e-3,
+        "interior_levels": 1,
+        "validation_points": 0,
+        "training_states": 20,
+    }
+    return raw
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    """(cfg, sweep.h5, rom.h5, ReducedModel) of a tiny ci model (~4 s)."""
+    from softnav.stages.base import RunContext
+    from softnav.stages.rom import build_rom_file, load_rom
+    from softnav.sweep.engine import run_sweep
+
+    folder = tmp_path_factory.mktemp("tiny_rom")
+    cfg = Config.model_validate(_tiny_raw())
+    sweep = folder / "sweep.h5"
+    run_sweep(cfg, sweep, workers=0)
+    rom_path = folder / "rom.h5"
+    build_rom_file(cfg, sweep, rom_path, RunContext())
+    rom, _, _ = load_rom(cfg, rom_path)
+    return cfg, sweep, rom_path, rom
+
+
+def _cold(rom, solver, p):
+    from softnav.rom.model import ReducedNewton
+
+    res = ReducedNewton(rom, solver).solve(np.asarray(p, float), with_sensitivity=True)
+    assert res.converged, res.message
+    return res
+
+
+def test_rom_plant_pose_is_the_reduced_solution_from_rest_along_a_warm_sequence(tiny):
+    """The plant solves warm-started along the path; each pose equals an independent
+    reduced solve from rest at the same pressures (the same equilibrium, to the Newton
+    tolerance), and a reading within the tolerance is served without a solve."""
+    from softnav.plant.robot import LinearPlant
+    from softnav.plant.rom_plant import RomPlant
+
+    cfg, _, _, rom = tiny
+    plant = RomPlant(rom, cfg.solver, LinearPlant(), tolerance_kpa=0.05, blocking=True)
+    for p in PATH_KPA:
+        pos, axis = plant.tip_pose(p)
+        ref = _cold(rom, cfg.solver, p).pose
+        assert np.linalg.norm(pos - ref.position_mm) < 2e-3
+        assert np.degrees(np.arccos(min(1.0, float(axis @ ref.axis)))) < 2e-3
+    solves = plant.stats()["solves"]
+    again, _ = plant.tip_pose(PATH_KPA[-1] + 0.02)  # within 0.05 kPa of the last solved state
+    assert plant.stats()["solves"] == solves and plant.stats()["served_unsolved"] >= 1
+    np.testing.assert_array_equal(again, pos)
+    u = plant.displacement()
+    assert u.shape == (rom.basis.shape[0] // 3, 3) and np.all(np.isfinite(u))
+    # the P-V relation is the one it was given
+    np.testing.assert_allclose(plant.volume_from_pressure(PATH_KPA[2]), LinearPlant().volume_from_pressure(PATH_KPA[2]))
+
+
+def test_non_blocking_rom_plant_carries_to_first_order_then_serves_the_solve(tiny):
+    """Real-time mode: ``tip_pose`` never waits; it returns the last solved pose carried by
+    its sensitivities, and the background solve then gives the reduced equilibrium."""
+    from softnav.plant.robot import LinearPlant
+    from softnav.plant.rom_plant import RomPlant
+
+    cfg, _, _, rom = tiny
+    with RomPlant(rom, cfg.solver, LinearPlant(), tolerance_kpa=0.05, blocking=False) as plant:
+        rest = _cold(rom, cfg.solver, np.zeros(3))
+        p = np.array([1.0, 0.5, 0.0])
+        t0 = time.perf_counter()
+        first, _ = plant.tip_pose(p)
+        served_in = time.perf_counter() - t0
+        np.testing.assert_allclose(first, rest.pose.position_mm + rest.dpos_du @ p, atol=2e-3)
+        deadline = time.monotonic() + 20.0
+        while plant.stats()["solves"] < 2 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        pos, _ = plant.tip_pose(p)
+        assert np.linalg.norm(pos - _cold(rom, cfg.solver, p).pose.position_mm) < 2e-3
+        assert plant.stats()["carried"] >= 1
+    assert served_in < 0.05  # no Newton solve inside the call (a solve here takes longer)
+
+
+def test_online_jacobian_is_the_projected_reduced_sensitivity_and_matches_finite_differences(tiny, tmp_path):
+    """One control step in ``online`` mode: its Jacobian is analytic_jacobian (the analytic
+    mode's camera projection) of the reduced model's sensitivities at the current pressures,
+    and agrees with central differences of the pointing point's image under reduced solves."""
+    from softnav.control.camera import project_points
+    from softnav.control.controller import Controller, controller_params
+    from softnav.control.jacobian import analytic_jacobian
+    from softnav.control.online import OnlineRomSensitivities
+    from softnav.geometry.cavity import cavity_from_config
+    from softnav.geometry.frames import tip_frames
+    from softnav.lookup.targets import load_table
+    from softnav.stages import LOOKUP
+    from softnav.stages.base import RunContext
+
+    cfg, sweep, _, rom = tiny
+    cfg = cfg.model_copy(update={"controller": cfg.controller.model_copy(update={"jacobian": "online"})})
+    cavity = cavity_from_config(cfg.cavity)
+    LOOKUP.run(cfg, {"sweep": sweep}, tmp_path / "lookup.h5", RunContext())
+    online = OnlineRomSensitivities(rom, cfg.solver)
+    ctrl = Controller(load_table(tmp_path / "lookup.h5", cavity), cavity, controller_params(cfg), online)
+    u = np.array([20.0, 12.0, 4.0])
+    ref = _cold(rom, cfg.solver, u)
+    pos, axis = ref.pose.position_mm, ref.pose.axis
+    hit = cavity.intersect(pos, axis)
+    step = ctrl.step(u, pos, axis, hit.points[0] + 1.0)
+    assert step.n_neighbours == 0 and online.stats()["solves"] == 1
+    rot = tip_frames(axis[None])[0][0]
+    expected = analytic_jacobian(ref.dpos_du, ref.daxis_du, pos, rot[:, 2], hit.points[0], rot, hit.normal[0])
+    np.testing.assert_allclose(step.jacobian, expected, rtol=1e-3, atol=1e-3 * np.abs(expected).max())
+    h, fd = 0.05, np.zeros((2, 3))
+    for k in range(3):
+        e = np.zeros(3)
+        e[k] = h
+        img = []
+        for sign in (1.0, -1.0):
+            pose = _cold(rom, cfg.solver, u + sign * e).pose
+            s = cavity.intersect(pose.position_mm, pose.axis).points[0]
+            img.append(project_points(s[None], pos, rot)[0][0])
+        fd[:, k] = (img[0] - img[1]) / (2 * h)
+    np.testing.assert_allclose(step.jacobian, fd, rtol=0, atol=2e-2 * np.abs(fd).max())
+
+
+def test_online_modes_refuse_a_sweep_without_displacements(tmp_path):
+    raw = _tiny_raw()
+    raw["sweep"]["store_displacements"] = False
+    for section, key, value in (("controller", "jacobian", "online"), ("plant", "model", "rom")):
+        bad = dict(raw, **{section: dict(raw.get(section, {}), **{key: value})})
+        path = tmp_path / f"{key}.yaml"
+        path.write_text(yaml.safe_dump(bad))
+        with pytest.raises(ConfigError) as err:
+            load_config(path)
+        msg = str(err.value)
+        assert "\n" not in msg and f"{section}.{key}" in msg and "sweep.store_displacements" in msg
+
+
+def test_pipeline_runs_the_reduced_models_only_when_needed(ci_config):
+    """track reads rom (online) and truth_rom (rom plant) only in those modes; the runner
+    adds the implicit stages from ``inputs_for(cfg)``; a default config keeps its plant hash."""
+    from softnav.hashing import section_hashes
+    from softnav.pipeline.runner import _with_implicit
+    from softnav.stages import STAGES, TRACK
+
+    assert TRACK.inputs_for(ci_config) == ("lookup", "truth")
+    assert _with_implicit(["sweep", "lookup", "track"], STAGES, ci_config) == ["truth", "sweep", "lookup", "track"]
+    live = ci_config.model_copy(
+        update={
+            "controller": ci_config.controller.model_copy(update={"jacobian": "online"}),
+            "plant": ci_config.plant.model_copy(update={"model": "rom"}),
+        }
+    )
+    assert set(TRACK.inputs_for(live)) == {"lookup", "truth", "truth_rom", "rom"}
+    assert STAGES["probe"].inputs_for(live) == ("truth", "truth_rom")
+    assert _with_implicit(["sweep", "lookup", "track"], STAGES, live) == [
+        "truth", "truth_rom", "sweep", "rom", "lookup", "track",
+    ]  # fmt: skip
+    default = Config.model_validate(ci_config.model_dump(mode="json"))
+    assert "model" not in default.plant.model_dump() and section_hashes(default, ("plant",)) == section_hashes(
+        ci_config, ("plant",)
+    )
+
+
+def test_rom_without_symmetry_copies_uses_no_rotations(ci_config):
+    """The fabricated plant's truth config (sweep.symmetry_copies false) gets no rotation
+    copies in its reduced model, whatever the mesh; the nominal ci mesh gets them."""
+    from softnav.mesh.build import build_mesh
+    from softnav.plant.deviations import truth_config
+    from softnav.rom.build import interior_points, rotation_copies
+
+    points = build_mesh(ci_config.robot).points
+    assert rotation_copies(ci_config, points) is not None
+    fab = load_config(ROOT / "configs" / "ci_fabricated.yaml")
+    tcfg = truth_config(fab)
+    assert not tcfg.sweep.symmetry_copies
+    assert rotation_copies(tcfg, points) is None
+    assert len(interior_points(55.0, 3, 3, orbits=False)) == 27 and len(interior_points(55.0, 3, 3)) == 11
