@@ -51,8 +51,6 @@ class OnlineRomSensitivities:
             raise ValueError(f"the reduced model does not converge at rest (0 kPa): {rest.message}")
 
     def __call__(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
-        from softnav.rom.model import ReducedNewton
-
         u = np.asarray(u, float)
         if u.shape != (self.rom.n_chambers,):
             raise ValueError(f"u must have shape ({self.rom.n_chambers},), got {u.shape}")
@@ -63,7 +61,7 @@ class OnlineRomSensitivities:
         if not res.converged or res.dpos_du is None or res.daxis_du is None:
             self._failures += 1
             log.warning("online Jacobian: no reduced equilibrium at %s kPa (%s)", u.tolist(), res.message)
-            self._newton = ReducedNewton(self.rom, self.solver)  # the next step starts from rest
+            self._newton.reset()  # the next step starts from rest
             return self._last
         self._last = (res.dpos_du, res.daxis_du)
         return self._last

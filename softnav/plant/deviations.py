@@ -183,6 +183,12 @@ class RigPlant:
         x, a = self.body.tip_pose(p)
         return self._R @ x + self._t, self._R @ a
 
+    def prefetch(self, p: np.ndarray) -> None:
+        """Forwarded to a body with a state of its own (the rom plant); else nothing."""
+        ahead = getattr(self.body, "prefetch", None)
+        if ahead is not None:
+            ahead(p)
+
     def volume_from_pressure(self, p: np.ndarray) -> np.ndarray:
         p = check_vector(p, self.n_chambers, "p")
         return np.asarray(self.body.volume_from_pressure(p), dtype=float) + line_volume(p, self.dev)

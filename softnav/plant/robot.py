@@ -4,6 +4,8 @@ A plant gives the chamber pressure-volume relation (the pump is under volumetric
 control) and the tip pose as a function of the chamber pressures. Implementations:
 :class:`LinearPlant` here (a small analytic stand-in for tests),
 :class:`~softnav.plant.fem_plant.FemPlant` (the interpolant of a truth FEM sweep).
+:class:`~softnav.plant.rom_plant.RomPlant` (the plant's own reduced model; it also has
+an optional ``prefetch(p)`` the tracker's tick hands the body pressures to).
 Between the pressures and the body sits the optional
 :class:`~softnav.plant.hysteresis.PlayHysteresis`; :mod:`softnav.plant.synthetic`
 makes constant-curvature sweeps for the FEM plant without the FEM.

@@ -17,11 +17,15 @@ hold up the device's tick. Two modes:
 
 * ``blocking=True`` (tests, the fake-clock robot): ``tip_pose`` solves before it returns,
   so the pose is the reduced model's at ``u`` (to the tolerance);
-* ``blocking=False`` (the real-time robot on a pty): the solve runs in a background thread
-  of this plant (one request in flight, the newest pressures replacing older ones); until it
-  finishes, ``tip_pose`` returns the last solved pose carried to ``u`` by its exact
+* ``blocking=False`` (the real-time robot on a pty): the solves run in a solver process of
+  this plant (spawned with one BLAS thread, as the fem_async baseline; a thread of the
+  device's own process would hold the GIL through the Python parts of every Newton
+  iteration: measured on the ci loop, the device's largest tick gap grew from 6 to 25 ms).
+  One request is in flight at a time, always the newest pressures; until its result
+  arrives, ``tip_pose`` returns the last solved pose carried to ``u`` by its exact
   sensitivities, ``x(u) = x(u0) + dx/du (u - u0)`` (first order; the axis renormalised).
-  The device thread never waits for a Newton solve.
+  The device never waits for a Newton solve; the tracker's tick hands the plant the body
+  pressures every tick (``prefetch``), so the state follows them between readings.
 
 :meth:`RomPlant.stats` gives the solve count, solve times (median, p95, max, ms), readings
 served without a solve, readings served by the first-order carry and how far it carried
@@ -39,6 +43,8 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -62,11 +68,14 @@ class RomPlant:
         Gives ``volume_from_pressure`` / ``pressure_from_volume`` (the truth sweep's FemPlant).
     tolerance_kpa : float
         Largest pressure change (any chamber) served from the last solved state.
-    blocking : bool
-        Solve inside ``tip_pose`` (True) or in this plant's background thread (False).
+    process : (config JSON, rom.h5 path), optional
+        Solve in a spawned process that loads this reduced model (non-blocking mode, see
+        :meth:`from_file`); None: solve inside ``tip_pose`` (blocking).
     """
 
-    def __init__(self, rom, solver, pv: RobotPlant, tolerance_kpa: float = 0.05, blocking: bool = True) -> None:
+    def __init__(
+        self, rom, solver, pv: RobotPlant, tolerance_kpa: float = 0.05, process: tuple[str, str] | None = None
+    ) -> None:
         from softnav.rom.model import ReducedNewton
 
         if not (np.isfinite(tolerance_kpa) and tolerance_kpa >= 0):
@@ -74,47 +83,70 @@ class RomPlant:
         self.rom, self.solver, self.pv = rom, solver, pv
         self.n_chambers = int(rom.n_chambers)
         self.tolerance_kpa = float(tolerance_kpa)
-        self.blocking = bool(blocking)
+        self.blocking = process is None
         #: sha256 of the rom.h5 this plant's model came from (set by its loader; track.h5 records it)
         self.source_sha256 = ""
         self._newton = ReducedNewton(rom, solver)
-        self._lock = threading.Lock()
-        self._wake = threading.Condition(self._lock)
-        self._request: np.ndarray | None = None
-        self._stop = False
+        self._lock = threading.RLock()
         self._solve_s: list[float] = []
         self._served, self._carried, self._failures = 0, 0, 0
         self._carry_kpa = 0.0
-        self._state = self._solve(np.zeros(self.n_chambers))  # rest under gravity
-        if self._state is None:
+        self._busy = False
+        self._proc: Any = None  # the solver process (non-blocking mode)
+        self._q = np.zeros(rom.n)
+        state = _solve(self._newton, np.zeros(self.n_chambers))  # rest under gravity
+        if state is None:
             raise ValueError("the reduced model does not converge at rest (0 kPa)")
-        self._thread: threading.Thread | None = None
-        if not self.blocking:
-            self._thread = threading.Thread(target=self._serve, name="softnav-rom-plant", daemon=True)
-            self._thread.start()
+        self._state, self._q = state[:5], state[5]
+        if process is not None:
+            self._start(*process)
+
+    @classmethod
+    def from_file(cls, cfg, rom_path, pv: RobotPlant, tolerance_kpa: float, blocking: bool) -> "RomPlant":
+        """The plant of ``cfg`` (the plant's config) on the reduced model at ``rom_path``;
+        ``blocking`` False: solved in a spawned process (close the plant when done)."""
+        from softnav.config import Config
+        from softnav.stages.rom import load_rom
+
+        rom, _, _ = load_rom(cfg, Path(rom_path))
+        process = None
+        if not blocking:
+            process = (Config.model_validate(cfg.model_dump()).model_dump_json(), str(rom_path))
+        return cls(rom, cfg.solver, pv, tolerance_kpa, process)
 
     # ---- RobotPlant
     def tip_pose(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Tip position (3,) mm and unit axis (3,) at chamber pressures ``p`` (N,) kPa."""
         u = check_vector(p, self.n_chambers, "p")
         with self._lock:
+            self._collect()
             at, pos, axis, dpos, daxis = self._state
             du = u - at
             if float(np.max(np.abs(du))) <= self.tolerance_kpa:
                 self._served += 1
                 return pos.copy(), axis.copy()
             if not self.blocking:
-                self._request = u.copy()
-                self._wake.notify()
+                self._post(u)
                 self._carried += 1
                 self._carry_kpa = max(self._carry_kpa, float(np.max(np.abs(du))))
                 a = axis + daxis @ du
                 return pos + dpos @ du, a / np.linalg.norm(a)
-        state = self._solve(u)
-        with self._lock:
-            if state is not None:
-                self._state = state
+            t0 = time.perf_counter()
+            state = _solve(self._newton, u)
+            self._record(state, time.perf_counter() - t0, u)
             return self._state[1].copy(), self._state[2].copy()
+
+    def prefetch(self, p: np.ndarray) -> None:
+        """The body pressures now (the tracker's tick): in non-blocking mode, post them to the
+        solver process if they moved beyond the tolerance, so the state follows the
+        pressures between readings; never waits (no-op when blocking)."""
+        if self.blocking:
+            return
+        u = check_vector(p, self.n_chambers, "p")
+        with self._lock:
+            self._collect()
+            if float(np.max(np.abs(u - self._state[0]))) > self.tolerance_kpa:
+                self._post(u)
 
     def volume_from_pressure(self, p: np.ndarray) -> np.ndarray:
         """Displaced volumes (N,) mm^3 at pressures ``p`` (N,) kPa: the truth sweep's P-V curve."""
@@ -138,9 +170,10 @@ class RomPlant:
         return self.rom.displacement(q)
 
     def stats(self) -> dict:
-        """Solves and their times (ms), readings served without a solve or carried to first
-        order (non-blocking), the largest carry (kPa), failed solves."""
+        """Solves and their times (ms, measured where they ran), readings served without a
+        solve or carried to first order (non-blocking), the largest carry (kPa), failed solves."""
         with self._lock:
+            self._collect()
             t = np.asarray(self._solve_s) * 1e3
             served, carried, failures, carry = self._served, self._carried, self._failures, self._carry_kpa
         q = (lambda f: float(f(t))) if t.size else (lambda f: float("nan"))
@@ -158,13 +191,20 @@ class RomPlant:
         }
 
     def close(self) -> None:
-        """Stop the background solver (non-blocking mode); idempotent."""
+        """Stop the solver process (non-blocking mode); idempotent."""
         with self._lock:
-            self._stop = True
-            self._wake.notify()
-        if self._thread is not None:
-            self._thread.join(timeout=5.0)
-            self._thread = None
+            proc, self._proc = self._proc, None
+        if proc is None:
+            return
+        try:
+            self._conn.send(None)
+        except (OSError, ValueError):
+            pass
+        proc.join(timeout=5.0)
+        if proc.is_alive():
+            proc.terminate()
+            proc.join(timeout=5.0)
+        self._conn.close()
 
     def __enter__(self) -> "RomPlant":
         return self
@@ -173,37 +213,78 @@ class RomPlant:
         self.close()
 
     # ---- internals
-    def _solve(self, u: np.ndarray):
-        """Warm-started reduced solve at ``u``; on failure one retry from rest. Returns the
-        state (u, position, axis, dpos_du, daxis_du) or None (the failure is counted)."""
-        from softnav.rom.model import ReducedNewton
+    def _record(self, state, seconds: float, u: np.ndarray) -> None:
+        self._solve_s.append(seconds)
+        if state is None:
+            self._failures += 1
+            log.warning("rom plant: no reduced equilibrium at %s kPa; keeping the last state", u.tolist())
+            return
+        self._state, self._q = state[:5], state[5]
 
+    def _start(self, config_json: str, rom_path: str, start_timeout_s: float = 120.0) -> None:
+        import multiprocessing as mp
+
+        from softnav.sweep.executors import thread_limits
+
+        ctx = mp.get_context("spawn")
+        self._conn, child = ctx.Pipe()
+        with thread_limits(1):
+            self._proc = ctx.Process(
+                target=_serve, args=(child, config_json, rom_path), daemon=True, name="softnav-rom-plant"
+            )
+            self._proc.start()
+        child.close()
+        if not self._conn.poll(start_timeout_s):
+            self.close()
+            raise ValueError(f"the rom plant's solver process did not start within {start_timeout_s} s")
+        self._conn.recv()  # "ready"
+
+    def _post(self, u: np.ndarray) -> None:
+        if not self._busy and self._proc is not None:
+            self._conn.send(u)
+            self._busy = True
+
+    def _collect(self) -> None:
+        if self._proc is None:
+            return
+        while self._conn.poll():
+            kind, u, state, seconds = self._conn.recv()
+            self._busy = False
+            self._record(state if kind == "result" else None, seconds, u)
+
+
+def _solve(newton, u: np.ndarray):
+    """Warm-started reduced solve at ``u`` with ``newton``; on failure one retry from rest
+    (``newton`` is reset in place). Returns (u, position, axis, dpos_du, daxis_du, q) or None."""
+    res = newton.solve(u, with_sensitivity=True)
+    if not res.converged:
+        newton.reset()
+        res = newton.solve(u, with_sensitivity=True)
+    if not res.converged:
+        newton.reset()
+        return None
+    assert res.pose is not None and res.dpos_du is not None and res.daxis_du is not None
+    return (u.copy(), res.pose.position_mm.copy(), res.pose.axis.copy(), res.dpos_du, res.daxis_du, res.q.copy())
+
+
+def _serve(conn, config_json: str, rom_path: str) -> None:  # pragma: no cover - the spawned process
+    """The solver process: solve the newest requested pressures, warm-started, until told to stop."""
+    from softnav.config import Config
+    from softnav.rom.model import ReducedNewton
+    from softnav.stages.rom import load_rom
+
+    cfg = Config.model_validate_json(config_json)
+    rom, _, _ = load_rom(cfg, Path(rom_path))
+    newton = ReducedNewton(rom, cfg.solver)
+    _solve(newton, np.zeros(rom.n_chambers))
+    conn.send(("ready", None, None, 0.0))
+    while True:
+        msg = conn.recv()
+        while conn.poll():  # only the newest request counts
+            msg = conn.recv()
+        if msg is None:
+            return
+        u = np.asarray(msg, float)
         t0 = time.perf_counter()
-        res = self._newton.solve(u, with_sensitivity=True)
-        if not res.converged:
-            self._newton = ReducedNewton(self.rom, self.solver)
-            res = self._newton.solve(u, with_sensitivity=True)
-        dt = time.perf_counter() - t0
-        with self._lock:
-            self._solve_s.append(dt)
-            if not res.converged:
-                self._failures += 1
-                log.warning("rom plant: no reduced equilibrium at %s kPa (%s)", u.tolist(), res.message)
-                self._newton = ReducedNewton(self.rom, self.solver)
-                return None
-            self._q = res.q.copy()
-        assert res.pose is not None and res.dpos_du is not None and res.daxis_du is not None
-        return (u.copy(), res.pose.position_mm.copy(), res.pose.axis.copy(), res.dpos_du, res.daxis_du)
-
-    def _serve(self) -> None:
-        while True:
-            with self._lock:
-                while self._request is None and not self._stop:
-                    self._wake.wait()
-                if self._stop or self._request is None:
-                    return
-                u, self._request = self._request, None
-            state = self._solve(u)
-            if state is not None:
-                with self._lock:
-                    self._state = state
+        state = _solve(newton, u)
+        conn.send(("result" if state is not None else "failed", u, state, time.perf_counter() - t0))

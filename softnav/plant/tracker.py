@@ -144,10 +144,15 @@ class TrackerDevice(FramedDevice):
             return P.Pose(position, axis, self._clock())
 
     def tick(self, dt: float) -> None:
-        """Advance the hysteresis state and close a quiet session (the tracker has no other dynamics)."""
+        """Advance the hysteresis state and close a quiet session (the tracker has no other
+        dynamics); a plant with a state of its own (``prefetch``: the rom plant) is handed
+        the body pressures, without waiting for it."""
         with self._lock:
             self.check_watchdog()
-            if self._hysteresis is not None:
+            prefetch = getattr(self._plant, "prefetch", None)
+            if prefetch is not None:
+                prefetch(self.body_pressure())
+            elif self._hysteresis is not None:
                 self.body_pressure()
 
     def _handlers(self):

@@ -187,6 +187,14 @@ class ReducedNewton:
         self._K: np.ndarray | None = None
         self._L: np.ndarray | None = None
 
+    def reset(self) -> None:
+        """Back to rest: the next solve starts from q = 0 without gravity, in load increments
+        (after a failed warm solve: the plant and the online Jacobian retry from here)."""
+        self.q = np.zeros(self.rom.n)
+        self.p_kpa = np.zeros(self.rom.n_chambers)
+        self.gscale = 0.0
+        self._dq_dp = self._K = self._L = None
+
     def _iterate(self, q, p_kpa, gscale):
         s = self.solver
         fext = float(np.linalg.norm(np.asarray(p_kpa) * 1e-3)) + gscale

@@ -114,8 +114,8 @@ def truth_plant(
     ``truth`` stage). With ``plant.model: rom`` the plant is a
     :class:`softnav.plant.rom_plant.RomPlant` on the reduced model at ``rom_path`` (default:
     the ``truth_rom`` stage run through the same cache as ``cache_dir/truth_rom.h5``),
-    solving inside ``tip_pose`` when ``blocking`` (a fake clock), else in its own thread
-    (close it when done)."""
+    solving inside ``tip_pose`` when ``blocking`` (a fake clock), else in its own solver
+    process (close it when done)."""
     from softnav.hashing import file_hash
     from softnav.plant.fem_plant import FemPlant
     from softnav.stages import TRUTH
@@ -146,15 +146,12 @@ def rom_plant(cfg: Config, table, truth_path: Path, cache_dir: Path, ctx: RunCon
     from softnav.plant.rom_plant import RomPlant
     from softnav.stages import TRUTH_ROM
     from softnav.stages.cache import run_cached
-    from softnav.stages.rom import load_rom
 
     if rom_path is None:
         rom_path = Path(cache_dir) / TRUTH_ROM.output
         run_cached(TRUTH_ROM, cfg, {"truth": truth_path}, rom_path, ctx)
-    pcfg = plant_config(cfg)
-    rom, _, _ = load_rom(pcfg, Path(rom_path))
     try:
-        rp = RomPlant(rom, pcfg.solver, table, cfg.plant.rom_tolerance_kpa, blocking=blocking)
+        rp = RomPlant.from_file(plant_config(cfg), rom_path, table, cfg.plant.rom_tolerance_kpa, blocking)
     except ValueError as exc:
         raise InputError(f"{rom_path}: cannot build the rom plant ({exc})") from None
     rp.source_sha256 = file_hash(rom_path)
@@ -237,6 +234,9 @@ class TrackStage(Stage):
         with contextlib.ExitStack() as stack:
             robot, fake = None, None
             plant = None
+            # before the simulated robot starts ticking: the fem_async process's start and the
+            # online model's first (cold) solve must not hold up the device
+            parts = live_jacobian(cfg, controller, inputs, stack)
             if ctx.port is None:
                 truth, trom = inputs.get("truth"), inputs.get("truth_rom")
                 plant, truth_sha = truth_plant(
@@ -267,7 +267,7 @@ class TrackStage(Stage):
                 attrs["rom_sha256"] = file_hash(inputs["rom"]) if "rom" in inputs else ""
             if getattr(plant, "source_sha256", None):
                 attrs["truth_rom_sha256"] = plant.source_sha256  # type: ignore[union-attr]
-            extra = live_models(cfg, controller, inputs, stack, plant, robot)
+            extra = run_statistics(parts, plant, robot)
             summary = _run_on_link(cfg, controller, cavity, ref, n_steps, url, robot, ctx, output, attrs, fake, extra)
         summary = replace(summary, unreachable_points=unreachable)
         if summary.status not in ("completed", "interrupted"):
@@ -287,13 +287,12 @@ def model_inputs(cfg: Config) -> tuple[str, ...]:
     )
 
 
-def live_models(cfg: Config, controller, inputs: Mapping[str, Path], stack, plant, robot):
-    """Wire the live Jacobian of ``controller.jacobian`` (fem_async: the background full
-    FEM; online: the controller's reduced model, rom.h5 of the ``rom`` stage) into
-    ``controller``; returns ``extra() -> dict`` of track.h5 attributes measured over the
-    run (``fem_async_*``, ``online_*``, and with the rom plant ``plant_rom_*`` and the
-    device server's tick statistics), or None."""
-    parts = []
+def live_jacobian(cfg: Config, controller, inputs: Mapping[str, Path], stack) -> list:
+    """Wire the live Jacobian of ``controller.jacobian`` into ``controller`` (fem_async: the
+    background full FEM; online: the controller's reduced model, rom.h5 of the ``rom``
+    stage); returns the callables giving its track.h5 attributes (``fem_async_*``,
+    ``online_*``) after the run."""
+    parts: list = []
     if cfg.controller.jacobian == "fem_async":
         from softnav.control.async_fem import AsyncFemSensitivities
 
@@ -313,17 +312,25 @@ def live_models(cfg: Config, controller, inputs: Mapping[str, Path], stack, plan
         online = OnlineRomSensitivities(rom, cfg.solver)
         controller.sensitivities = online
         parts.append(lambda: {f"online_{k}": v for k, v in online.stats().items()})
+    return parts
+
+
+def run_statistics(parts: list, plant, robot):
+    """``extra() -> dict``: the track.h5 attributes measured over the run: the live
+    Jacobian's (``parts``), the rom plant's (``plant_rom_*``) and the real-time simulated
+    robot's tick statistics (``device_*``); None when there are none."""
+    parts = list(parts)
     if plant is not None and hasattr(plant, "stats"):
         parts.append(lambda: {f"plant_rom_{k}": v for k, v in plant.stats().items()})
-        server = getattr(robot, "server", None)
-        if server is not None and hasattr(server, "tick_s"):
-            parts.append(
-                lambda: {
-                    "device_tick_s": server.tick_s,
-                    "device_ticks": server.stats.ticks,
-                    "device_max_tick_gap_s": server.stats.max_tick_gap_s,
-                }
-            )
+    server = getattr(robot, "server", None)
+    if server is not None and hasattr(server, "tick_s"):  # the real-time simulated robot
+        parts.append(
+            lambda: {
+                "device_tick_s": server.tick_s,
+                "device_ticks": server.stats.ticks,
+                "device_max_tick_gap_s": server.stats.max_tick_gap_s,
+            }
+        )
     if not parts:
         return None
     return lambda: {k: v for part in parts for k, v in part().items()}

@@ -67,7 +67,7 @@ def test_rom_plant_pose_is_the_reduced_solution_from_rest_along_a_warm_sequence(
     from softnav.plant.rom_plant import RomPlant
 
     cfg, _, _, rom = tiny
-    plant = RomPlant(rom, cfg.solver, LinearPlant(), tolerance_kpa=0.05, blocking=True)
+    plant = RomPlant(rom, cfg.solver, LinearPlant(), tolerance_kpa=0.05)
     for p in PATH_KPA:
         pos, axis = plant.tip_pose(p)
         ref = _cold(rom, cfg.solver, p).pose
@@ -83,14 +83,15 @@ def test_rom_plant_pose_is_the_reduced_solution_from_rest_along_a_warm_sequence(
     np.testing.assert_allclose(plant.volume_from_pressure(PATH_KPA[2]), LinearPlant().volume_from_pressure(PATH_KPA[2]))
 
 
+@pytest.mark.slow  # the solver process's start (imports, numba, the model): 20 s at load 6
 def test_non_blocking_rom_plant_carries_to_first_order_then_serves_the_solve(tiny):
     """Real-time mode: ``tip_pose`` never waits; it returns the last solved pose carried by
-    its sensitivities, and the background solve then gives the reduced equilibrium."""
+    its sensitivities, and the solver process's result then gives the reduced equilibrium."""
     from softnav.plant.robot import LinearPlant
     from softnav.plant.rom_plant import RomPlant
 
-    cfg, _, _, rom = tiny
-    with RomPlant(rom, cfg.solver, LinearPlant(), tolerance_kpa=0.05, blocking=False) as plant:
+    cfg, _, rom_path, rom = tiny
+    with RomPlant.from_file(cfg, rom_path, LinearPlant(), tolerance_kpa=0.05, blocking=False) as plant:
         rest = _cold(rom, cfg.solver, np.zeros(3))
         p = np.array([1.0, 0.5, 0.0])
         t0 = time.perf_counter()
