@@ -493,6 +493,12 @@ def _h5_column(g, name: str, dtype: str, values) -> None:
         g.create_dataset(name, data=np.asarray(values, dtype=dtype))
 
 
+#: Optional root attributes of track.h5 measured over a run (docs/schema.md): the live
+#: Jacobians' (``fem_async_*``, ``online_*``), the rom plant's (``plant_rom_*``) and the
+#: real-time simulated robot's ticks (``device_*``); written by softnav.stages.track.
+TRACK_RUN_ATTR_PREFIXES = ("fem_async_", "online_", "plant_rom_", "device_")
+
+
 def write_track(path: str | Path, data: TrackData) -> None:
     """Write track.h5 atomically (temporary sibling + rename)."""
     path = Path(path)

@@ -28,6 +28,8 @@ log = logging.getLogger(__name__)
 
 #: the statistics tabulated and plotted for each variant
 TABLE_STATS = ("error_mean_mm", "error_std_mm", "error_rms_mm", "error_p95_mm", "error_max_mm", "within_10mm_fraction")
+#: the same for the plant's true pointing error (track.h5 ``true_error_mm``), tabulated only
+TRUE_STATS = ("true_error_rms_mm", "true_error_p95_mm", "true_error_max_mm")
 
 
 def resolve_registry(registry: Mapping[str, Stage] | str | None) -> Mapping[str, Stage]:
@@ -85,7 +87,8 @@ def _track_stats(path: Path) -> dict:
     from softnav.report.stats import error_stats
 
     tr = schema.read_track(path).steps
-    return error_stats(tr["error_mm"], tr["time_s"])
+    true = error_stats(tr["true_error_mm"], tr["time_s"])
+    return error_stats(tr["error_mm"], tr["time_s"]) | {k: true[k.removeprefix("true_")] for k in TRUE_STATS}
 
 
 def _payloads(study_path: Path, force: bool) -> tuple[list[dict], StudyFile, Path]:
@@ -162,7 +165,7 @@ def study_table(payloads: list[dict], results: list[dict]) -> list[dict]:
     rows = []
     for p, r in zip(payloads, results):
         row = {"variant": p["label"], **p["overrides"], "status": r["status"]}
-        row.update({k: r.get(k) for k in TABLE_STATS})
+        row.update({k: r.get(k) for k in TABLE_STATS + TRUE_STATS})
         rows.append(row)
     return rows
 
