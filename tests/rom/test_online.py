@@ -202,3 +202,25 @@ def test_rom_without_symmetry_copies_uses_no_rotations(ci_config):
     assert not tcfg.sweep.symmetry_copies
     assert rotation_copies(tcfg, points) is None
     assert len(interior_points(55.0, 3, 3, orbits=False)) == 27 and len(interior_points(55.0, 3, 3)) == 11
+
+
+def test_fake_clock_track_with_the_rom_plant_and_the_online_jacobian(tmp_path):
+    """softnav run's stages on the tiny model with both live models (fake clock, 40 steps):
+    the implicit rom and truth_rom stages run, track.h5 records the plant's true pose
+    from its reduced model and both models' solve statistics."""
+    from softnav.io import schema
+    from softnav.pipeline.runner import RunOptions, run_stages
+
+    raw = _tiny_raw()
+    raw["controller"] = dict(raw["controller"], jacobian="online")
+    raw["plant"] = dict(raw["plant"], model="rom")
+    raw["track"] = dict(raw["track"], realtime=False, max_steps=40)
+    cfg = Config.model_validate(raw)
+    done = run_stages(cfg, ["sweep", "lookup", "track"], tmp_path, options=RunOptions(workers=0))
+    assert list(done) == ["truth", "truth_rom", "sweep", "rom", "lookup", "track"]
+    data = schema.read_track(done["track"].output)
+    a = data.attrs
+    assert a["status"] == "completed" and a["online_solves"] == 40 and a["online_failures"] == 0
+    assert a["plant_rom_blocking"] and a["plant_rom_solves"] > 0 and a["plant_rom_failures"] == 0
+    assert a["rom_sha256"] and a["truth_rom_sha256"]
+    assert np.all(np.isfinite(data.steps["true_error_mm"]))
