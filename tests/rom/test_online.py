@@ -224,3 +224,18 @@ def test_fake_clock_track_with_the_rom_plant_and_the_online_jacobian(tmp_path):
     assert a["plant_rom_blocking"] and a["plant_rom_solves"] > 0 and a["plant_rom_failures"] == 0
     assert a["rom_sha256"] and a["truth_rom_sha256"]
     assert np.all(np.isfinite(data.steps["true_error_mm"]))
+
+
+def test_fake_clock_probe_runs_against_the_rom_plant(tmp_path):
+    """probe reads truth_rom with plant.model: rom (its inputs_for), so the calibration run
+    meets the same simulated robot as track."""
+    from softnav.io import schema
+    from softnav.pipeline.runner import RunOptions, run_stages
+
+    raw = _tiny_raw()
+    raw["plant"] = dict(raw["plant"], model="rom")
+    raw["probe"] = {"points": 4, "realtime": False}
+    done = run_stages(Config.model_validate(raw), ["probe"], tmp_path, options=RunOptions(workers=0))
+    assert list(done) == ["truth", "truth_rom", "probe"]
+    data = schema.read_probe(done["probe"].output)
+    assert data.attrs["status"] == "completed" and np.all(np.isfinite(data.points["index"]))
