@@ -62,6 +62,12 @@ class NominalStage(Stage):
     #: the union of the sections of the stages it runs
     sections = tuple(dict.fromkeys(SweepStage.sections + LookupStage.sections + TrackStage.sections))
 
+    def inputs_for(self, cfg: Config) -> tuple[str, ...]:
+        """``truth``, and ``truth_rom`` with the reduced-model plant (``plant.model: rom``);
+        the controller's own reduced model (``controller.jacobian: online``) is built here,
+        from the nominal sweep."""
+        return self.inputs + (("truth_rom",) if cfg.plant.model == "rom" else ())
+
     def files(self, cfg: Config, base_dir: Path | None = None) -> dict[str, Path]:
         out: dict[str, Path] = {}
         for s in _parts():
@@ -74,9 +80,14 @@ class NominalStage(Stage):
         sweep_st, lookup_st, track_st, open_st = _parts()
         out = Path(output)
         out.mkdir(parents=True, exist_ok=True)
-        truth = {"truth": Path(inputs["truth"])} if "truth" in inputs else {}
+        truth = {k: Path(inputs[k]) for k in ("truth", "truth_rom") if k in inputs}
         sweep = run_cached(sweep_st, cfg, {}, out / sweep_st.output, ctx)
         lookup = run_cached(lookup_st, cfg, {"sweep": sweep.output}, out / lookup_st.output, ctx)
+        if cfg.controller.jacobian == "online":  # the nominal model's own reduced model
+            from softnav.stages.rom import RomStage
+
+            rom = RomStage()
+            truth["rom"] = run_cached(rom, cfg, {"sweep": sweep.output}, out / rom.output, ctx).output
         closed = run_cached(track_st, cfg, {"lookup": lookup.output} | truth, out / track_st.output, ctx)
         opened = run_cached(open_st, cfg, {"lookup": lookup.output} | truth, out / open_st.output, ctx)
         c, o = _track_rms(closed.output), _track_rms(opened.output)
