@@ -46,8 +46,10 @@ def test_ci_pipeline_reproduces_reference(tmp_path):
     # run-to-run spread beside REFERENCE_TOLERANCES: 0.34 % standard deviation, 1.1 % range)
     worse = dict(stats, error_rms_mm=1.2 * reference["error_rms_mm"])
     assert [line for line in compare_stats(worse, reference) if line.startswith("error_rms_mm")]
-    # the simulated robot's true error is reported beside the measured one, and is smaller
-    assert 0 < stats["true_error_rms_mm"] < stats["error_rms_mm"]
+    # the simulated robot's true error is reported beside the measured one; against the
+    # fabricated rig it is the larger (the lab's tracker registration error, which the
+    # closed loop cannot see, docs/calibration.md), but within a few mm
+    assert stats["error_rms_mm"] < stats["true_error_rms_mm"] < 5.0
     assert stats["true_error_p95_mm"] <= stats["true_error_max_mm"]
     # the paper's claims (Section V), independent of our reference
     assert stats["error_std_mm"] < 6.0

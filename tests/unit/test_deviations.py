@@ -290,7 +290,8 @@ def test_fem_truth_of_the_fabricated_robot_solves_every_sector(tmp_path):
     from softnav.stages.base import RunContext
 
     cfg = load_config(ROOT / "configs" / "ci_fabricated.yaml")
-    cfg = cfg.model_copy(update={"plant": cfg.plant.model_copy(update={"points_per_axis": 3})})
+    # the two-chamber grids only (the common-mode layers: tests/unit/test_plant.py)
+    cfg = cfg.model_copy(update={"plant": cfg.plant.model_copy(update={"points_per_axis": 3, "common_levels": None})})
     out = tmp_path / "truth_sweep.h5"
     summary = TRUTH.run(cfg, {}, out, RunContext(workers=2))
     assert summary.n_points == 27 and summary.n_failed == 0 and summary.n_derived == 0
