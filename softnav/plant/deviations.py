@@ -35,6 +35,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from .fem_plant import interp_extrap
 from .robot import RobotPlant, check_vector
 
 if TYPE_CHECKING:
@@ -224,15 +225,7 @@ class RigPlant:
 
     def pressure_from_volume(self, v: np.ndarray) -> np.ndarray:
         v = check_vector(v, self.n_chambers, "v")
-        return np.array([_interp_extrap(x, vk, self._p) for x, vk in zip(v, self._v)])
-
-
-def _interp_extrap(x: float, xs: np.ndarray, ys: np.ndarray) -> float:
-    if x < xs[0]:
-        return float(ys[0] + (x - xs[0]) * (ys[1] - ys[0]) / (xs[1] - xs[0]))
-    if x > xs[-1]:
-        return float(ys[-1] + (x - xs[-1]) * (ys[-1] - ys[-2]) / (xs[-1] - xs[-2]))
-    return float(np.interp(x, xs, ys))
+        return np.array([interp_extrap(x, vk, self._p) for x, vk in zip(v, self._v)])
 
 
 @dataclass(frozen=True)

@@ -124,13 +124,13 @@ class _PVCurve:
     v: np.ndarray
 
     def forward(self, p: float) -> float:
-        return _interp_extrap(p, self.p, self.v)
+        return interp_extrap(p, self.p, self.v)
 
     def inverse(self, v: float) -> float:
-        return _interp_extrap(v, self.v, self.p)
+        return interp_extrap(v, self.v, self.p)
 
 
-def _interp_extrap(x: float, xs: np.ndarray, ys: np.ndarray) -> float:
+def interp_extrap(x: float, xs: np.ndarray, ys: np.ndarray) -> float:
     """Piecewise-linear interpolation on the table, linear extrapolation at both ends."""
     if x < xs[0]:
         return float(ys[0] + (x - xs[0]) * (ys[1] - ys[0]) / (xs[1] - xs[0]))
