@@ -53,10 +53,14 @@ def test_sensitivities_match_central_differences_of_whole_solves(ci_config):
         fd_ax[:, :, j] = (pp.axis - pm.axis) / (2 * h)
     for name, exact, fd in (("position", pred.dpos, fd_pos), ("axis", pred.daxis, fd_ax)):
         # per parameter, relative to its largest entry (the axis does not depend on the
-        # translation and the coil offset: those columns are zero in both)
+        # translation and the coil offset: those columns are exactly zero in the exact
+        # derivative, and central differences of whole warm-started solves leave them at
+        # the solver's round-off, ~1e-11, checked absolutely)
+        zero = ~np.any(exact, axis=(0, 1))
+        assert np.abs(fd[:, :, zero]).max(initial=0.0) < 1e-9, (name, "zero columns")
         scale = np.maximum(np.abs(fd).max(axis=(0, 1)), 1e-6)
         err = np.abs(exact - fd).max(axis=(0, 1)) / scale
-        bad = {n: f"{e:.2e}" for n, e in zip(L.x_names, err) if not e < 2e-5}
+        bad = {n: f"{e:.2e}" for n, e, z in zip(L.x_names, err, zero) if not z and not e < 2e-5}
         assert not bad, (name, bad)
     for name in ("translation_x_mm", "translation_y_mm", "translation_z_mm", "coil_offset_mm"):
         assert not np.any(pred.daxis[:, :, L.x_names.index(name)])
