@@ -48,15 +48,21 @@ def sweep(cfg: Config, output: Path, ctx: RunContext) -> SweepSummary:
     """Run (or resume) the sweep of ``cfg`` into ``output`` (softnav.sweep.engine)."""
     from softnav.sweep.engine import run_sweep
 
-    s = run_sweep(
-        cfg,
-        output,
-        resume=ctx.resume,
-        progress=ctx.progress,
-        workers=ctx.workers,
-        scheduler=ctx.scheduler,
-        on_mismatch="restart" if ctx.replace_stale else "refuse",
-    )
+    return _summary(cfg, output, run_sweep(cfg, output, **_engine_options(ctx)))
+
+
+def _engine_options(ctx: RunContext) -> dict:
+    """The engine's runtime options from the stage context (one place for both sweeps)."""
+    return {
+        "resume": ctx.resume,
+        "progress": ctx.progress,
+        "workers": ctx.workers,
+        "scheduler": ctx.scheduler,
+        "on_mismatch": "restart" if ctx.replace_stale else "refuse",
+    }
+
+
+def _summary(cfg: Config, output: Path, s: dict) -> SweepSummary:
     keep = {k: v for k, v in s.items() if k in SweepSummary.__dataclass_fields__ and k != "output"}
     return SweepSummary(output=Path(output), name=cfg.name, **keep)
 
@@ -113,14 +119,4 @@ def sector_sweep(cfg: Config, output: Path, ctx: RunContext, common_levels: int 
     from softnav.plant.deviations import sector_configs
     from softnav.sweep.sectors import run_sector_sweeps
 
-    s = run_sector_sweeps(
-        sector_configs(cfg, common_levels),
-        output,
-        resume=ctx.resume,
-        progress=ctx.progress,
-        workers=ctx.workers,
-        scheduler=ctx.scheduler,
-        on_mismatch="restart" if ctx.replace_stale else "refuse",
-    )
-    keep = {k: v for k, v in s.items() if k in SweepSummary.__dataclass_fields__ and k != "output"}
-    return SweepSummary(output=Path(output), name=cfg.name, **keep)
+    return _summary(cfg, output, run_sector_sweeps(sector_configs(cfg, common_levels), output, **_engine_options(ctx)))

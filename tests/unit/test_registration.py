@@ -11,17 +11,16 @@ from softnav.control.registration import Registration
 from softnav.plant.deviations import SensorFrame, rotation
 
 
+def _calibrated(rot, trans, coil):
+    """configs/ci.yaml with a calibrated registration and coil offset."""
+    cfg = load_config(Path(__file__).resolve().parents[2] / "configs" / "ci.yaml")
+    update = {"registration_rotation_deg": rot, "registration_translation_mm": trans, "coil_offset_mm": coil}
+    return cfg.model_copy(update={"calibrate": cfg.calibrate.model_copy(update=update)})
+
+
 def test_host_registration_inverts_the_simulated_tracker():
     rot, trans, coil = (1.5, -0.7, 2.0), (3.0, -4.0, 12.5), 2.5
-    cfg = load_config(Path(__file__).resolve().parents[2] / "configs" / "ci.yaml")
-    cfg = cfg.model_copy(
-        update={
-            "calibrate": cfg.calibrate.model_copy(
-                update={"registration_rotation_deg": rot, "registration_translation_mm": trans, "coil_offset_mm": coil}
-            )
-        }
-    )
-    reg = Registration.from_config(cfg)
+    reg = Registration.from_config(_calibrated(rot, trans, coil))
     assert not reg.is_identity
     tracker = SensorFrame(rotation(rot), np.array(trans), coil)  # the device side's own code
     rng = np.random.default_rng(1)
@@ -48,15 +47,7 @@ def test_the_model_carried_into_the_lab_frame_meets_the_coil_corrected_reading()
     from dataclasses import dataclass
 
     rot, trans, coil = (0.8, -1.2, 0.5), (2.0, -1.0, 4.0), 2.0
-    cfg = load_config(Path(__file__).resolve().parents[2] / "configs" / "ci.yaml")
-    cfg = cfg.model_copy(
-        update={
-            "calibrate": cfg.calibrate.model_copy(
-                update={"registration_rotation_deg": rot, "registration_translation_mm": trans, "coil_offset_mm": coil}
-            )
-        }
-    )
-    reg = Registration.from_config(cfg)
+    reg = Registration.from_config(_calibrated(rot, trans, coil))
     tracker = SensorFrame(rotation(rot), np.array(trans), coil)
     rng = np.random.default_rng(2)
     x = rng.normal(size=(4, 3)) * 20 + [0, 0, 60]
