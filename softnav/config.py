@@ -707,6 +707,8 @@ class Calibrate(_Model):
       their geometric mean held at 1, since a common gain trades off against the shear
       modulus), ``absolute`` (all N) or ``none``;
     * ``pressure_offsets``: per-chamber sensor zero errors b_k (``robot.chamber_offsets_kpa``);
+    * ``geometry``: which of each chamber's moulded dimensions are free
+      (``robot.geometry.chambers``: core-pin radius, wall, centre radius, centre angle);
     * ``registration``: the 6-dof rigid map tracker <- robot base; ``coil_offset``: the
       sensor coil's offset along the tip axis. Their starting values (and, in a calibrated
       config, the fitted ones) are ``registration_rotation_deg`` (a rotation vector),
@@ -726,6 +728,10 @@ class Calibrate(_Model):
     # off: a zero error of a chamber's sensor; observable, but it trades off against the
     # registration tilt and the gain contrasts (docs/calibration.md)
     pressure_offsets: bool = False
+    # per-chamber geometry (robot.geometry.chambers), any of "inner_radius" (core pin),
+    # "wall" (thickness), "radial" (centre radius), "angle" (centre angle, N - 1 contrasts);
+    # sensitivities by the semi-analytic shape derivative (softnav.calibrate.forward)
+    geometry: tuple[Literal["inner_radius", "wall", "radial", "angle"], ...] = ()
     registration: bool = True
     coil_offset: bool = True
     registration_rotation_deg: Vec3 = (0.0, 0.0, 0.0)
@@ -741,6 +747,14 @@ class Calibrate(_Model):
     max_evaluations: PosInt = 40
     min_points: Annotated[float, Field(ge=1, allow_inf_nan=False)] = 1.0
     settled_only: bool = True
+
+    @model_serializer(mode="wrap")
+    def _dump(self, handler):
+        # no geometry freed: the key stays out of dumps, so existing configs keep their hash
+        d = handler(self)
+        if not d.get("geometry"):
+            d.pop("geometry", None)
+        return d
 
 
 class Rom(_Model):

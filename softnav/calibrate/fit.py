@@ -124,6 +124,14 @@ def rig_truth(text: str, path="probe.h5") -> dict | None:
         )
         if mu0:  # the name calibration.json gives it: Neo-Hooke's mu, the other laws' mu0
             out["shear_modulus_mpa"] = out["initial_shear_modulus_mpa"] = float(mu0)
+    g = (rec.get("robot") or {}).get("geometry")
+    if g:  # each chamber's absolute geometry (GEOM_KEYS), fabrication deviations included
+        from softnav.calibrate.params import GEOM_KEYS, geometry_vector
+        from softnav.config import Geometry
+
+        G = geometry_vector(Geometry.model_validate(g))
+        for k in range(len(G)):
+            out.update({f"chamber_{k + 1}_{key}": float(v) for key, v in zip(GEOM_KEYS, G[k])})
     return out or None
 
 
@@ -257,6 +265,8 @@ def _start_and_bounds(L: Layout, q_reg: np.ndarray) -> tuple[np.ndarray, np.ndar
             lo[i], hi[i] = x0[i] - span, x0[i] + span
         elif kind == "contrast":
             lo[i], hi[i] = -np.log(2.0), np.log(2.0)
+        elif kind in ("geo", "geocontrast"):  # chamber geometry, mm or deg: moulding errors are tenths
+            lo[i], hi[i] = -0.5, 0.5
         elif kind == "log":
             lo[i], hi[i] = -np.log(3.0), np.log(3.0)
         else:

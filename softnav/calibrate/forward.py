@@ -15,7 +15,20 @@ analytically, using that the residual is linear in every FEM parameter at fixed 
 * bulk modulus: the solid's residual with c = 0 and K = 1 (r_vol = K (v/V - 1) g);
 * fibre modulus E_f: the truss residual with EA = area (N = EA s(e) is linear in EA);
 * chamber gain g_k and pressure offset b_k (chamber k loaded by g_k (p_k - b_k)):
-  dR/dg_k = -(p_k - b_k) f_k, dR/db_k = g_k f_k (f_k the unit follower load of chamber k).
+  dR/dg_k = -(p_k - b_k) f_k, dR/db_k = g_k f_k (f_k the unit follower load of chamber k);
+* chamber geometry theta (core-pin radius, wall, centre radius or angle of one chamber):
+  the semi-analytic shape derivative (Barthelemy & Haftka 1990, AIAA J. 28; the standard
+  of structural shape optimisation): the mesh builder maps theta to the reference node
+  positions X(theta) with the same topology, and dR/dtheta at fixed u is the central
+  difference of the full residual of the models built at theta +- h (h = 1e-5 mm or deg:
+  every element, fibre, follower face and the gravity load move with X, and nothing is
+  missed); no whole solve is differenced. The tip pose also depends on theta directly (the
+  tip nodes' X), a second central difference at fixed u. Cost per point and parameter:
+  two residual assemblies without tangent, against a full warm-started solve each for
+  finite differences of whole solves. The step is small because the residual at fixed u
+  is sharply nonlinear in a chamber's radius: its ring fibres sit near the slack switch
+  (measured on the ci robot at [40, 10, 25] kPa, chamber 2: h = 1e-2 mm gave the wrong
+  sign, 1e-4 agrees with central differences of whole solves to 1e-5).
 
 The elements q1p0 and q1p0_ans (residuals of u alone) take these; q1p0_eas condenses
 its enhanced parameters, so its residual is not linear in the constants at fixed u and
@@ -36,6 +49,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from softnav.calibrate import rigid
+from softnav.calibrate.params import geometry_vector, geometry_with
 from softnav.config import Config
 from softnav.errors import ConfigError
 from softnav.fem import compiled, solid, solid_ans
@@ -78,6 +92,10 @@ def backbone(model: Model) -> np.ndarray:
     for k in range(3):
         out[:, k] = np.bincount(inv, x[:, k], len(levels)) / np.bincount(inv, None, len(levels))
     return out
+
+
+#: step (mm or deg) of the shape derivative's central difference
+SHAPE_STEP = 1e-5
 
 
 def set_fem_parameters(model: Model, P: np.ndarray) -> None:
@@ -146,12 +164,68 @@ class Forward:
             )
         self.cfg = cfg
         self.model = Model.build(build_mesh(cfg.robot), cfg.robot, cfg.solver)
+        self.geometry = geometry_vector(cfg.robot.geometry)  # (N, 4) of self.model
         self.p = np.asarray(pressure_kpa, float)
         self.states: list = [None] * len(self.p)
         self.newton = Newton(self.model)
         self.linear = self.newton.linear
         self.solves = 0
         self.newton_iterations = 0
+
+    # ------------------------------------------------------------------ geometry
+    def _robot(self, G: np.ndarray):
+        return self.cfg.robot.model_copy(update={"geometry": geometry_with(self.cfg.robot.geometry, G)})
+
+    def _build(self, G: np.ndarray) -> Model:
+        robot = self._robot(G)
+        return Model.build(build_mesh(robot), robot, self.cfg.solver)
+
+    def _set_geometry(self, G: np.ndarray) -> None:
+        """Rebuild the model at the chamber geometry G (N, 4); the mesh keeps its topology,
+        so every point's last equilibrium stays a warm start (of the new reference)."""
+        if np.array_equal(G, self.geometry):
+            return
+        model = self._build(G)
+        if model.u.shape != self.model.u.shape or not np.array_equal(model.conn, self.model.conn):
+            raise ConfigError("calibrate.geometry: the mesh changed topology with the chamber geometry")
+        self.model, self.geometry = model, np.array(G, float)
+        self.newton = Newton(self.model)
+        self.linear = self.newton.linear
+
+    def _shape_models(self, P: np.ndarray, which_geo: np.ndarray) -> list:
+        """For each geometry entry j of P in ``which_geo``: the models at theta_j +- h."""
+        gs = 6 + 2 * self.model.mesh.n_chambers
+        out = []
+        for j in which_geo:
+            pair = []
+            for sign in (1.0, -1.0):
+                G = self.geometry.copy().ravel()
+                G[j - gs] += sign * SHAPE_STEP
+                m = self._build(G.reshape(self.geometry.shape))
+                set_fem_parameters(m, P)
+                pair.append(m)
+            out.append(pair)
+        return out
+
+    def _shape_derivatives(self, i: int, models: list):
+        """dR/dtheta (ndof, G) and the direct d(centre)/dtheta, d(axis)/dtheta (3, G) of
+        point i at its converged state (module docstring)."""
+        m = self.model
+        ck = m.checkpoint()
+        p = self.p[i] * 1e-3
+        dR = np.zeros((m.ndof, len(models)))
+        dc, da = np.zeros((3, len(models))), np.zeros((3, len(models)))
+        for col, (mp, mm) in enumerate(models):
+            mp.restore(ck)
+            mm.restore(ck)
+            rp, _, _ = mp.residual(p, 1.0, tangent=False)
+            rm, _, _ = mm.residual(p, 1.0, tangent=False)
+            dR[:, col] = (rp - rm) / (2 * SHAPE_STEP)
+            tp, tm = tip_pose(mp), tip_pose(mm)
+            dc[:, col] = (tp.position_mm - tm.position_mm) / (2 * SHAPE_STEP)
+            da[:, col] = (tp.axis - tm.axis) / (2 * SHAPE_STEP)
+        dR[m._fixed] = 0.0
+        return dR, dc, da
 
     # ------------------------------------------------------------------ one point
     def _newton_from(self, state, p_kpa) -> Newton:
@@ -205,25 +279,33 @@ class Forward:
             return res
         return self._newton_from(self.states[j], self.p[j]).solve(self.p[i])
 
-    def _sensitivity(self, i: int, which: np.ndarray, dPdx_fem: np.ndarray):
+    def _sensitivity(self, i: int, which: np.ndarray, dPdx_fem: np.ndarray, shape_models=None):
         """d(centre)/dx and d(axis)/dx (3, nx) of point i at its converged state, through
-        dU/dx = sum_j dU/dP_j dP_j/dx."""
+        dU/dx = sum_j dU/dP_j dP_j/dx (the geometry entries of ``which`` by the shape
+        derivative, with ``shape_models`` from :meth:`_shape_models`)."""
         m = self.model
+        gs = 6 + 2 * m.mesh.n_chambers
+        fem, geo = which[which < gs], which[which >= gs]
         _, K, loads = m.residual(self.p[i] * 1e-3, 1.0)
-        dR = residual_derivatives(m, self.p[i], loads, which)
-        self.linear.factorize(K)
-        dU = -self.linear.solve(dR @ dPdx_fem[which])  # (ndof, nx)
-        dU = dU.reshape(m.ndof, -1)
-        nx = dU.shape[1]
+        dR = residual_derivatives(m, self.p[i], loads, fem) @ dPdx_fem[fem]
+        nx = dPdx_fem.shape[1]
         dc, da = np.zeros((3, nx)), np.zeros((3, nx))
+        if len(geo):
+            dRg, dcg, dag = self._shape_derivatives(i, shape_models)
+            dR = dR + dRg @ dPdx_fem[geo]
+            dc += dcg @ dPdx_fem[geo]
+            da += dag @ dPdx_fem[geo]
+        self.linear.factorize(K)
+        dU = -self.linear.solve(dR)  # (ndof, nx)
+        dU = dU.reshape(m.ndof, -1)
         for k in range(nx):
             du = dU[:, k].reshape(-1, 3)
             if not np.any(du):
                 continue
             pp = tip_pose(m, m.u + POSE_STEP * du)
             pm = tip_pose(m, m.u - POSE_STEP * du)
-            dc[:, k] = (pp.position_mm - pm.position_mm) / (2 * POSE_STEP)
-            da[:, k] = (pp.axis - pm.axis) / (2 * POSE_STEP)
+            dc[:, k] += (pp.position_mm - pm.position_mm) / (2 * POSE_STEP)
+            da[:, k] += (pp.axis - pm.axis) / (2 * POSE_STEP)
         return dc, da
 
     # ------------------------------------------------------------------ all points
@@ -232,16 +314,19 @@ class Forward:
     ) -> Prediction:
         """Solve the points ``points`` (default all) at the physical vector P; with
         ``dPdx`` (len(P), nx) also the derivatives of the predictions w.r.t. x."""
+        n = self.model.mesh.n_chambers
+        gs, nfem = 6 + 2 * n, 6 + 6 * n
+        self._set_geometry(np.asarray(P[gs:nfem], float).reshape(n, 4))
         set_fem_parameters(self.model, P)
         idx = np.arange(len(self.p)) if points is None else np.asarray(points)
         M = len(idx)
-        nfem = 6 + 2 * self.model.mesh.n_chambers
         c, a, ok = np.full((M, 3), np.nan), np.full((M, 3), np.nan), np.zeros(M, bool)
         nx = 0 if dPdx is None else dPdx.shape[1]
         dc, da = np.zeros((M, 3, nx)), np.zeros((M, 3, nx))
         which = np.array([], int)
         if dPdx is not None:
             which = np.flatnonzero(np.any(dPdx[:nfem] != 0, axis=1))
+        shape_models = self._shape_models(P, which[which >= gs]) if len(which) else []
         shapes: list = []
         for row, i in enumerate(idx):
             ok[row] = self._solve_point(int(i))
@@ -254,7 +339,7 @@ class Forward:
             pose = tip_pose(self.model)
             c[row], a[row] = pose.position_mm, pose.axis
             if dPdx is not None and len(which):
-                dc[row], da[row] = self._sensitivity(int(i), which, dPdx[:nfem])
+                dc[row], da[row] = self._sensitivity(int(i), which, dPdx[:nfem], shape_models)
         pos, ax = predict_registered(c, a, P[nfem:])
         pred = Prediction(pos, ax, c, a, ok)
         if with_shapes and shapes:

@@ -4,7 +4,8 @@ vector maps onto the config and the model.
 The full physical vector P (:data:`FEM_NAMES` then :data:`REG_NAMES`) holds every
 parameter the forward model takes: the law constants (C10, C01, C20, C30) in MPa, the bulk
 modulus K, the fibre modulus E_f (MPa), the N chamber gains, the N pressure offsets
-(kPa), the registration rotation
+(kPa), each chamber's geometry in absolute terms (:data:`GEOM_KEYS`: core-pin radius,
+wall thickness, centre radius in mm, centre angle in deg), the registration rotation
 vector w (rad) and translation t (mm), and the coil offset d (mm). The optimiser works on
 a scaled vector x (zero at the start) with P = P(x) and an exact dP/dx:
 
@@ -16,7 +17,10 @@ a scaled vector x (zero at the start) with P = P(x) and an exact dP/dx:
   orthonormal basis of the contrasts (columns orthogonal to (1, .., 1)), so the geometric
   mean of g / g0 stays 1 (a common gain is nearly indistinguishable from the shear
   modulus, docs/calibration.md);
-* rotation: w = w0 + x deg (x in degrees), translation t = t0 + x mm, coil d = d0 + x mm.
+* rotation: w = w0 + x deg (x in degrees), translation t = t0 + x mm, coil d = d0 + x mm;
+* chamber geometry (``calibrate.geometry``): linear, x in mm (radii, wall) or deg (angle);
+  the angles as N - 1 contrasts (their mean is the registration's rotation about the axis
+  for an axisymmetric body, so it is held).
 
 With these units one step of x is about as large in every direction (1 = 100 % of a
 modulus, 1 deg, 1 mm); least_squares additionally uses ``x_scale='jac'``.
@@ -31,7 +35,7 @@ import numpy as np
 
 from softnav.config import Config
 
-__all__ = ["FEM_NAMES", "REG_NAMES", "Layout"]
+__all__ = ["FEM_NAMES", "GEOM_KEYS", "REG_NAMES", "Layout"]
 
 LAW_KEYS = ("c10_mpa", "c01_mpa", "c20_mpa", "c30_mpa")
 #: the law constants each law fits (indices into LAW_KEYS)
@@ -46,12 +50,65 @@ REG_NAMES = (
     "coil_offset_mm",
 )
 DEG = math.pi / 180.0
+#: a chamber's geometry entries of P (absolute): core-pin radius, wall thickness and the
+#: centre's radius (mm) and angle (deg) (softnav.config.ChamberGeometry adds deviations to
+#: the nominal ones: inner_radius_mm, wall_mm, radial_mm, angle_deg)
+GEOM_KEYS = ("inner_radius_mm", "wall_mm", "centre_radius_mm", "angle_deg")
+#: calibrate.geometry's names -> the GEOM_KEYS entry they free
+GEOM_FREE = {"inner_radius": 0, "wall": 1, "radial": 2, "angle": 3}
+
+
+def geometry_vector(geometry) -> np.ndarray:
+    """(N, 4) the absolute chamber geometry (GEOM_KEYS) of a ``robot.geometry``."""
+    g, n = geometry, geometry.n_chambers
+    out = np.zeros((n, 4))
+    for k in range(n):
+        c = g.chamber(k)
+        out[k] = (
+            g.chamber_inner_radius_mm + c.inner_radius_mm,
+            g.chamber_outer_radius_mm - g.chamber_inner_radius_mm + c.wall_mm,
+            g.pitch_radius_mm + c.radial_mm,
+            360.0 * k / n + c.angle_deg,
+        )
+    return out
+
+
+def geometry_with(geometry, G: np.ndarray):
+    """``geometry`` with the chambers' deviations set to give the absolute (N, 4) ``G``
+    (None deviations kept None when G is the nominal)."""
+    from softnav.config import ChamberGeometry
+
+    g, n = geometry, geometry.n_chambers
+    G0 = geometry_vector(g)
+    if np.array_equal(np.asarray(G, float), G0):
+        return g  # bit for bit (the round trip of the differences below is not)
+    dev = []
+    for k in range(n):
+        c = g.chamber(k)
+        if np.array_equal(G[k], G0[k]):
+            dev.append(c)
+            continue
+        dev.append(
+            c.model_copy(
+                update={
+                    "inner_radius_mm": float(G[k, 0] - g.chamber_inner_radius_mm),
+                    "wall_mm": float(G[k, 1] - (g.chamber_outer_radius_mm - g.chamber_inner_radius_mm)),
+                    "radial_mm": float(G[k, 2] - g.pitch_radius_mm),
+                    "angle_deg": float(G[k, 3] - 360.0 * k / n),
+                }
+            )
+        )
+    if g.chambers is None and all(d == ChamberGeometry() for d in dev):
+        return g
+    return g.model_copy(update={"chambers": tuple(dev)})
 
 
 def FEM_NAMES(n: int) -> tuple[str, ...]:
     """Names of the FEM part of P for an n-chamber robot."""
     gains = tuple(f"gain_{k + 1}" for k in range(n))
-    return LAW_KEYS + ("bulk_modulus_mpa", "fibre_modulus_mpa") + gains + tuple(f"offset_{k + 1}_kpa" for k in range(n))
+    offsets = tuple(f"offset_{k + 1}_kpa" for k in range(n))
+    geom = tuple(f"chamber_{k + 1}_{key}" for k in range(n) for key in GEOM_KEYS)
+    return LAW_KEYS + ("bulk_modulus_mpa", "fibre_modulus_mpa") + gains + offsets + geom
 
 
 def contrast_basis(n: int) -> np.ndarray:
@@ -89,6 +146,7 @@ class Layout:
                 [m.bulk_modulus_mpa, cfg.robot.wrapping.fibre_modulus_mpa],
                 gains,
                 offsets,
+                geometry_vector(cfg.robot.geometry).ravel(),
                 np.asarray(c.registration_rotation_deg) * DEG,
                 c.registration_translation_mm,
                 [c.coil_offset_mm],
@@ -111,7 +169,16 @@ class Layout:
             blocks += [(f"gain_contrast_{j + 1}", "contrast", g, B[:, j]) for j in range(n - 1)]
         if c.pressure_offsets:
             blocks += [(f"offset_{k + 1}_kpa", "lin1", [6 + n + k], None) for k in range(n)]
-        r = 6 + 2 * n
+        g0 = 6 + 2 * n
+        for key in c.geometry:
+            j = GEOM_FREE[key]
+            if j == 3:  # angles: N - 1 contrasts (x in deg)
+                B = contrast_basis(n)
+                idx = [g0 + 4 * k + 3 for k in range(n)]
+                blocks += [(f"chamber_angle_contrast_{i + 1}", "geocontrast", idx, B[:, i]) for i in range(n - 1)]
+            else:
+                blocks += [(f"chamber_{k + 1}_{GEOM_KEYS[j]}", "geo", [g0 + 4 * k + j], None) for k in range(n)]
+        r = 6 + 6 * n
         if c.registration:
             blocks += [(REG_NAMES[i], "deg", [r + i], None) for i in range(3)]
             blocks += [(REG_NAMES[3 + i], "lin1", [r + 3 + i], None) for i in range(3)]
@@ -130,7 +197,12 @@ class Layout:
 
     @property
     def n_fem(self) -> int:
-        return 6 + 2 * self.n
+        return 6 + 6 * self.n
+
+    @property
+    def geometry_slice(self) -> slice:
+        """The chamber-geometry entries of P ((N, 4) row-major, GEOM_KEYS)."""
+        return slice(6 + 2 * self.n, 6 + 6 * self.n)
 
     def P(self, x: np.ndarray) -> np.ndarray:
         """The physical vector at x."""
@@ -143,10 +215,12 @@ class Layout:
                 P[j] = self.P0[j] + extra * xi
             elif kind == "deg":
                 P[j] = self.P0[j] + xi * DEG
-            elif kind == "lin1":
+            elif kind in ("lin1", "geo"):
                 P[j] = self.P0[j] + xi
             elif kind == "contrast":
                 logg += extra * xi
+            elif kind == "geocontrast":
+                P[idx] += extra * xi
         if any(b[1] == "contrast" for b in self.blocks):
             P[6 : 6 + self.n] = self.P0[6 : 6 + self.n] * np.exp(logg)
         return P
@@ -163,10 +237,12 @@ class Layout:
                 D[j, i] = extra
             elif kind == "deg":
                 D[j, i] = DEG
-            elif kind == "lin1":
+            elif kind in ("lin1", "geo"):
                 D[j, i] = 1.0
             elif kind == "contrast":
                 D[6 : 6 + self.n, i] = P[6 : 6 + self.n] * extra
+            elif kind == "geocontrast":
+                D[idx, i] = extra
         return D
 
     @property
@@ -212,6 +288,12 @@ class Layout:
             if f"offset_{k + 1}_kpa" in kinds:
                 names.append(f"offset_{k + 1}_kpa")
                 rows.append(row([(6 + self.n + k, 1.0)]))
+        gs = self.geometry_slice.start
+        for j, key in enumerate(GEOM_KEYS):
+            if any(b[1] in ("geo", "geocontrast") and (b[2][0] - gs) % 4 == j for b in self.blocks):
+                for k in range(self.n):
+                    names.append(f"chamber_{k + 1}_{key}")
+                    rows.append(row([(gs + 4 * k + j, 1.0)]))
         r = self.n_fem
         for i, key in enumerate(REG_NAMES):
             if key in kinds:
@@ -241,6 +323,10 @@ class Layout:
         offsets = tuple(float(b) for b in P[6 + self.n : 6 + 2 * self.n])
         if cfg.robot.chamber_offsets_kpa is not None or any(b != 0.0 for b in offsets):
             robot_upd["chamber_offsets_kpa"] = offsets
+        G = np.asarray(P[self.geometry_slice], float).reshape(self.n, 4)
+        geometry = geometry_with(cfg.robot.geometry, G)
+        if geometry != cfg.robot.geometry:
+            robot_upd["geometry"] = geometry
         r = self.n_fem
         cal = cfg.calibrate.model_copy(
             update={
@@ -250,6 +336,6 @@ class Layout:
             }
         )
         upd_cfg: dict = {"robot": cfg.robot.model_copy(update=robot_upd), "calibrate": cal}
-        if len(set(gains)) > 1 or len(set(offsets)) > 1:
+        if len(set(gains)) > 1 or len(set(offsets)) > 1 or geometry.chambers is not None:
             upd_cfg["sweep"] = cfg.sweep.model_copy(update={"symmetry_copies": False})
         return cfg.model_copy(update=upd_cfg)

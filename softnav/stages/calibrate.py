@@ -14,6 +14,7 @@ from pathlib import Path
 import yaml
 
 from softnav.config import Config
+from softnav.errors import InputError
 from softnav.stages.base import RunContext, Stage, Summary, need
 
 __all__ = ["CalibrateStage", "CalibrateSummary"]
@@ -70,8 +71,12 @@ class CalibrateStage(Stage):
         try:
             summary = calibration_json(res, data, str(probe_path))
             write_text(tmp / "calibration.json", json.dumps(summary, indent=2) + "\n")
-            text = yaml.safe_dump(calibrated_config(cfg, res, ctx.base_dir), sort_keys=False)
-            write_text(tmp / "calibrated.yaml", f"# softnav calibrate of {cfg.name} against {probe_path}\n" + text)
+            invalid = None
+            try:
+                text = yaml.safe_dump(calibrated_config(cfg, res, ctx.base_dir), sort_keys=False)
+                write_text(tmp / "calibrated.yaml", f"# softnav calibrate of {cfg.name} against {probe_path}\n" + text)
+            except ValueError as e:  # the fitted robot is no valid config: keep the fit, say why
+                invalid = _first_error(e)
             held = [i in set(res.hold_idx.tolist()) for i in range(len(data.pressure_kpa))]
             fig = fig7_calibration(
                 data.position_mm,
@@ -88,7 +93,18 @@ class CalibrateStage(Stage):
             os.replace(tmp, output)
         finally:
             shutil.rmtree(tmp, ignore_errors=True)
+        if invalid is not None:
+            raise InputError(
+                f"calibrate: the fitted parameters give no valid robot ({invalid}); {output}/calibration.json "
+                "and the figure are written, calibrated.yaml is not (free fewer parameters or tighten them)"
+            )
         return CalibrateSummary(output, cfg.name, len(res.fit_idx), len(res.hold_idx), dict(res.rms), res.seconds)
+
+
+def _first_error(e: Exception) -> str:
+    """The first message of a (pydantic) validation error, on one line."""
+    lines = [ln.strip() for ln in str(e).splitlines() if ln.startswith(" ") and "further information" not in ln]
+    return (lines[0] if lines else str(e).strip()).split(" [type=")[0]
 
 
 def _progress(ctx: RunContext):

@@ -69,6 +69,35 @@ def test_sensitivities_match_central_differences_of_whole_solves(ci_config):
     assert np.abs(pred.dpos[:, :, i_mu]).max() > 1.0
 
 
+def test_shape_sensitivities_match_central_differences_of_whole_solves(ci_config):
+    """The chamber-geometry columns (semi-analytic shape derivative: the residual
+    differenced at fixed u between meshes built at theta +- h) against whole FEM solves of
+    re-meshed robots. At [40, 10, 25] kPa chamber 2's rings sit near the slack switch, the
+    case that fixed SHAPE_STEP (forward.py)."""
+    cfg = _tight(
+        ci_config, geometry=("inner_radius", "wall", "radial", "angle"), gains="none", material=False,
+        registration=False, coil_offset=False,
+    )  # fmt: skip
+    p = np.array([[40.0, 10.0, 25.0]])
+    fwd = Forward(cfg, p)
+    L = Layout.from_config(cfg)
+    assert len(L.x_names) == 11 and all(n.startswith("chamber_") for n in L.x_names)
+    x0 = np.zeros(L.size)
+    pred = fwd.evaluate(L.P(x0), L.dP_dx(x0))
+    h = 1e-4  # mm (radii, wall) or deg (angle contrasts) of the re-meshed robots
+    for j in range(L.size):
+        e = h * np.eye(L.size)[j]
+        pp, pm = fwd.evaluate(L.P(x0 + e)), fwd.evaluate(L.P(x0 - e))
+        assert pp.converged.all() and pm.converged.all()
+        fd_pos = (pp.position_mm - pm.position_mm) / (2 * h)
+        fd_ax = (pp.axis - pm.axis) / (2 * h)
+        err_p = np.abs(pred.dpos[0, :, j] - fd_pos[0]).max() / np.abs(fd_pos).max()
+        err_a = np.abs(pred.daxis[0, :, j] - fd_ax[0]).max() / np.abs(fd_ax).max()
+        assert err_p < 1e-4 and err_a < 1e-4, (L.x_names[j], err_p, err_a)
+    # not trivially small: a tenth of a mm of chamber 1's core pin moves the tip ~1 mm
+    assert np.abs(pred.dpos[0, :, 0]).max() > 5.0
+
+
 @pytest.fixture(scope="module")
 def synthetic_probe(ci_config, tmp_path_factory):
     from softnav.calibrate import synthetic
