@@ -63,10 +63,15 @@ def settings_of(cfg: Config, fps: float | None = None):
 def load_body(cfg: Config, sweep_path: Path | None):
     """The body model: :class:`SweepBody` from a sweep with stored displacements (its mesh
     rebuilt from ``cfg.robot`` and checked against the sweep's ``mesh_sha256``), else
-    :class:`ArcBody`."""
+    :class:`ArcBody`. Drawn in the tracker frame of the cavity and the readings: the
+    robot's base frame carried by the config's registration (``calibrate.registration_*``,
+    a calibrated config's fitted one; the identity otherwise)."""
+    from softnav.control.registration import Registration
     from softnav.view.scene import ArcBody, SweepBody
 
     g = cfg.robot.geometry
+    reg = Registration.from_config(cfg)
+    frame = None if reg.is_rigid_identity else (reg.R, reg.t)
     if sweep_path is not None:
         from softnav.io import schema
         from softnav.mesh.build import build_mesh
@@ -80,11 +85,11 @@ def load_body(cfg: Config, sweep_path: Path | None):
                     f"{sweep_path}: solved on another mesh (mesh_sha256 {want[:12]}) than the config's robot builds"
                 )
             try:
-                return SweepBody(mesh, data.samples, data.displacement_mm, data.attrs, cfg.sweep.chambers)
+                return SweepBody(mesh, data.samples, data.displacement_mm, data.attrs, cfg.sweep.chambers, frame)
             except ValueError as exc:
                 raise InputError(f"{sweep_path}: {exc}") from None
         log.warning("%s stores no displacements (sweep.store_displacements: false): drawing an arc body", sweep_path)
-    return ArcBody(g.length_mm, g.outer_radius_mm)
+    return ArcBody(g.length_mm, g.outer_radius_mm, frame=frame)
 
 
 class ViewStage(Stage):

@@ -178,11 +178,11 @@ class SweepBody:
 
     source = "sweep FEM displacements, bilinear in pressure (common mode neglected)"
 
-    def __init__(self, mesh, samples: dict, displacement: np.ndarray, attrs: dict, chambers=(0, 1)) -> None:
+    def __init__(self, mesh, samples: dict, displacement: np.ndarray, attrs: dict, chambers=(0, 1), frame=None) -> None:
         from softnav.sweep.grid import rotation_z
 
         self.mesh = mesh
-        self.points = np.asarray(mesh.points, float)
+        X = np.asarray(mesh.points, float)
         self.quads = boundary_quads(np.asarray(mesh.hexes))
         self.n = int(mesh.n_chambers)
         self.c0, self.c1 = int(chambers[0]), int(chambers[1])
@@ -192,35 +192,53 @@ class SweepBody:
 
         p = np.asarray(samples["pressure_kpa"], float)[grid_rows(samples)]
         disp = np.asarray(displacement, float)
-        if disp.shape[0] != p.shape[0] or disp.shape[1] != len(self.points):
-            raise ValueError(
-                f"displacements {disp.shape} do not match {p.shape[0]} grid rows x {len(self.points)} nodes"
-            )
+        if disp.shape[0] != p.shape[0] or disp.shape[1] != len(X):
+            raise ValueError(f"displacements {disp.shape} do not match {p.shape[0]} grid rows x {len(X)} nodes")
         levels = attrs.get("grid_levels_kpa")
         self.levels = np.unique(p[:, self.c0]) if levels is None else np.asarray(levels, float)
         nl = len(self.levels)
-        self.grid = np.full((nl, nl, len(self.points), 3), np.nan)
+        # every sector solved (a sweep without symmetry copies: unequal gains, a calibrated
+        # model): sector z (chamber z at zero) has its own grid over chambers (z + 1, z + 2)
+        self.per_sector = self.c_zero is not None and bool(np.any(p[:, self.c_zero] > 0.0))
+        self.grids = np.full((self.n if self.per_sector else 1, nl, nl, len(X), 3), np.nan)
         for row in range(p.shape[0]):
-            i = int(np.argmin(np.abs(self.levels - p[row, self.c0])))
-            j = int(np.argmin(np.abs(self.levels - p[row, self.c1])))
-            self.grid[i, j] = disp[row]
-        # node permutation of each sector rotation: node a moves to node perm[k][a]
-        from scipy.spatial import cKDTree
+            for z in np.flatnonzero(p[row] == 0.0) if self.per_sector else [None]:
+                a, b = self._sector_axes(z)
+                i = int(np.argmin(np.abs(self.levels - p[row, a])))
+                j = int(np.argmin(np.abs(self.levels - p[row, b])))
+                self.grids[0 if z is None else z, i, j] = disp[row]
+        self.rotations, self.perms = [np.eye(3)], [np.arange(len(X))]
+        if not self.per_sector:
+            # node permutation of each sector rotation: node a moves to node perm[k][a]
+            from scipy.spatial import cKDTree
 
-        tree = cKDTree(self.points)
-        scale = float(np.ptp(self.points, axis=0).max())
-        self.rotations, self.perms = [], []
-        for k in range(self.n):
-            R = rotation_z(2.0 * math.pi * k / self.n)
-            dist, perm = tree.query(self.points @ R.T)
-            if dist.max() > 1e-6 * scale:
-                raise ValueError(
-                    f"the mesh is not {self.n}-fold symmetric (node {dist.argmax()} off by {dist.max()} mm)"
-                )
-            self.rotations.append(R)
-            self.perms.append(perm)
+            tree = cKDTree(X)
+            scale = float(np.ptp(X, axis=0).max())
+            self.rotations, self.perms = [], []
+            for k in range(self.n):
+                R = rotation_z(2.0 * math.pi * k / self.n)
+                dist, perm = tree.query(X @ R.T)
+                if dist.max() > 1e-6 * scale:
+                    raise ValueError(
+                        f"the mesh is not {self.n}-fold symmetric (node {dist.argmax()} off by {dist.max()} mm)"
+                    )
+                self.rotations.append(R)
+                self.perms.append(perm)
+        # the frame drawn in: x -> R x + t (the calibrated model's registration: the body in the
+        # tracker's frame with the cavity and the readings), else the robot's base frame
+        self.frame_R = np.eye(3) if frame is None else np.asarray(frame[0], float)
+        self.frame_t = np.zeros(3) if frame is None else np.asarray(frame[1], float)
+        self.points = X @ self.frame_R.T + self.frame_t  # reference positions, drawn frame
+        if frame is not None:
+            self.source += ", in the tracker frame (calibrated registration)"
 
-    def _bilinear(self, a: float, b: float) -> np.ndarray:
+    def _sector_axes(self, z) -> tuple[int, int]:
+        """The two grid chambers of sector z (None: the solved sector's c0, c1)."""
+        if z is None:
+            return self.c0, self.c1
+        return (int(z) + 1) % self.n, (int(z) + 2) % self.n
+
+    def _bilinear(self, a: float, b: float, grid: np.ndarray) -> np.ndarray:
         lv = self.levels
         a, b = float(np.clip(a, lv[0], lv[-1])), float(np.clip(b, lv[0], lv[-1]))
         i = int(np.clip(np.searchsorted(lv, a) - 1, 0, len(lv) - 2))
@@ -228,28 +246,33 @@ class SweepBody:
         s = (a - lv[i]) / (lv[i + 1] - lv[i])
         t = (b - lv[j]) / (lv[j + 1] - lv[j])
         corners = [(i, j, (1 - s) * (1 - t)), (i + 1, j, s * (1 - t)), (i, j + 1, (1 - s) * t), (i + 1, j + 1, s * t)]
-        total, acc = 0.0, np.zeros(self.grid.shape[2:])
+        total, acc = 0.0, np.zeros(grid.shape[2:])
         for ci, cj, w in corners:
-            f = self.grid[ci, cj]
+            f = grid[ci, cj]
             if w > 0 and np.all(np.isfinite(f)):  # a failed sample: renormalise over the others
                 acc += w * f
                 total += w
-        return acc / total if total > 0 else np.zeros(self.grid.shape[2:])
+        return acc / total if total > 0 else np.zeros(grid.shape[2:])
 
     def displacement(self, u) -> np.ndarray:
-        """(nodes, 3) interpolated displacement at chamber pressures ``u`` (kPa)."""
+        """(nodes, 3) interpolated displacement at chamber pressures ``u`` (kPa), in the
+        drawn frame."""
         u = np.nan_to_num(np.asarray(u, float))
         r = u - u.min()
+        if self.per_sector:
+            z = int(np.argmin(u))
+            a, b = self._sector_axes(z)
+            return self._bilinear(r[a], r[b], self.grids[z]) @ self.frame_R.T
         if self.c_zero is None:
             k = 0
         else:
             z = int(np.argmin(u))
             k = (z - self.c_zero) % self.n
         s = np.roll(r, -k)  # in the solved sector: chamber c_zero at 0
-        d = self._bilinear(s[self.c0], s[self.c1])
+        d = self._bilinear(s[self.c0], s[self.c1], self.grids[0])
         out = np.empty_like(d)
         out[self.perms[k]] = d @ self.rotations[k].T
-        return out
+        return out @ self.frame_R.T
 
     def deformed(self, u, tip_position=None, tip_axis=None) -> np.ndarray:
         """(nodes, 3) deformed node positions at ``u`` (the pose arguments are unused)."""
@@ -267,8 +290,12 @@ class ArcBody:
 
     source = "constant-curvature arc through the tracker axis (sweep stores no displacements)"
 
-    def __init__(self, length_mm: float, radius_mm: float, rings: int = 24, around: int = 16) -> None:
+    def __init__(self, length_mm: float, radius_mm: float, rings: int = 24, around: int = 16, frame=None) -> None:
         self.length, self.radius, self.rings, self.around = float(length_mm), float(radius_mm), rings, around
+        # the drawn frame x -> R x + t (as SweepBody): the base at t, the tracker's axis
+        # carried back into the base frame to bend the arc
+        self.frame_R = np.eye(3) if frame is None else np.asarray(frame[0], float)
+        self.frame_t = np.zeros(3) if frame is None else np.asarray(frame[1], float)
         i, j = np.meshgrid(np.arange(rings - 1), np.arange(around), indexing="ij")
         a = i * around + j
         b = i * around + (j + 1) % around
@@ -277,7 +304,7 @@ class ArcBody:
     def deformed(self, u, tip_position=None, tip_axis=None) -> np.ndarray:
         """(rings * around, 3) tube points for the tracker's tip axis."""
         axis = np.array([0.0, 0.0, 1.0]) if tip_axis is None else np.nan_to_num(np.asarray(tip_axis, float))
-        axis = axis / (np.linalg.norm(axis) or 1.0)
+        axis = self.frame_R.T @ (axis / (np.linalg.norm(axis) or 1.0))
         theta = math.acos(float(np.clip(axis[2], -1.0, 1.0)))
         phi = math.atan2(axis[1], axis[0])
         s = np.linspace(0.0, self.length, self.rings)
@@ -294,4 +321,4 @@ class ArcBody:
         binormal = np.cross(tangent, normal)
         psi = np.linspace(0.0, 2.0 * np.pi, self.around, endpoint=False)
         ring = np.cos(psi)[None, :, None] * normal[:, None] + np.sin(psi)[None, :, None] * binormal[:, None]
-        return (centre[:, None] + self.radius * ring).reshape(-1, 3)
+        return (centre[:, None] + self.radius * ring).reshape(-1, 3) @ self.frame_R.T + self.frame_t

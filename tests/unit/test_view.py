@@ -96,6 +96,39 @@ def test_sweep_body_interpolates_linear_fields_exactly_on_every_sector(ci_config
     assert len(boundary_quads(mesh.hexes)) < 6 * len(mesh.hexes)
 
 
+def test_sweep_body_of_a_sweep_without_symmetry_copies_and_in_the_tracker_frame(ci_config):
+    """Every sector solved (a calibrated model's sweep): each sector's rows fill its own grid,
+    so fields that are *not* rotation copies of each other (here three unrelated linear
+    fields, d(u) = sum_c u_c g_c) are still interpolated exactly; with a registration the
+    body is drawn at R (X + d) + t."""
+    from softnav.calibrate.rigid import rotation
+
+    mesh, data, _ = _linear_sweep(ci_config.robot)
+    rng = np.random.default_rng(5)
+    g = rng.normal(size=(3, len(mesh.points), 3)) * np.array([0.3, 0.2, 0.1])
+    levels = np.unique(data.samples["pressure_kpa"][:, 0])
+    a, b = np.meshgrid(levels, levels, indexing="ij")
+    blocks = []
+    for z in range(3):  # the three sectors' (a, b) grids: chamber z at 0
+        B = np.zeros((a.size, 3))
+        B[:, (z + 1) % 3], B[:, (z + 2) % 3] = a.ravel(), b.ravel()
+        blocks.append(B)
+    P = np.concatenate(blocks)
+    samples = {"pressure_kpa": P, "rotation_steps": np.zeros(len(P), int)}
+    disp = np.einsum("mc,cnk->mnk", P, g)
+    R, t = rotation(np.radians([2.0, -1.0, 30.0])), np.array([5.0, -3.0, 40.0])
+    body = SweepBody(mesh, samples, disp, {"grid_levels_kpa": levels}, frame=(R, t))
+    assert body.per_sector
+    for _ in range(12):
+        u = rng.uniform(0, 55.0, 3)
+        u[rng.integers(3)] = 0.0
+        want = mesh.points + np.einsum("c,cnk->nk", u, g)
+        np.testing.assert_allclose(body.deformed(u), want @ R.T + t, atol=1e-9 * np.abs(want).max())
+    arc = ArcBody(60.0, 11.0, rings=30, around=12, frame=(R, t))
+    base = ArcBody(60.0, 11.0, rings=30, around=12).deformed(None, None, np.array([0.3, 0.0, 0.954]))
+    np.testing.assert_allclose(arc.deformed(None, None, R @ np.array([0.3, 0.0, 0.954])), base @ R.T + t, atol=1e-9)
+
+
 def test_arc_body_ends_on_the_tracker_axis():
     body = ArcBody(60.0, 11.0, rings=30, around=12)
     theta, phi = 0.5, 1.0
