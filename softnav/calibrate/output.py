@@ -31,7 +31,7 @@ def calibration_json(res: Calibration, data: ProbeSet, probe_path: str = "") -> 
         if name in truth:
             entry["truth"] = float(truth[name])
             entry["error"] = float(q1[k] - truth[name])
-            if truth[name] != 0 and not name.startswith(("rotation", "translation", "coil")):
+            if truth[name] != 0 and not name.startswith(("rotation", "translation", "coil", "offset_", "chamber_")):
                 entry["relative_error"] = float((q1[k] - truth[name]) / truth[name])
         params[name] = entry
     r = L.n_fem

@@ -82,6 +82,42 @@ def test_calibrated_config_round_trip_keeps_plant(ci_config):
     assert again.plant == ci_config.plant
 
 
+def test_chamber_geometry_through_the_layout_and_the_rig_truth(ci_config):
+    """The geometry entries of P are the chambers' absolute dimensions: the nominal layout
+    leaves robot.geometry untouched (bit for bit: no symmetry break), a moved chamber lands
+    in robot.geometry.chambers as the deviation the mesh builder adds, and the rig truth of a
+    fabricated plant names the same absolute values the plant's own robot has."""
+    import json
+
+    from softnav.calibrate.fit import rig_truth
+    from softnav.calibrate.params import GEOM_KEYS, geometry_vector
+    from softnav.plant.deviations import sensor_calibration, truth_record, truth_robot
+
+    cfg = _cfg(ci_config, geometry=("radial", "angle"))
+    L = Layout.from_config(cfg)
+    assert L.apply(cfg, L.P0).robot.geometry == cfg.robot.geometry  # no chambers written
+    x = np.zeros(L.size)
+    x[L.x_names.index("chamber_2_centre_radius_mm")] = 0.12
+    x[L.x_names.index("chamber_angle_contrast_1")] = 0.5
+    new = Config.model_validate(L.apply(cfg, L.P(x)).model_dump(mode="json"))
+    ch = new.robot.geometry.chambers
+    assert ch is not None and np.isclose(ch[1].radial_mm, 0.12) and ch[0].radial_mm == 0.0
+    angles = np.array([c.angle_deg for c in ch])
+    assert np.isclose(angles.sum(), 0.0) and np.abs(angles).max() > 0.1  # a contrast: the mean held
+    assert new.sweep.symmetry_copies is False
+    from tests.conftest import ROOT
+
+    fab = load_config(ROOT / "configs" / "ci_fabricated.yaml")
+    truth = rig_truth(json.dumps(truth_record(fab)))
+    G = geometry_vector(truth_robot(fab).geometry)
+    for k in range(3):
+        for j, key in enumerate(GEOM_KEYS):
+            assert truth[f"chamber_{k + 1}_{key}"] == G[k, j]
+    _, offset = sensor_calibration(fab.plant.deviations, 3)
+    assert [truth[f"offset_{k + 1}_kpa"] for k in range(3)] == offset.tolist()
+    assert np.abs(G - geometry_vector(fab.robot.geometry)).max() > 0.05  # the drawn moulding errors
+
+
 def test_config_rules_for_chamber_gains(tmp_path, ci_config):
     d = ci_config.model_dump(mode="json")
     d["robot"]["chamber_gains"] = [1.0, 1.0]
