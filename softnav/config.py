@@ -362,13 +362,23 @@ class Sweep(_Model):
     #: c 1 + [0, upper]^2 on the swept chambers; the simulated robot's truth sweep solves
     #: such layers (``plant.common_levels``) to cover states with every chamber pressurised
     common_kpa: NonNeg = 0.0
+    #: the controller's model solved on common-mode layers too (every chamber pressurised),
+    #: as the simulated robot's truth sweep is (``plant.common_levels``, the same layers:
+    #: softnav.plant.deviations.common_layers); the open-loop feedforward interpolates
+    #: between them (softnav.control.openloop). None: the two-chamber grids only, and such
+    #: states come from the first-order common-mode rule, measured 1.98 mm RMS (pointing)
+    #: off the ci pipeline's calibrated model at its open-loop commands, 0.58 mm with 5
+    #: levels (docs/calibration.md, "The open-loop floor")
+    common_levels: Annotated[int, Field(ge=2)] | None = None
 
     @model_serializer(mode="wrap")
     def _dump(self, handler):
-        # an unset common pressure stays out of dumps: existing configs keep their hashes
+        # an unset common pressure or layer count stays out of dumps: existing configs keep their hashes
         d = handler(self)
         if not d.get("common_kpa"):
             d.pop("common_kpa", None)
+        if d.get("common_levels") is None:
+            d.pop("common_levels", None)
         return d
 
 
@@ -816,6 +826,11 @@ class Config(_Model):
             )
         if s.levels_kpa is not None and max(s.levels_kpa) > umax:
             raise ValueError(f"sweep.levels_kpa: {max(s.levels_kpa)} kPa is above robot.u_max_kpa = {umax}")
+        if s.common_levels is not None and (s.levels_kpa is not None or s.upper_kpa is not None or s.common_kpa):
+            raise ValueError(
+                f"sweep.common_levels = {s.common_levels}: needs a uniform grid from 0 to u_max "
+                "(no sweep.levels_kpa, upper_kpa or common_kpa)"
+            )
         n = self.robot.geometry.n_chambers
         if len(s.chambers) != 2 or len(set(s.chambers)) != 2 or not all(0 <= c < n for c in s.chambers):
             raise ValueError(f"sweep.chambers = {list(s.chambers)}: need two different chambers in 0..{n - 1}")

@@ -10,20 +10,34 @@ tracker only records what it did. The error is then the model's error (plus the 
 registration, sensor and hysteresis errors): the cleanest measure of model fidelity
 (issue 13, the paper's "FEM in a feedforward control").
 
-The model's forward map from the lookup table (its samples and stored FEM sensitivities):
-``x(u) = sum_i w_i (x_i + J_i (u - u_i))`` over the ``k`` samples nearest to
-``u - min(u) 1`` (the common-mode rule of the plant, :mod:`softnav.plant.fem_plant`:
-the table's samples lie on two-chamber sectors), inverse-distance weights; the axis the
-same, renormalised. A sample at distance 0 is returned exactly.
+The model's forward map is the simulated robot's own interpolant
+(:class:`softnav.plant.fem_plant.PoseMap`) of the lookup table's samples and FEM
+sensitivities: per sector a cubic RBF, and across the common mode (every chamber
+pressurised) the cubic Hermite between the sweep's common-mode layers
+(``sweep.common_levels``), or the first-order rule ``x(r) + min(u) dx/dm(r)`` of a table
+without layers. The first version blended first-order Taylor steps from the 4 nearest
+samples of ``u - min(u)``, i.e. the first-order rule on the two-chamber grids. Measured
+on the ci pipeline's calibrated model at the commands of its open-loop run (direct FEM
+solves of that model, pointing on the cavity): that map was 1.98 mm RMS off the model
+it stands for, the RBF of the same grid without layers 2.09 mm, with 5 layers 0.58 mm,
+and the open-loop run with every rig error but the model's switched off went from 1.84
+to 0.72 mm (docs/calibration.md, "The open-loop floor").
+
+Hysteresis (``controller.hysteresis_kpa``, from the calibration's fitted band): the body
+follows the play operator of the chamber pressure (:mod:`softnav.plant.hysteresis`), so
+the command is the model's pressure passed through the play operator's inverse
+(:class:`InversePlay`): past the target by the half band in the direction of motion.
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 
 from softnav.lookup.table import SampleTable
 
-__all__ = ["ModelPose"]
+__all__ = ["ModelPose", "InversePlay"]
 
 
 class ModelPose:
@@ -33,30 +47,55 @@ class ModelPose:
     ----------
     table : SampleTable
         Must hold sensitivities (``dpos_du``, ``daxis_du``).
-    k : int
-        Samples blended.
     """
 
-    def __init__(self, table: SampleTable, k: int = 4) -> None:
+    def __init__(self, table: SampleTable) -> None:
+        from softnav.plant.fem_plant import PoseMap
+
         if not table.has_sensitivities:
             raise ValueError("open-loop tracking needs a table with sensitivities (dpos_du, daxis_du)")
-        self.table, self.k = table, int(min(max(k, 1), table.n_samples))
+        self.table = table
+        self.map = PoseMap(
+            {
+                "pressure_kpa": table.pressure_kpa,
+                "tip_position_mm": table.tip_position_mm,
+                "tip_axis": table.tip_axis,
+                "dpos_du": table.dpos_du,
+                "daxis_du": table.daxis_du,
+            }
+        )
 
     def __call__(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        t = self.table
-        u = np.asarray(u, dtype=float)
-        r = u - u.min() if u.size >= 3 else u
-        dist, idx = t.pressure_tree.query(r, k=self.k)
-        dist, idx = np.atleast_1d(dist), np.atleast_1d(idx)
-        if dist[0] < 1e-12:
-            w = np.zeros(len(idx))
-            w[0] = 1.0
-        else:
-            w = dist**-2.0
-            w /= w.sum()
-        du = u[None, :] - t.pressure_kpa[idx]  # (k, N)
-        dpos, daxis = np.asarray(t.dpos_du)[idx], np.asarray(t.daxis_du)[idx]
-        pos = t.tip_position_mm[idx] + np.einsum("kij,kj->ki", dpos, du)
-        axis = t.tip_axis[idx] + np.einsum("kij,kj->ki", daxis, du)
-        a = w @ axis
-        return w @ pos, a / np.linalg.norm(a)
+        return self.map.tip_pose(np.asarray(u, dtype=float))
+
+
+class InversePlay:
+    """The inverse of the play operator of half-band ``r`` (n chambers): the pressure ``p``
+    whose play output is the wanted effective pressure ``q``.
+
+    The play operator (:func:`softnav.plant.hysteresis.play`) moves its output only while
+    the input pushes it, staying ``r`` behind: rising, ``q = p - r``; falling, ``q = p + r``.
+    So ``p = q + r s`` with ``s`` the sign of the last motion of ``q`` (per chamber, kept
+    while ``q`` holds; it starts at +1, the first motion from a vented body being up): at a
+    reversal the command jumps by the full band ``2 r``. ``play(q_prev, inverse(q), r) = q``
+    exactly whenever the play's state is the last ``q`` (the composition test in
+    tests/unit/test_hysteresis_inverse.py). A ``p`` below 0 cannot be commanded: a falling
+    ``q < r`` is left at the pump's 0 (the body then stays at ``min(q_prev, r)``).
+    """
+
+    def __init__(self, n_chambers: int, band_kpa: float) -> None:
+        if not (math.isfinite(band_kpa) and band_kpa >= 0):
+            raise ValueError(f"band_kpa must be finite and >= 0, got {band_kpa}")
+        self.half_band = 0.5 * float(band_kpa)
+        self._q = np.zeros(int(n_chambers))
+        self._s = np.ones(int(n_chambers))
+
+    def __call__(self, q: np.ndarray) -> np.ndarray:
+        """The pressures (n,) kPa to command for the effective pressures ``q`` (n,)."""
+        q = np.asarray(q, dtype=float)
+        if q.shape != self._q.shape:
+            raise ValueError(f"q must have shape {self._q.shape}, got {q.shape}")
+        step = q - self._q
+        self._s = np.where(step > 0, 1.0, np.where(step < 0, -1.0, self._s))
+        self._q = q.copy()
+        return q + self.half_band * self._s

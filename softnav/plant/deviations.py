@@ -127,7 +127,8 @@ def truth_config(cfg: Config) -> Config:
     if cfg.plant.deviations is not None:
         g = rotation(cfg.plant.deviations.mount_tilt_deg).T @ np.asarray(solver.gravity_direction, float)
         solver = solver.model_copy(update={"gravity_direction": tuple(float(x) for x in g)})
-    sweep: dict[str, object] = {"symmetry_copies": False}
+    # the truth's layers are plant.common_levels; the model's sweep.common_levels is not the truth's
+    sweep: dict[str, object] = {"symmetry_copies": False, "common_levels": None}
     if cfg.plant.points_per_axis is not None:
         sweep["points_per_axis"] = cfg.plant.points_per_axis
     return cfg.model_copy(update={"robot": robot, "solver": solver, "sweep": cfg.sweep.model_copy(update=sweep)})
@@ -135,13 +136,22 @@ def truth_config(cfg: Config) -> Config:
 
 def sector_configs(cfg: Config, common_levels: int | None = None) -> list[Config]:
     """One sweep config per sector (chambers k, k+1) of a truth config whose robot is not
-    N-fold symmetric: every sector solved, none copied (N = 2: the one grid).
+    N-fold symmetric: every sector solved, none copied (N = 2: the one grid). A config with
+    ``sweep.symmetry_copies`` (a symmetric model with ``sweep.common_levels``) keeps its one
+    swept sector per layer, the engine's copies filling the others (a common pressure c 1
+    is invariant under the rotations and the mirror).
 
-    With ``common_levels`` L (``plant.common_levels``, N >= 3) every sector is also solved
-    on the layers c_j 1 + [0, u_max - c_j]^2, c_j = u_max j / (L - 1) for j = 1 .. L - 2,
-    each with about the grid spacing of the first layer (:func:`common_layers`)."""
+    With ``common_levels`` L (``plant.common_levels`` or ``sweep.common_levels``, N >= 3)
+    every sector is also solved on the layers c_j 1 + [0, u_max - c_j]^2, c_j = u_max j /
+    (L - 1) for j = 1 .. L - 2, each with about the grid spacing of the first layer
+    (:func:`common_layers`)."""
     n = cfg.robot.geometry.n_chambers
-    sectors = [(0, 1)] if n == 2 else [(k, (k + 1) % n) for k in range(n)]
+    if n == 2:
+        sectors = [(0, 1)]
+    elif cfg.sweep.symmetry_copies:
+        sectors = [tuple(cfg.sweep.chambers)]
+    else:
+        sectors = [(k, (k + 1) % n) for k in range(n)]
     layers = [{}] if common_levels is None or n < 3 else common_layers(cfg, common_levels)
     return [
         cfg.model_copy(update={"sweep": cfg.sweep.model_copy(update={"chambers": s, **layer})})

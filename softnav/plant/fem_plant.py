@@ -55,7 +55,7 @@ import numpy as np
 
 from .robot import check_vector
 
-__all__ = ["FemPlant", "plant_config", "split_common_mode", "PV_TABLE_POINTS"]
+__all__ = ["FemPlant", "PoseMap", "plant_config", "split_common_mode", "PV_TABLE_POINTS"]
 
 log = logging.getLogger(__name__)
 
@@ -139,15 +139,20 @@ def interp_extrap(x: float, xs: np.ndarray, ys: np.ndarray) -> float:
     return float(np.interp(x, xs, ys))
 
 
-class FemPlant:
-    """Smooth pressure-to-pose map and P-V relation from a truth sweep (see module docstring).
+class PoseMap:
+    """The smooth pressure-to-pose map of a sweep's samples (module docstring, Kinematics):
+    per common-mode layer (the rows grouped by min(u)) and sector a cubic RBF interpolant of
+    the pose and its common-mode derivative; between layers the cubic Hermite in the common
+    mode, a single layer the first-order rule. The simulated robot's kinematics
+    (:class:`FemPlant`) and the feedforward's forward map of the controller's model
+    (:class:`softnav.control.openloop.ModelPose`) are this one interpolant.
 
     Parameters
     ----------
     samples : dict
-        ``SweepData.samples``: ``pressure_kpa`` (M, N), ``tip_position_mm`` (M, 3),
-        ``tip_axis`` (M, 3), ``chamber_volume_mm3`` (M, N), ``converged`` (M,) and
-        optionally ``dpos_du``, ``daxis_du`` (M, 3, N).
+        ``pressure_kpa`` (M, N), ``tip_position_mm`` (M, 3), ``tip_axis`` (M, 3), optionally
+        ``converged`` (M,) and ``dpos_du``, ``daxis_du`` (M, 3, N) (needed with more than
+        one layer).
     kernel : str
         Kernel of ``scipy.interpolate.RBFInterpolator``.
 
@@ -155,9 +160,11 @@ class FemPlant:
     ----------
     n_chambers : int
     upper_kpa : float
-        Largest swept pressure.
+        Largest sampled pressure.
+    ok : (M,) bool
+        The rows used (converged, finite).
     info : dict
-        Sample counts per sector, whether sensitivities were used, P-V coupling.
+        Samples per sector, the layers' common pressures, whether sensitivities were used.
     """
 
     def __init__(self, samples: dict, kernel: str = "cubic") -> None:
@@ -169,11 +176,12 @@ class FemPlant:
         ok &= np.all(np.isfinite(samples["tip_position_mm"]), axis=1)
         ok &= np.all(np.isfinite(samples["tip_axis"]), axis=1)
         self.n_chambers = u.shape[1]
-        self.upper_kpa = float(u[ok].max())
+        self.ok = ok
+        self.upper_kpa = float(u[ok].max()) if ok.any() else 0.0
         if not self.upper_kpa > 0:
-            raise ValueError("the truth sweep has no converged sample with a non-zero pressure")
+            raise ValueError("the sweep has no converged sample with a non-zero pressure")
         outputs, has_sens = _outputs(samples, ok)
-        # the common-mode layers (plant.common_levels): rows grouped by their min(u)
+        # the common-mode layers (plant.common_levels, sweep.common_levels): rows grouped by their min(u)
         low = u.min(axis=1) if self.n_chambers >= 3 else np.zeros(len(u))
         self._layers: list[_Layer] = []
         for c in np.unique(np.round(low[ok], 6)):
@@ -182,25 +190,14 @@ class FemPlant:
             sectors = [self._fit_sector(r, outputs[rows], k, kernel) for k in range(self._n_sectors)]
             self._layers.append(_Layer(float(c), float(r.max()), sectors))
         if len(self._layers) > 1 and not has_sens:
-            raise ValueError("a truth sweep with common-mode layers needs its sensitivities (dpos_du, daxis_du)")
+            raise ValueError("a sweep with common-mode layers needs its sensitivities (dpos_du, daxis_du)")
         self._sectors = self._layers[0].sectors
-        self._pv = [
-            _pv_curve(u[ok], np.asarray(samples["chamber_volume_mm3"], float)[ok], k) for k in range(self.n_chambers)
-        ]
         self.info = {
             "samples_per_sector": [s.n_samples for s in self._sectors],
             "common_layers_kpa": [ly.common_kpa for ly in self._layers],
             "common_mode_sensitivities": has_sens,
-            "pv_coupling": _pv_coupling(u[ok], np.asarray(samples["chamber_volume_mm3"], float)[ok], self._pv),
             "upper_kpa": self.upper_kpa,
         }
-
-    @classmethod
-    def from_file(cls, path: str | Path, **kwargs) -> "FemPlant":
-        """Plant from a sweep.h5 file (``softnav.io.schema.read_sweep``)."""
-        from softnav.io.schema import read_sweep
-
-        return cls(read_sweep(path).samples, **kwargs)
 
     @property
     def _n_sectors(self) -> int:
@@ -222,7 +219,6 @@ class FemPlant:
         interp = RBFInterpolator(ab[first] / self.upper_kpa, outputs[rows][first], kernel=kernel)
         return _Sector(interp, self.upper_kpa, int(first.size))
 
-    # ---- RobotPlant
     def tip_pose(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Tip position (3,) mm and unit axis (3,) for chamber pressures ``p`` (N,) kPa."""
         u = check_vector(p, self.n_chambers, "p")
@@ -267,6 +263,49 @@ class FemPlant:
         curvature = (d0 - dm) / (cs[j] - cs[j - 1])
         return x0 + step * d0 + 0.5 * step * step * curvature
 
+
+class FemPlant:
+    """Smooth pressure-to-pose map (:class:`PoseMap`) and P-V relation from a truth sweep
+    (see module docstring).
+
+    Parameters
+    ----------
+    samples : dict
+        ``SweepData.samples``: ``pressure_kpa`` (M, N), ``tip_position_mm`` (M, 3),
+        ``tip_axis`` (M, 3), ``chamber_volume_mm3`` (M, N), ``converged`` (M,) and
+        optionally ``dpos_du``, ``daxis_du`` (M, 3, N).
+    kernel : str
+        Kernel of ``scipy.interpolate.RBFInterpolator``.
+
+    Attributes
+    ----------
+    n_chambers : int
+    upper_kpa : float
+        Largest swept pressure.
+    info : dict
+        Sample counts per sector, whether sensitivities were used, P-V coupling.
+    """
+
+    def __init__(self, samples: dict, kernel: str = "cubic") -> None:
+        self.pose_map = PoseMap(samples, kernel)
+        self.n_chambers, self.upper_kpa, ok = self.pose_map.n_chambers, self.pose_map.upper_kpa, self.pose_map.ok
+        u = np.asarray(samples["pressure_kpa"], dtype=float)
+        volume = np.asarray(samples["chamber_volume_mm3"], float)
+        self._pv = [_pv_curve(u[ok], volume[ok], k) for k in range(self.n_chambers)]
+        self.info = {**self.pose_map.info, "pv_coupling": _pv_coupling(u[ok], volume[ok], self._pv)}
+
+    @classmethod
+    def from_file(cls, path: str | Path, **kwargs) -> "FemPlant":
+        """Plant from a sweep.h5 file (``softnav.io.schema.read_sweep``)."""
+        from softnav.io.schema import read_sweep
+
+        return cls(read_sweep(path).samples, **kwargs)
+
+    # ---- RobotPlant
+    def tip_pose(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Tip position (3,) mm and unit axis (3,) for chamber pressures ``p`` (N,) kPa."""
+        return self.pose_map.tip_pose(p)
+
     def volume_from_pressure(self, p: np.ndarray) -> np.ndarray:
         """Displaced volumes (N,) mm^3 holding chamber pressures ``p`` (N,) kPa."""
         u = check_vector(p, self.n_chambers, "p")
@@ -288,7 +327,7 @@ def _outputs(samples: dict, ok: np.ndarray) -> tuple[np.ndarray, bool]:
         gp, ga = np.asarray(dpos, float).sum(axis=2), np.asarray(daxis, float).sum(axis=2)
         has = bool(np.all(np.isfinite(gp[ok])) and np.all(np.isfinite(ga[ok])))
     if not has:
-        log.warning("truth sweep has no finite sensitivities: the common mode min(u) is ignored")
+        log.warning("sweep has no finite sensitivities: the common mode min(u) is ignored")
         gp = ga = np.zeros_like(pos)
     return np.hstack([pos, axis, gp, ga]), has
 

@@ -75,11 +75,13 @@ class SweepStage(Stage):
     sections = SWEEP_SECTIONS
 
     def run(self, cfg: Config, inputs: Mapping[str, Path], output: Path, ctx: RunContext) -> SweepSummary:
-        if not cfg.sweep.symmetry_copies and cfg.robot.geometry.n_chambers > 2:
+        layers = cfg.sweep.common_levels if cfg.robot.geometry.n_chambers > 2 else None
+        if (not cfg.sweep.symmetry_copies and cfg.robot.geometry.n_chambers > 2) or layers is not None:
             # no copies (a calibrated model with unequal chamber gains, or by choice): every
             # sector (chambers k, k+1) is solved, as for the fabricated robot's truth sweep,
-            # so that the table still covers the whole workspace
-            return sector_sweep(cfg, output, ctx)
+            # so that the table still covers the whole workspace; with sweep.common_levels
+            # the common-mode layers too (the open-loop feedforward's forward map needs them)
+            return sector_sweep(cfg, output, ctx, layers)
         return sweep(cfg, output, ctx)
 
 

@@ -379,7 +379,7 @@ def _run_on_link(
         if ctx.open_loop:
             from softnav.control.openloop import ModelPose
 
-            feedback = ModelPose(controller.table, controller.params.sensitivity_k)
+            feedback = ModelPose(controller.table)
         clock = {} if fake is None else {"clock": fake, "sleep": fake.sleep}
         loop = ClosedLoop(
             cfg,

@@ -72,7 +72,7 @@ def test_model_pose_reproduces_the_model(files):
     from softnav.geometry.cavity import cavity_from_config
 
     table = load_table(files / "lookup.h5", cavity_from_config(cavity_cfg.cavity))
-    model = ModelPose(table, 4)
+    model = ModelPose(table)
     fine = FemPlant.from_file(files / "truth.h5")  # the same PCC robot, 21 x 21 per sector
     rng = np.random.default_rng(0)
     err = []
