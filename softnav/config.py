@@ -643,13 +643,21 @@ class Probe(_Model):
     ``settle_window_s`` moved less than ``settle_tolerance_mm`` from the window before and
     the measured pressures less than ``settle_tolerance_kpa``, at the earliest
     ``min_hold_s`` after the command; at ``hold_max_s`` it is recorded as not settled.
-    Readings at ``sample_hz``; ``realtime`` false runs the simulated robot on a fast clock."""
+    Readings at ``sample_hz``; ``realtime`` false runs the simulated robot on a fast clock.
+
+    ``hysteresis_dip_kpa``: after each return one chamber (in turn) dips by this much and
+    rises back to the return's pressure (phases "dip", "rise"). The return and the rise are
+    the same pressures with that chamber approached from above and from below, so their
+    pose difference is the play band times the pose's sensitivity to that chamber, free of
+    the model's error (softnav.calibrate.hysteresis); 0: no pairs. The default 3 kPa is
+    6x the simulated robot's 0.5 kPa band, so the dip always crosses it."""
 
     design: Literal["sobol", "lhs"] = "sobol"
     points: Annotated[int, Field(ge=2, le=4096)] = 64
     seed: int = 0
     return_every: Annotated[int, Field(ge=0)] = 4
     return_fraction: Annotated[float, Field(ge=0, lt=1, allow_inf_nan=False)] = 0.5
+    hysteresis_dip_kpa: NonNeg = 3.0
     sample_hz: Positive = 50.0
     settle_window_s: Positive = 0.3
     settle_tolerance_mm: Positive = 0.3
@@ -751,6 +759,22 @@ class Calibrate(_Model):
     max_evaluations: PosInt = 40
     min_points: Annotated[float, Field(ge=1, allow_inf_nan=False)] = 1.0
     settled_only: bool = True
+    #: the body's play band (softnav.calibrate.hysteresis, docs/calibration.md "The open-loop
+    #: floor"): fitted after the model to the probe's sequence of held points, written to
+    #: calibrated.yaml as ``hysteresis_kpa`` (the full band), which the open-loop feedforward
+    #: inverts (softnav.control.openloop.InversePlay); 0: no inversion
+    hysteresis: bool = True
+    hysteresis_kpa: NonNeg = 0.0
+
+    @model_serializer(mode="wrap")
+    def _dump(self, handler):
+        # new keys at their defaults stay out of dumps: existing configs keep their hashes
+        d = handler(self)
+        if d.get("hysteresis") is True:
+            d.pop("hysteresis", None)
+        if not d.get("hysteresis_kpa"):
+            d.pop("hysteresis_kpa", None)
+        return d
 
 
 class Rom(_Model):

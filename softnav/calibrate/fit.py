@@ -27,6 +27,7 @@ import numpy as np
 
 from softnav.calibrate import rigid
 from softnav.calibrate.forward import Forward, Prediction
+from softnav.calibrate.hysteresis import BandFit, fit_band, fit_band_pairs
 from softnav.calibrate.params import DEG, Layout
 from softnav.config import Config
 from softnav.errors import InputError
@@ -41,11 +42,31 @@ FTOL = 1e-6
 __all__ = ["ProbeSet", "probe_set", "split", "Calibration", "calibrate", "rms_mm"]
 
 
+#: probe phases of the hysteresis pairs (softnav.control.probe.dip_and_rise)
+PAIR_PHASES = ("dip", "rise")
+
+
+@dataclass
+class Sequence:
+    """Every held point of probe.h5 in probe order: ``pressure_kpa`` (S, N), ``phase`` (S,),
+    the measured ``position_mm`` and unit ``axis`` (S, 3; NaN where not ``usable``)."""
+
+    pressure_kpa: np.ndarray
+    phase: np.ndarray
+    position_mm: np.ndarray
+    axis: np.ndarray
+    usable: np.ndarray
+
+
 @dataclass
 class ProbeSet:
     """The usable probe points: ``pressure_kpa`` (M, N) measured, ``position_mm`` and
     ``axis`` (M, 3) measured in the tracker frame, ``rows`` (M,) their rows in probe.h5,
-    ``truth`` the injected truth (or None), and the true robot-frame poses (NaN if unknown)."""
+    ``truth`` the injected truth (or None), and the true robot-frame poses (NaN if unknown).
+    ``sequence_kpa`` (S, N): every held point of probe.h5 in probe order (settled or not;
+    the measured pressures, the command where a reading is missing), the sequence the
+    body's hysteresis ran through (:mod:`softnav.calibrate.hysteresis`), and ``sequence``
+    the same points' phases and measured poses (the hysteresis pairs); None: unknown."""
 
     pressure_kpa: np.ndarray
     position_mm: np.ndarray
@@ -53,6 +74,8 @@ class ProbeSet:
     rows: np.ndarray
     truth: dict | None = None
     true_position_mm: np.ndarray | None = None
+    sequence_kpa: np.ndarray | None = None
+    sequence: Sequence | None = None
 
 
 def probe_set(cfg: Config, data, path="probe.h5") -> ProbeSet:
@@ -69,11 +92,17 @@ def probe_set(cfg: Config, data, path="probe.h5") -> ProbeSet:
     pts = data.points
     p, x, ax = (np.asarray(pts[k], float) for k in ("pressure_kpa", "tip_position_mm", "tip_axis"))
     ok = np.all(np.isfinite(p), 1) & np.all(np.isfinite(x), 1) & np.all(np.isfinite(ax), 1)
+    settled = np.asarray(pts["settled"]).astype(bool)
     if cfg.calibrate.settled_only:
-        ok &= np.asarray(pts["settled"]).astype(bool)
+        ok &= settled
+    # the hysteresis pairs' dip and rise points (softnav.control.probe) are for the band
+    # only (softnav.calibrate.hysteresis): the FEM fit solves the design and return points
+    phase = np.asarray(pts["phase"]).astype(str)
+    pair = np.isin(phase, PAIR_PHASES)
+    fit_ok = ok & ~pair
     if np.any(p[ok] < -0.05 * umax) or np.any(p[ok] > 1.05 * umax):
         raise InputError(f"{path}: pressure_kpa outside [0, u_max_kpa = {umax}] (a probe of another robot?)")
-    rows = np.flatnonzero(ok)
+    rows = np.flatnonzero(fit_ok)
     truth = None
     if "truth" in a and a["truth"]:
         try:
@@ -83,6 +112,9 @@ def probe_set(cfg: Config, data, path="probe.h5") -> ProbeSet:
     if truth is None and a.get("true_deviations_json"):
         truth = rig_truth(str(a["true_deviations_json"]), path)
     tp = np.asarray(pts["true_tip_position_mm"], float)[rows]
+    # the rows are the held points in the order they were held (softnav.control.probe)
+    seq = np.clip(np.where(np.isfinite(p), p, np.asarray(pts["command_kpa"], float)), 0.0, None)
+    unit = np.where(ok[:, None], ax / np.where(ok, np.linalg.norm(ax, axis=1), 1.0)[:, None], np.nan)
     return ProbeSet(
         np.clip(p[rows], 0.0, None),
         x[rows],
@@ -90,6 +122,8 @@ def probe_set(cfg: Config, data, path="probe.h5") -> ProbeSet:
         rows,
         truth,
         tp if np.all(np.isfinite(tp)) else None,
+        seq,
+        Sequence(seq, phase, np.where(ok[:, None], x, np.nan), unit, ok),
     )
 
 
@@ -114,6 +148,8 @@ def rig_truth(text: str, path="probe.h5") -> dict | None:
         out.update({f"rotation_{a}_deg": float(v) for a, v in zip("xyz", w)})
         out.update({f"translation_{a}_mm": float(v) for a, v in zip("xyz", tfr["translation_mm"])})
         out["coil_offset_mm"] = float(rec.get("coil_offset_mm", 0.0))
+    if rec.get("hysteresis_kpa") is not None:
+        out["hysteresis_band_kpa"] = float(rec["hysteresis_kpa"])
     m = (rec.get("robot") or {}).get("material")
     if m:
         law = m.get("law", "neo_hooke")
@@ -165,6 +201,9 @@ class Calibration:
     quantities: list = field(default_factory=list)
     cov_q: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
     registered_only: dict = field(default_factory=dict)
+    #: the play band (calibrate.hysteresis), fitted after the model, and the held-out
+    #: position RMS without and with it
+    band: tuple[BandFit, dict] | None = None
 
     def corr(self) -> np.ndarray:
         s = np.sqrt(np.clip(np.diag(self.cov_q), 1e-300, None))
@@ -316,6 +355,7 @@ def calibrate(cfg: Config, data: ProbeSet, progress: Callable[[str], None] | Non
     cov_x = s2 * np.linalg.pinv(J.T @ J) if n else np.zeros((0, 0))
     P = L.P(x)
     after = fwd.evaluate(P, with_shapes=True)
+    band = hysteresis_band(cfg, fwd, data, P, after, fit_idx, hold_idx) if c.hysteresis else None
     names, A = L.quantities()
     D = L.dP_dx(x)
     cov_q = A @ D @ cov_x @ D.T @ A.T if n else np.zeros((len(names), len(names)))
@@ -350,4 +390,71 @@ def calibrate(cfg: Config, data: ProbeSet, progress: Callable[[str], None] | Non
         names,
         cov_q,
         registered,
+        band,
     )
+
+
+def hysteresis_band(cfg: Config, fwd: Forward, data: ProbeSet, P: np.ndarray, after: Prediction, fit_idx, hold_idx):
+    """The play band fitted to the fit points given the calibrated model P
+    (:mod:`softnav.calibrate.hysteresis`), and the held-out position RMS (mm) of the model
+    without and with the fitted band's effective pressures. The pressure sensitivities of
+    the predictions are minus those w.r.t. the chambers' pressure offsets (chamber k is
+    loaded by g_k (p_k - b_k)), from one more set of warm-started solves. None without the
+    probe's sequence."""
+    from softnav.calibrate.hysteresis import play_offsets
+
+    if data.sequence_kpa is None or not len(fit_idx):
+        return None
+    n = cfg.robot.geometry.n_chambers
+    D = np.zeros((len(P), n))
+    D[6 + n + np.arange(n), np.arange(n)] = 1.0  # the offsets b_k in the physical vector
+    every = np.arange(len(data.pressure_kpa))
+    sens = fwd.evaluate(P, D, every)
+    assert sens.dpos is not None and sens.daxis is not None
+    dpos_dp, dax_dp = -sens.dpos, -sens.daxis
+    sp, sa = cfg.calibrate.position_sigma_mm, cfg.calibrate.axis_sigma_deg * DEG
+    ok = after.converged & sens.converged
+    idx = np.asarray(fit_idx)[ok[fit_idx]]
+    r0 = np.hstack([(after.position_mm[idx] - data.position_mm[idx]) / sp, (after.axis[idx] - data.axis[idx]) / sa])
+    J = np.concatenate([dpos_dp[idx] / sp, dax_dp[idx] / sa], axis=1)
+    pairs = hysteresis_pairs(data, ok, dpos_dp, dax_dp, sp, sa)
+    if pairs is not None:
+        band = fit_band_pairs(*pairs)
+    else:
+        band = fit_band(data.sequence_kpa, r0, J, data.rows[idx])
+    held = np.asarray(hold_idx)[ok[hold_idx]]
+    held_rms: dict[str, float | None] = {"without": None, "with_band": None}
+    held_rms["pairs"] = 0 if pairs is None else len(pairs[0])
+    if len(held):
+        delta, _ = play_offsets(data.sequence_kpa, 0.5 * max(band.band_kpa, 0.0))
+        corrected = after.position_mm[held] + np.einsum("mdn,mn->md", dpos_dp[held], delta[data.rows[held]])
+        held_rms.update(
+            without=rms_mm(after.position_mm[held], data.position_mm[held]),
+            with_band=rms_mm(corrected, data.position_mm[held]),
+        )
+    return band, held_rms
+
+
+def hysteresis_pairs(data: ProbeSet, ok, dpos_dp, dax_dp, sp: float, sa: float):
+    """(diff (K, 6), jk (K, 6)) of the probe's hysteresis pairs (return, dip, rise; see
+    :mod:`softnav.calibrate.hysteresis`), weighted as the fit's residuals, with the
+    calibrated model's pressure sensitivities at the return point; None without pairs.
+    The dipped chamber is the one the dip lowered most."""
+    seq = data.sequence
+    if seq is None:
+        return None
+    where = {int(r): i for i, r in enumerate(data.rows)}  # probe row -> point of the fit set
+    diffs, jks = [], []
+    for s in range(2, len(seq.phase)):
+        if tuple(seq.phase[s - 2 : s + 1]) != ("return", "dip", "rise") or not seq.usable[s - 2 : s + 1].all():
+            continue
+        i = where.get(s - 2)
+        if i is None or not ok[i]:
+            continue
+        p = seq.pressure_kpa
+        k = int(np.argmax(p[s - 2] - p[s - 1]))
+        J = np.vstack([dpos_dp[i] / sp, dax_dp[i] / sa])  # (6, N)
+        dy = np.concatenate([(seq.position_mm[s] - seq.position_mm[s - 2]) / sp, (seq.axis[s] - seq.axis[s - 2]) / sa])
+        diffs.append(dy - J @ (p[s] - p[s - 2]))
+        jks.append(J[:, k])
+    return (np.array(diffs), np.array(jks)) if diffs else None

@@ -34,6 +34,26 @@ def calibration_json(res: Calibration, data: ProbeSet, probe_path: str = "") -> 
             if truth[name] != 0 and not name.startswith(("rotation", "translation", "coil")):
                 entry["relative_error"] = float((q1[k] - truth[name]) / truth[name])
         params[name] = entry
+    hysteresis = None
+    if res.band is not None:
+        band, held = res.band
+        entry = {"initial": 0.0, "value": band.band_kpa, "std": band.std_kpa}
+        if truth.get("hysteresis_band_kpa") is not None:
+            t = float(truth["hysteresis_band_kpa"])
+            entry.update(truth=t, error=band.band_kpa - t)
+            if t != 0:
+                entry["relative_error"] = (band.band_kpa - t) / t
+        params["hysteresis_band_kpa"] = entry
+        hysteresis = {
+            "model": "play operator on each chamber's pressure, full band (softnav.calibrate.hysteresis)",
+            "band_kpa": band.band_kpa,
+            "std_kpa": band.std_kpa,
+            "weighted_residual_rms": {"before": band.cost_before, "after": band.cost_after},
+            "gauss_newton_steps": band.steps,
+            "method": "pairs" if held.get("pairs") else "sequence",
+            "pairs": int(held.get("pairs") or 0),
+            "held_out_rms_mm": {k: _f(held.get(k)) for k in ("without", "with_band")},
+        }
     r = L.n_fem
     Preg = res.P_final[r:]
     reg = {
@@ -62,6 +82,7 @@ def calibration_json(res: Calibration, data: ProbeSet, probe_path: str = "") -> 
         "free": L.x_names,
         "parameters": params,
         "registration": reg,
+        "hysteresis": hysteresis,
         "prediction_rms_mm": {k: _f(v) for k, v in res.rms.items() if not k.endswith("_deg")},
         "prediction_rms_axis_deg": {k.removesuffix("_deg"): _f(v) for k, v in res.rms.items() if k.endswith("_deg")},
         "registration_only_rms_mm": {k: _f(v) for k, v in res.registered_only.items()},
@@ -80,9 +101,14 @@ def _rotation(w):
 def calibrated_config(cfg: Config, res: Calibration, base_dir: Path | None) -> dict:
     """The input config with the fitted values, as a YAML-ready mapping: robot.material,
     robot.wrapping.fibre_modulus_mpa, robot.chamber_gains (and sweep.symmetry_copies: false
-    if they differ) and the calibrate registration. The plant section and everything else
-    are the input's values (files named relative to the config made absolute)."""
+    if they differ), the calibrate registration and the play band calibrate.hysteresis_kpa.
+    The plant section and everything else are the input's values (files named relative to
+    the config made absolute)."""
     new = res.layout.apply(cfg, res.P_final)
+    if res.band is not None:  # the fitted play band, for the open-loop feedforward
+        new = new.model_copy(
+            update={"calibrate": new.calibrate.model_copy(update={"hysteresis_kpa": float(res.band[0].band_kpa)})}
+        )
     d = new.model_dump(mode="json", exclude_defaults=True)
     d["name"] = cfg.name
     d["plant"] = cfg.plant.model_dump(mode="json", exclude_defaults=True)

@@ -239,11 +239,15 @@ class ClosedLoop:
         reset_fault: str | None = None,
         feedback: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]] | None = None,
         sleep: Callable[[float], None] | None = None,
+        precompensate: Callable[[np.ndarray], np.ndarray] | None = None,
     ) -> None:
         self.cfg, self.controller, self.cavity = cfg, controller, cavity
         # open loop (softnav.control.openloop): the controller acts on feedback(u), the
         # model's pose at the command, instead of the tracker's (still read, checked, logged)
         self.feedback = feedback
+        # open loop: the model's pressure -> the pressure sent (the inverse play of the
+        # fitted hysteresis band, softnav.control.openloop.InversePlay); None: sent as is
+        self.precompensate = precompensate
         # a sleep of a fake clock (softnav.plant.direct.FakeClock): the loop then keeps its
         # schedule in fake time whatever track.realtime says (waiting costs nothing)
         self.sleep = sleep if sleep is not None else time.sleep
@@ -391,12 +395,15 @@ class ClosedLoop:
 
     def send(self, u) -> np.ndarray:
         """The host-side safety check (clip to [0, u_max], the previous command for a
-        non-finite one; softnav.control.safety), then the setpoint to the pump."""
+        non-finite one; softnav.control.safety), then the setpoint to the pump; returns what
+        was sent. With ``precompensate`` the model's pressure (kept as ``self.u``) is passed
+        through it and checked again before it is sent."""
         command = safe_command(u, self.u_max, self.u)
-        self.pump.set_pressure(command)
+        sent = command if self.precompensate is None else safe_command(self.precompensate(command), self.u_max, command)
+        self.pump.set_pressure(sent)
         self._last_sent = self.clock()
         self.u = command
-        return command
+        return sent
 
     def _pointing(self, position, axis) -> np.ndarray:
         hits = self.cavity.intersect(position, axis)

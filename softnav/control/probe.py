@@ -10,7 +10,11 @@ After every ``probe.return_every`` design points the sequence steps back towards
 to ``probe.return_fraction`` times the last point (phase ``return``): every chamber is
 then approached from above, where the design points are approached from either side,
 so the returns carry the hysteresis (for a play band h, a return sits up to h lower on
-the pressure-pose curve than the same pressure reached from below).
+the pressure-pose curve than the same pressure reached from below). With
+``probe.hysteresis_dip_kpa`` each return is followed by a dip of one chamber (in turn)
+and a rise back to the return's pressure (phases ``dip``, ``rise``): the return and the
+rise differ only in that chamber's approach direction, a pair that shows the band
+without the model (softnav.calibrate.hysteresis).
 
 Holding a point (:class:`ProbeRun`)
 -----------------------------------
@@ -61,16 +65,35 @@ def probe_design(n_chambers: int, u_max_kpa: float, p: Probe) -> np.ndarray:
 
 
 def probe_sequence(n_chambers: int, u_max_kpa: float, p: Probe) -> tuple[np.ndarray, list[str]]:
-    """The held points in order, (K, N) kPa, and their phases ("design" / "return")."""
+    """The held points in order, (K, N) kPa, and their phases ("design" / "return" /
+    "dip" / "rise"; module docstring)."""
     design = probe_design(n_chambers, u_max_kpa, p)
     points, phases = [], []
+    returns = 0
     for i, x in enumerate(design):
         points.append(x)
         phases.append("design")
         if p.return_every and (i + 1) % p.return_every == 0:
-            points.append(p.return_fraction * x)
+            y = np.clip(p.return_fraction * x, 0.0, u_max_kpa)
+            points.append(y)
             phases.append("return")
+            if p.hysteresis_dip_kpa > 0:
+                points += list(dip_and_rise(y, returns, p.hysteresis_dip_kpa))
+                phases += ["dip", "rise"]
+            returns += 1
     return np.clip(np.array(points), 0.0, u_max_kpa), phases
+
+
+def dip_and_rise(y: np.ndarray, count: int, dip_kpa: float) -> tuple[np.ndarray, np.ndarray]:
+    """The hysteresis pair's two points after the return ``y`` (N,): chamber ``count mod N``
+    (the fullest chamber if that one holds less than ``dip_kpa``) lowered by ``dip_kpa``,
+    then ``y`` again, now reached from below in that chamber only."""
+    k = count % len(y)
+    if y[k] < dip_kpa:
+        k = int(np.argmax(y))
+    d = y.copy()
+    d[k] = max(y[k] - dip_kpa, 0.0)
+    return d, y.copy()
 
 
 @dataclass

@@ -149,7 +149,8 @@ def sector_configs(cfg: Config, common_levels: int | None = None) -> list[Config
     if n == 2:
         sectors = [(0, 1)]
     elif cfg.sweep.symmetry_copies:
-        sectors = [tuple(cfg.sweep.chambers)]
+        c0, c1 = cfg.sweep.chambers
+        sectors = [(int(c0), int(c1))]
     else:
         sectors = [(k, (k + 1) % n) for k in range(n)]
     layers = [{}] if common_levels is None or n < 3 else common_layers(cfg, common_levels)
@@ -278,9 +279,11 @@ def rig_plant(cfg: Config, body: RobotPlant) -> RobotPlant:
 def truth_record(cfg: Config) -> dict:
     """The simulated rig's true deviations (JSON-able), for logs of a simulated run: the
     chambers drawn, mount, registration (tracker from host frame) and the composite
-    tracker-from-robot-base transform a calibration recovers, coil offset, sensor gains."""
+    tracker-from-robot-base transform a calibration recovers, coil offset, sensor gains, and
+    the body's play band ``hysteresis_kpa``."""
     dev = cfg.plant.deviations
     out: dict = {"plant_robot": cfg.plant.robot is not None, "deviations": dev is not None}
+    out["hysteresis_kpa"] = float(cfg.plant.hysteresis_kpa)  # the body's play band (full width)
     if cfg.plant.robot is not None:
         out["robot"] = truth_robot(cfg).model_dump(mode="json")
     if dev is None:

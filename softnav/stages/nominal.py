@@ -60,7 +60,7 @@ class NominalStage(Stage):
     inputs = ("truth",)
 
     #: the union of the sections of the stages it runs
-    sections = tuple(dict.fromkeys(SweepStage.sections + LookupStage.sections + TrackStage.sections))
+    sections = tuple(dict.fromkeys(SweepStage.sections + LookupStage.sections + OpenLoopStage.sections))
 
     def inputs_for(self, cfg: Config) -> tuple[str, ...]:
         """``truth``, and ``truth_rom`` with the reduced-model plant (``plant.model: rom``);

@@ -37,6 +37,8 @@ class OpenLoopStage(TrackStage):
 
     name = "open_loop"
     output = "track_open.h5"
+    #: the fitted play band the feedforward inverts (calibrated.yaml; 0 unless calibrated)
+    sections = (*TrackStage.sections, "calibrate.hysteresis_kpa")
 
     def run(self, cfg: Config, inputs: Mapping[str, Path], output: Path, ctx: RunContext) -> TrackSummary:
         return super().run(open_loop_config(cfg), inputs, output, replace(ctx, open_loop=True))

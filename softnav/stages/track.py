@@ -24,7 +24,7 @@ import time
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -184,7 +184,7 @@ class TrackStage(Stage):
 
     name = "track"
     output = "track.h5"
-    sections = ("robot", "cavity", "controller", "trajectory", "plant", "track")
+    sections: ClassVar[tuple[str, ...]] = ("robot", "cavity", "controller", "trajectory", "plant", "track")
     inputs = ("lookup", "truth")
 
     def inputs_for(self, cfg: Config) -> tuple[str, ...]:
@@ -375,11 +375,13 @@ def _run_on_link(
     with open_link(url) if fake is None else contextlib.nullcontext(robot.server) as link:
         pump = PumpClient(link, tr.retries, tr.timeout_s, u_max_kpa=cfg.robot.u_max_kpa)
         tracker = TrackerClient(link, tr.retries, tr.timeout_s)
-        feedback = None
+        feedback = precompensate = None
         if ctx.open_loop:
-            from softnav.control.openloop import ModelPose
+            from softnav.control.openloop import InversePlay, ModelPose
 
             feedback = ModelPose(controller.table)
+            if cfg.calibrate.hysteresis_kpa > 0:  # the calibrated play band, inverted
+                precompensate = InversePlay(cfg.robot.geometry.n_chambers, cfg.calibrate.hysteresis_kpa)
         clock = {} if fake is None else {"clock": fake, "sleep": fake.sleep}
         loop = ClosedLoop(
             cfg,
@@ -392,6 +394,7 @@ def _run_on_link(
             log_,
             reset_fault=ctx.reset_fault,
             feedback=feedback,
+            precompensate=precompensate,
             **clock,
         )
         try:

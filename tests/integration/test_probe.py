@@ -55,7 +55,7 @@ def test_sobol_and_lhs_designs_stratify_every_axis():
 
 
 def test_returns_step_back_towards_zero():
-    p = Probe(points=8, return_every=2, return_fraction=0.4)
+    p = Probe(points=8, return_every=2, return_fraction=0.4, hysteresis_dip_kpa=0.0)
     x, phases = probe_sequence(3, U_MAX, p)
     assert phases == ["design", "design", "return"] * 4
     for i in range(2, len(x), 3):
@@ -78,12 +78,13 @@ def run_output(tmp_path_factory, truth):
 
 def test_probe_run_records_every_point_within_the_limits(run_output):
     cfg, summary, data = run_output
-    assert summary.status == "completed" and summary.points == 12 and summary.settled == 12
+    # 8 design points, 4 returns, each followed by its hysteresis pair's dip and rise
+    assert summary.status == "completed" and summary.points == 20 and summary.settled == 20
     P, S = data.points, data.stream
     want, phases = probe_sequence(3, U_MAX, cfg.probe)
     assert np.allclose(P["command_kpa"], want) and list(P["phase"]) == phases
     assert S["command_kpa"].min() >= 0 and S["command_kpa"].max() <= U_MAX
-    assert np.all(np.diff(S["time_s"]) > 0) and set(S["point"]) == set(range(12))
+    assert np.all(np.diff(S["time_s"]) > 0) and set(S["point"]) == set(range(20))
     assert data.attrs["status"] == "completed" and data.attrs["simulated"]
     assert np.all(P["settle_s"] >= cfg.probe.min_hold_s) and np.all(P["settle_s"] <= cfg.probe.hold_max_s)
 
@@ -122,6 +123,26 @@ def test_returns_carry_the_hysteresis(run_output, truth):
         lag, _ = rig.tip_pose(P["true_pressure_kpa"][i] + h / 2)
         none, _ = rig.tip_pose(P["true_pressure_kpa"][i])
         assert np.linalg.norm(P["true_tip_position_mm"][i] - lag) < 1e-3 * np.linalg.norm(lag - none)
+
+
+def test_hysteresis_pairs_differ_by_the_band_in_one_chamber(run_output, truth):
+    """The return and the rise after it: the same pressures, the dipped chamber approached
+    from above and from below: the body sits at p_k + h / 2 and p_k - h / 2 (play operator,
+    full band h), every other chamber where the return left it."""
+    cfg, _, data = run_output
+    P = data.points
+    rig = D.RigPlant(FemPlant.from_file(truth), cfg.plant.deviations)
+    h = cfg.plant.hysteresis_kpa
+    rises = [i for i, ph in enumerate(P["phase"]) if ph == "rise"]
+    assert len(rises) == 4 and all(list(P["phase"][i - 2 : i]) == ["return", "dip"] for i in rises)
+    for i in rises:
+        ret, dip = P["command_kpa"][i - 2], P["command_kpa"][i - 1]
+        k = int(np.argmax(ret - dip))
+        q = P["true_pressure_kpa"][i] + h / 2  # the return's chambers, approached from above
+        q[k] -= h
+        want, _ = rig.tip_pose(q)
+        moved = np.linalg.norm(P["true_tip_position_mm"][i] - P["true_tip_position_mm"][i - 2])
+        assert np.linalg.norm(P["true_tip_position_mm"][i] - want) < 1e-3 * moved
 
 
 # ------------------------------------------------------------------ aborts
