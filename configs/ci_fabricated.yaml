@@ -30,6 +30,11 @@ sweep:
   points_per_axis: 5
   # the deformed body of every solved sample (25 x 785 nodes): Fig. 7 and `softnav view` draw the FEM shapes
   store_displacements: true
+  # the model's common-mode layers, as the truth sweep's (plant.common_levels): the ci
+  # figure-eight's open-loop commands reach min(u) = 9.5 kPa, where the two-chamber grids'
+  # first-order rule was 1.98 mm RMS (pointing) off direct FEM solves of the calibrated
+  # model, 0.58 mm with these layers (docs/calibration.md, "The open-loop floor")
+  common_levels: 5
 # The ci robot is shorter (L = 60 mm) and bends only ~35 deg at u_max (the 10 % stiffer
 # plant ~31 deg), so the figure-eight is smaller than the paper's to stay reachable, and
 # one 200-point loop at 50 Hz keeps the track run at a few seconds.

@@ -154,8 +154,9 @@ def sector_configs(cfg: Config, common_levels: int | None = None) -> list[Config
     else:
         sectors = [(k, (k + 1) % n) for k in range(n)]
     layers = [{}] if common_levels is None or n < 3 else common_layers(cfg, common_levels)
+    # each part is a plain grid (its layer's common_kpa and extent), no layers of its own
     return [
-        cfg.model_copy(update={"sweep": cfg.sweep.model_copy(update={"chambers": s, **layer})})
+        cfg.model_copy(update={"sweep": cfg.sweep.model_copy(update={"chambers": s, "common_levels": None, **layer})})
         for layer in layers
         for s in sectors
     ]

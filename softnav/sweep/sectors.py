@@ -71,10 +71,17 @@ def merge_sweeps(parts: list[Path], output: Path, config_sha256: str) -> int:
         )
         for name in schema.SWEEP_FIELDS
     }
-    samples["source_index"] = np.arange(len(keep))
+    # a part with symmetry copies (a symmetric model's layer) keeps its copies' sources
+    # (rows of the merged file) and, like every sweep, displacements for its grid rows only
+    # (rotation_steps 0, the part's first rows: schema.grid_rows)
+    merged = {km: i for i, km in enumerate(keep)}
+    samples["source_index"] = np.array(
+        [merged.get((d_i, int(datas[d_i].samples["source_index"][m])), i) for i, (d_i, m) in enumerate(keep)]
+    )
     disp = None
     if all(d.displacement_mm is not None for d in datas):
-        disp = np.stack([datas[d_i].displacement_mm[m] for d_i, m in keep])
+        grid = [(d_i, m) for d_i, m in keep if datas[d_i].samples["rotation_steps"][m] == 0]
+        disp = np.stack([datas[d_i].displacement_mm[m] for d_i, m in grid])
     attrs = dict(datas[0].attrs)
     for key in ("kind", "schema_version", "softnav_version"):
         attrs.pop(key, None)

@@ -73,6 +73,13 @@ def test_ci_pipeline_reproduces_reference(tmp_path):
     assert reg["rotation_error_deg"] < 1.5
     for key in ("error_rms_mm", "true_error_rms_mm"):
         assert runs["open_loop_calibrated"][key] < runs["open_loop_nominal"][key] / 2.5
+    # the play band fitted from the probe's hysteresis pairs against the rig's 0.5 kPa
+    # (measured 0.446 +- 0.030), and the feedforward that inverts it on the layered model:
+    # the open loop's measured error at the tracker-noise floor the closed loop sits on
+    # (measured 1.26 against the closed loop's 1.27 mm; 2.16 mm before, docs/calibration.md)
+    band = cal["parameters"]["hysteresis_band_kpa"]
+    assert band["truth"] == 0.5 and abs(band["value"] - band["truth"]) < 0.15 and band["value"] > 5 * band["std"]
+    assert runs["open_loop_calibrated"]["error_rms_mm"] < 1.3 * runs["closed_loop_calibrated"]["error_rms_mm"]
     for fig in ("fig6_angles", "fig7_shapes", "fig8_trajectory", "fig9_error", "fig_models"):
         assert (tmp_path / "report" / f"{fig}.png").stat().st_size > 10_000
         assert (tmp_path / "report" / f"{fig}.pdf").read_bytes()[:4] == b"%PDF"
