@@ -358,3 +358,26 @@ def test_sector_sweeps_merge_into_one_plant(tmp_path):
     assert a.info["samples_per_sector"] == [25, 25, 25]
     for p in ([30.0, 5.0, 0.0], [0.0, 40.0, 12.0], [7.0, 0.0, 50.0], [10.0, 20.0, 30.0]):
         assert np.allclose(a.tip_pose(np.array(p))[0], b.tip_pose(np.array(p))[0], atol=1e-9)
+
+
+def test_the_models_common_mode_layers_are_the_truths_and_leave_its_key():
+    """sweep.common_levels (the controller's model, configs/ci_fabricated.yaml) solves the
+    truth's layers: one sector per layer for a symmetric model (the copies fill the others),
+    every sector for one that is not; each part a plain grid; the truth sweep's key, which
+    hashes the sweep section of its own config, does not move with the model's layers."""
+    from softnav.stages import TRUTH
+
+    cfg = load_config(ROOT / "configs" / "ci_fabricated.yaml")
+    assert cfg.sweep.common_levels == 5 and cfg.sweep.symmetry_copies
+    without = cfg.model_copy(update={"sweep": cfg.sweep.model_copy(update={"common_levels": None})})
+    assert TRUTH.key_sections(cfg) == TRUTH.key_sections(without)
+    parts = D.sector_configs(cfg, cfg.sweep.common_levels)
+    assert [p.sweep.common_kpa for p in parts] == [0.0, 13.75, 27.5, 41.25]
+    assert all(p.sweep.chambers == (0, 1) and p.sweep.common_levels is None for p in parts)
+    assert [p.sweep.points_per_axis for p in parts] == [5, 4, 3, 3]
+    unequal = cfg.model_copy(update={"sweep": cfg.sweep.model_copy(update={"symmetry_copies": False})})
+    assert len(D.sector_configs(unequal, 5)) == 12
+    data = cfg.model_dump()
+    data["sweep"]["levels_kpa"] = [0.0, 20.0, 55.0]
+    with pytest.raises(ValueError, match="common_levels"):
+        Config.model_validate(data)
