@@ -106,6 +106,10 @@ def test_calibration_recovers_known_deviations(ci_config, synthetic_probe, tmp_p
     assert rms["held_out_before"] > 3.0 and rms["held_out_after"] < 0.1
     assert res["registration_only_rms_mm"]["held_out"] > 3 * rms["held_out_after"]
     assert summary.held_out_points == 6 and summary.fit_points == 18
+    # no hysteresis in the synthetic robot and no pairs in its probe: the sequence fit of the
+    # band (softnav.calibrate.hysteresis) must not invent one
+    band = par["hysteresis_band_kpa"]
+    assert res["hysteresis"]["method"] == "sequence" and band["value"] < 4 * band["std"] + 0.02
     # calibrated.yaml: a valid config, same plant, fitted values in
     cal = load_config(out / "calibrated.yaml")
     assert section_hashes(cal, ["plant"]) == section_hashes(ci_config, ["plant"])
