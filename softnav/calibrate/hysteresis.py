@@ -33,12 +33,18 @@ calibrated model's predictions ``y(p_i)`` and their pressure sensitivities ``dy/
 (tracker frame, from the same FEM solves), the residuals of the fit points are
 ``y(p_i) + dy/dp (q_i(h) - p_i) - measured_i``, weighted as the main fit's. ``q - p`` is
 piecewise linear in h (:func:`play_offsets` gives it and its derivative), so
-Gauss-Newton on the one scalar converges in a few steps. Fitting h after the FEM
-parameters and not jointly with them: the FEM solves are made at the measured pressures,
-and the band's effect (a shift of +-h along ``dy/dp`` whose sign follows the approach
-direction) is nearly orthogonal to the material and gain parameters' (which do not
-change sign with the direction); the std is ``s^2 / (J^T J)`` with ``s^2`` the residual
-variance, as for the other parameters.
+Gauss-Newton on the one scalar converges in a few steps; the std is ``s^2 / (J^T J)``
+with ``s^2`` the residual variance, as for the other parameters.
+
+Both fits come after the FEM parameters' fit, which solves the model at the measured
+pressures (one set of solves per evaluation; a band in that fit would move every
+point's pressures with it). The price, measured on the paper probe: the model absorbs
+part of the hysteresis into its parameters (its held-out prediction with the fitted
+band's effective pressures applied afterwards is worse, 1.46 -> 1.58 mm, where the
+robot's own map goes 0.88 -> 0.13 mm). The pairs' band does not depend on that fit; the
+open loop with its inversion improves all the same (paper 2.55 -> 1.68 mm,
+docs/calibration.md). Fitting the model at the pairs' effective pressures instead is on
+branch ``ff-joint-band``, not measured on paper.
 """
 
 from __future__ import annotations
