@@ -23,7 +23,7 @@ it stands for, the RBF of the same grid without layers 2.09 mm, with 5 layers 0.
 and the open-loop run with every rig error but the model's switched off went from 1.84
 to 0.72 mm (docs/calibration.md, "The open-loop floor").
 
-Hysteresis (``controller.hysteresis_kpa``, from the calibration's fitted band): the body
+Hysteresis (``calibrate.hysteresis_kpa``, the calibration's fitted band): the body
 follows the play operator of the chamber pressure (:mod:`softnav.plant.hysteresis`), so
 the command is the model's pressure passed through the play operator's inverse
 (:class:`InversePlay`): past the target by the half band in the direction of motion.
