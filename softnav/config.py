@@ -362,13 +362,23 @@ class Sweep(_Model):
     #: c 1 + [0, upper]^2 on the swept chambers; the simulated robot's truth sweep solves
     #: such layers (``plant.common_levels``) to cover states with every chamber pressurised
     common_kpa: NonNeg = 0.0
+    #: the controller's model solved on common-mode layers too (every chamber pressurised),
+    #: as the simulated robot's truth sweep is (``plant.common_levels``, the same layers:
+    #: softnav.plant.deviations.common_layers); the open-loop feedforward interpolates
+    #: between them (softnav.control.openloop). None: the two-chamber grids only, and such
+    #: states come from the first-order common-mode rule, measured 1.98 mm RMS (pointing)
+    #: off the ci pipeline's calibrated model at its open-loop commands, 0.58 mm with 5
+    #: levels (docs/calibration.md, "The open-loop floor")
+    common_levels: Annotated[int, Field(ge=2)] | None = None
 
     @model_serializer(mode="wrap")
     def _dump(self, handler):
-        # an unset common pressure stays out of dumps: existing configs keep their hashes
+        # an unset common pressure or layer count stays out of dumps: existing configs keep their hashes
         d = handler(self)
         if not d.get("common_kpa"):
             d.pop("common_kpa", None)
+        if d.get("common_levels") is None:
+            d.pop("common_levels", None)
         return d
 
 
@@ -633,13 +643,21 @@ class Probe(_Model):
     ``settle_window_s`` moved less than ``settle_tolerance_mm`` from the window before and
     the measured pressures less than ``settle_tolerance_kpa``, at the earliest
     ``min_hold_s`` after the command; at ``hold_max_s`` it is recorded as not settled.
-    Readings at ``sample_hz``; ``realtime`` false runs the simulated robot on a fast clock."""
+    Readings at ``sample_hz``; ``realtime`` false runs the simulated robot on a fast clock.
+
+    ``hysteresis_dip_kpa``: after each return one chamber (in turn) dips by this much and
+    rises back to the return's pressure (phases "dip", "rise"). The return and the rise are
+    the same pressures with that chamber approached from above and from below, so their
+    pose difference is the play band times the pose's sensitivity to that chamber, free of
+    the model's error (softnav.calibrate.hysteresis); 0: no pairs. The default 3 kPa is
+    6x the simulated robot's 0.5 kPa band, so the dip always crosses it."""
 
     design: Literal["sobol", "lhs"] = "sobol"
     points: Annotated[int, Field(ge=2, le=4096)] = 64
     seed: int = 0
     return_every: Annotated[int, Field(ge=0)] = 4
     return_fraction: Annotated[float, Field(ge=0, lt=1, allow_inf_nan=False)] = 0.5
+    hysteresis_dip_kpa: NonNeg = 3.0
     sample_hz: Positive = 50.0
     settle_window_s: Positive = 0.3
     settle_tolerance_mm: Positive = 0.3
@@ -747,6 +765,22 @@ class Calibrate(_Model):
     max_evaluations: PosInt = 40
     min_points: Annotated[float, Field(ge=1, allow_inf_nan=False)] = 1.0
     settled_only: bool = True
+    #: the body's play band (softnav.calibrate.hysteresis, docs/calibration.md "The open-loop
+    #: floor"): fitted after the model to the probe's sequence of held points, written to
+    #: calibrated.yaml as ``hysteresis_kpa`` (the full band), which the open-loop feedforward
+    #: inverts (softnav.control.openloop.InversePlay); 0: no inversion
+    hysteresis: bool = True
+    hysteresis_kpa: NonNeg = 0.0
+
+    @model_serializer(mode="wrap")
+    def _dump(self, handler):
+        # new keys at their defaults stay out of dumps: existing configs keep their hashes
+        d = handler(self)
+        if d.get("hysteresis") is True:
+            d.pop("hysteresis", None)
+        if not d.get("hysteresis_kpa"):
+            d.pop("hysteresis_kpa", None)
+        return d
 
     @model_serializer(mode="wrap")
     def _dump(self, handler):
@@ -830,6 +864,11 @@ class Config(_Model):
             )
         if s.levels_kpa is not None and max(s.levels_kpa) > umax:
             raise ValueError(f"sweep.levels_kpa: {max(s.levels_kpa)} kPa is above robot.u_max_kpa = {umax}")
+        if s.common_levels is not None and (s.levels_kpa is not None or s.upper_kpa is not None or s.common_kpa):
+            raise ValueError(
+                f"sweep.common_levels = {s.common_levels}: needs a uniform grid from 0 to u_max "
+                "(no sweep.levels_kpa, upper_kpa or common_kpa)"
+            )
         n = self.robot.geometry.n_chambers
         if len(s.chambers) != 2 or len(set(s.chambers)) != 2 or not all(0 <= c < n for c in s.chambers):
             raise ValueError(f"sweep.chambers = {list(s.chambers)}: need two different chambers in 0..{n - 1}")
