@@ -780,13 +780,7 @@ class Calibrate(_Model):
             d.pop("hysteresis", None)
         if not d.get("hysteresis_kpa"):
             d.pop("hysteresis_kpa", None)
-        return d
-
-    @model_serializer(mode="wrap")
-    def _dump(self, handler):
-        # no geometry freed: the key stays out of dumps, so existing configs keep their hash
-        d = handler(self)
-        if not d.get("geometry"):
+        if not d.get("geometry"):  # no chamber dimension freed
             d.pop("geometry", None)
         return d
 
