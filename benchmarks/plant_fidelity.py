@@ -11,6 +11,13 @@ the two-chamber grids alone (the rows with min(u) = 0: the first-order common-mo
 Both are compared with ``solve_from_rest`` of the plant's robot at the same pressures.
 Prints a row per pressure and, last, one JSON object: max / median tip-position error
 (mm) and max axis error (deg) of each plant, and their ratio.
+
+``--band``: the pressures are drawn where the layered map changes rule instead of
+uniformly: a common mode m between two layers c_j < m < c_j+1 and a residual whose
+largest component lies within one grid cell of layer j+1's upper end (where
+softnav.plant.fem_plant.PoseMap switches from the Hermite between layers to the Taylor
+step; measured on the ci truth sweep, docs/probe.md: the Taylor side is up to 1.0 mm off
+the FEM, and the map jumps by up to 0.38 mm at the switch).
 """
 
 from __future__ import annotations
@@ -34,6 +41,7 @@ def main() -> None:
     ap.add_argument("truth")
     ap.add_argument("--points", type=int, default=12)
     ap.add_argument("--seed", type=int, default=3)
+    ap.add_argument("--band", action="store_true", help="draw the pressures in the layers' switch band")
     a = ap.parse_args()
     cfg = load_config(a.config)
     pc = plant_config(cfg)
@@ -48,8 +56,24 @@ def main() -> None:
     rng = np.random.default_rng(a.seed)
     errs: dict = {k: ([], []) for k in plants}
     print("pressure kPa              min(u)   | layers mm  deg | first-order mm  deg")
+    layers = plants["layers"].pose_map._layers
+    n = cfg.robot.geometry.n_chambers
+    low = np.asarray(samples["pressure_kpa"]).min(axis=1)
+
+    def spacing(c: float) -> float:  # the smallest level spacing of the layer at c
+        lv = np.unique(np.round(np.asarray(samples["pressure_kpa"])[np.abs(low - c) < 1e-6] - c, 6))
+        return float(np.diff(lv)[np.diff(lv) > 1e-3].min())
+
     for _ in range(a.points):
-        p = rng.uniform(0.0, cfg.robot.u_max_kpa, cfg.robot.geometry.n_chambers)
+        p = rng.uniform(0.0, cfg.robot.u_max_kpa, n)
+        if a.band:
+            j = int(rng.integers(0, len(layers) - 1))
+            m = rng.uniform(layers[j].common_kpa, layers[j + 1].common_kpa)
+            up, dl = layers[j + 1].upper_kpa, spacing(layers[j + 1].common_kpa)
+            r = np.zeros(n)
+            r[1:] = rng.uniform(0.0, up + dl, n - 1)
+            r[1 + int(rng.integers(0, n - 1))] = rng.uniform(up - 1.5 * dl, up + dl)
+            p = np.clip(m + np.roll(r, int(rng.integers(0, n))), 0.0, cfg.robot.u_max_kpa)
         r = solve_from_rest(model, p)
         if not r.converged or r.pose is None:
             print(f"{np.round(p, 1)}: FEM did not converge, skipped")
