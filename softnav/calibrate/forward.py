@@ -49,7 +49,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from softnav.calibrate import rigid
-from softnav.calibrate.params import geometry_vector, geometry_with
+from softnav.calibrate.params import fem_size, geometry_start, geometry_vector, geometry_with
 from softnav.config import Config
 from softnav.errors import ConfigError
 from softnav.fem import compiled, solid, solid_ans
@@ -194,7 +194,7 @@ class Forward:
 
     def _shape_models(self, P: np.ndarray, which_geo: np.ndarray) -> list:
         """For each geometry entry j of P in ``which_geo``: the models at theta_j +- h."""
-        gs = 6 + 2 * self.model.mesh.n_chambers
+        gs = geometry_start(self.model.mesh.n_chambers)
         out = []
         for j in which_geo:
             pair = []
@@ -284,7 +284,7 @@ class Forward:
         dU/dx = sum_j dU/dP_j dP_j/dx (the geometry entries of ``which`` by the shape
         derivative, with ``shape_models`` from :meth:`_shape_models`)."""
         m = self.model
-        gs = 6 + 2 * m.mesh.n_chambers
+        gs = geometry_start(m.mesh.n_chambers)
         fem, geo = which[which < gs], which[which >= gs]
         _, K, loads = m.residual(self.p[i] * 1e-3, 1.0)
         dR = residual_derivatives(m, self.p[i], loads, fem) @ dPdx_fem[fem]
@@ -315,7 +315,7 @@ class Forward:
         """Solve the points ``points`` (default all) at the physical vector P; with
         ``dPdx`` (len(P), nx) also the derivatives of the predictions w.r.t. x."""
         n = self.model.mesh.n_chambers
-        gs, nfem = 6 + 2 * n, 6 + 6 * n
+        gs, nfem = geometry_start(n), fem_size(n)
         self._set_geometry(np.asarray(P[gs:nfem], float).reshape(n, 4))
         set_fem_parameters(self.model, P)
         idx = np.arange(len(self.p)) if points is None else np.asarray(points)

@@ -58,6 +58,17 @@ GEOM_KEYS = ("inner_radius_mm", "wall_mm", "centre_radius_mm", "angle_deg")
 GEOM_FREE = {"inner_radius": 0, "wall": 1, "radial": 2, "angle": 3}
 
 
+def geometry_start(n: int) -> int:
+    """Index in P of the first chamber-geometry entry (after the law constants, K, E_f, the
+    N gains and the N offsets)."""
+    return 6 + 2 * n
+
+
+def fem_size(n: int) -> int:
+    """The FEM part of P (geometry included); the registration follows it."""
+    return 6 + 6 * n
+
+
 def geometry_vector(geometry) -> np.ndarray:
     """(N, 4) the absolute chamber geometry (GEOM_KEYS) of a ``robot.geometry``."""
     g, n = geometry, geometry.n_chambers
@@ -169,7 +180,7 @@ class Layout:
             blocks += [(f"gain_contrast_{j + 1}", "contrast", g, B[:, j]) for j in range(n - 1)]
         if c.pressure_offsets:
             blocks += [(f"offset_{k + 1}_kpa", "lin1", [6 + n + k], None) for k in range(n)]
-        g0 = 6 + 2 * n
+        g0 = geometry_start(n)
         for key in c.geometry:
             j = GEOM_FREE[key]
             if j == 3:  # angles: N - 1 contrasts (x in deg)
@@ -178,7 +189,7 @@ class Layout:
                 blocks += [(f"chamber_angle_contrast_{i + 1}", "geocontrast", idx, B[:, i]) for i in range(n - 1)]
             else:
                 blocks += [(f"chamber_{k + 1}_{GEOM_KEYS[j]}", "geo", [g0 + 4 * k + j], None) for k in range(n)]
-        r = 6 + 6 * n
+        r = fem_size(n)
         if c.registration:
             blocks += [(REG_NAMES[i], "deg", [r + i], None) for i in range(3)]
             blocks += [(REG_NAMES[3 + i], "lin1", [r + 3 + i], None) for i in range(3)]
@@ -197,12 +208,12 @@ class Layout:
 
     @property
     def n_fem(self) -> int:
-        return 6 + 6 * self.n
+        return fem_size(self.n)
 
     @property
     def geometry_slice(self) -> slice:
         """The chamber-geometry entries of P ((N, 4) row-major, GEOM_KEYS)."""
-        return slice(6 + 2 * self.n, 6 + 6 * self.n)
+        return slice(geometry_start(self.n), fem_size(self.n))
 
     def P(self, x: np.ndarray) -> np.ndarray:
         """The physical vector at x."""
