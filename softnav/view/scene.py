@@ -194,15 +194,25 @@ class SweepBody:
         disp = np.asarray(displacement, float)
         if disp.shape[0] != p.shape[0] or disp.shape[1] != len(X):
             raise ValueError(f"displacements {disp.shape} do not match {p.shape[0]} grid rows x {len(X)} nodes")
-        levels = attrs.get("grid_levels_kpa")
-        self.levels = np.unique(p[:, self.c0]) if levels is None else np.asarray(levels, float)
-        nl = len(self.levels)
         # every sector solved (a sweep without symmetry copies: unequal gains, a calibrated
         # model): sector z (chamber z at zero) has its own grid over chambers (z + 1, z + 2)
-        self.per_sector = self.c_zero is not None and bool(np.any(p[:, self.c_zero] > 0.0))
+        # (rows with no chamber at zero, the common-mode layers of sweep.common_levels, lie on
+        # no sector plane: the view neglects the common mode, so they are not drawn from)
+        zero = p == 0.0
+        on_plane = zero.any(axis=1) if self.c_zero is not None else np.ones(len(p), bool)
+        self.per_sector = self.c_zero is not None and bool(np.any(on_plane & (p[:, self.c_zero] > 0.0)))
+        levels = attrs.get("grid_levels_kpa")
+        self.levels = np.unique(p[on_plane, self.c0]) if levels is None else np.asarray(levels, float)
+        nl = len(self.levels)
         self.grids = np.full((self.n if self.per_sector else 1, nl, nl, len(X), 3), np.nan)
         for row in range(p.shape[0]):
-            for z in np.flatnonzero(p[row] == 0.0) if self.per_sector else [None]:
+            sectors: list = []
+            if self.per_sector:
+                sectors = list(np.flatnonzero(zero[row]))
+            else:  # the solved sector's rows only (chamber c_zero at 0)
+                if self.c_zero is None or zero[row, self.c_zero]:
+                    sectors = [None]
+            for z in sectors:
                 a, b = self._sector_axes(z)
                 i = int(np.argmin(np.abs(self.levels - p[row, a])))
                 j = int(np.argmin(np.abs(self.levels - p[row, b])))

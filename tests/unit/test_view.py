@@ -94,6 +94,21 @@ def test_sweep_body_interpolates_linear_fields_exactly_on_every_sector(ci_config
     u = np.array([30.0, 12.0, 20.0])
     np.testing.assert_allclose(body.displacement(u), body.displacement(u - 12.0), atol=0)
     assert len(boundary_quads(mesh.hexes)) < 6 * len(mesh.hexes)
+    # a symmetric sweep with a common-mode layer (sweep.common_levels): the layer's rows lie
+    # on no sector plane and are not drawn from, nor do they make it look per-sector
+    levels = np.unique(data.samples["pressure_kpa"][:, 0])
+    a, b = np.meshgrid(levels, levels, indexing="ij")
+    face = np.column_stack([a.ravel(), b.ravel(), np.zeros(a.size)])
+    P = np.concatenate([face, face + 10.0])
+    disp = np.einsum("mc,cnk->mnk", P, fields)
+    disp[len(face) :] = 1e3
+    layered = SweepBody(mesh, {"pressure_kpa": P, "rotation_steps": np.zeros(len(P), int)}, disp, {})
+    assert not layered.per_sector
+    for _ in range(6):
+        u = rng.uniform(0, 55.0, 3)
+        u[rng.integers(3)] = 0.0
+        want = np.einsum("c,cnk->nk", u, fields)
+        np.testing.assert_allclose(layered.displacement(u), want, atol=1e-9 * np.abs(want).max())
 
 
 def test_sweep_body_of_a_sweep_without_symmetry_copies_and_in_the_tracker_frame(ci_config):
@@ -113,9 +128,11 @@ def test_sweep_body_of_a_sweep_without_symmetry_copies_and_in_the_tracker_frame(
         B = np.zeros((a.size, 3))
         B[:, (z + 1) % 3], B[:, (z + 2) % 3] = a.ravel(), b.ravel()
         blocks.append(B)
-    P = np.concatenate(blocks)
+    layer = np.column_stack([a.ravel(), b.ravel(), np.zeros(a.size)]) + 10.0  # a common-mode layer
+    P = np.concatenate(blocks + [layer])
     samples = {"pressure_kpa": P, "rotation_steps": np.zeros(len(P), int)}
     disp = np.einsum("mc,cnk->mnk", P, g)
+    disp[-len(layer) :] = 1e3  # a layer row drawn from would show at once
     R, t = rotation(np.radians([2.0, -1.0, 30.0])), np.array([5.0, -3.0, 40.0])
     body = SweepBody(mesh, samples, disp, {"grid_levels_kpa": levels}, frame=(R, t))
     assert body.per_sector
