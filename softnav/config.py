@@ -801,6 +801,32 @@ class Rom(_Model):
     training_states: Annotated[int, Field(ge=2)] = 150
     validation_points: Annotated[int, Field(ge=0)] = 6
     seed: int = 0
+    #: ``global``: the one POD basis above with ECSW; ``local``: local affine bases on a
+    #: lattice of full FEM states (softnav.rom.local), every element evaluated: measured on
+    #: the paper robot 0.17 mm / 0.12 deg at 20 held-out random pressures (global: 27 mm)
+    kind: Literal["global", "local"] = "global"
+    #: the local lattice's levels per chamber as fractions of u_max, from 0 to 1, graded
+    #: towards 0 where the rings switch between slack and taut (measured: the uniform-ish
+    #: 8 levels 0, .1, .25, ... gave 0.31 mm at 1.1 kPa; these 9 give 0.17 mm)
+    lattice_levels: list[float] = [0.0, 0.04, 0.1, 0.2, 0.35, 0.5, 0.65, 0.8, 1.0]
+
+    @model_validator(mode="after")
+    def _check_levels(self):
+        lv = self.lattice_levels
+        if len(lv) < 2 or lv[0] != 0.0 or lv[-1] != 1.0 or any(b <= a for a, b in zip(lv, lv[1:])):
+            raise ValueError(
+                f"rom.lattice_levels = {lv}: needs increasing fractions of u_max from 0.0 to 1.0 (at least two)"
+            )
+        return self
+
+    @model_serializer(mode="wrap")
+    def _dump(self, handler):
+        # the local kind's keys stay out of dumps of a global model: existing hashes hold
+        d = handler(self)
+        if self.kind == "global":
+            d.pop("kind", None)
+            d.pop("lattice_levels", None)
+        return d
 
 
 class Config(_Model):

@@ -38,10 +38,8 @@ class OnlineRomSensitivities:
     """
 
     def __init__(self, rom, solver) -> None:
-        from softnav.rom.model import ReducedNewton
-
         self.rom, self.solver = rom, solver
-        self._newton = ReducedNewton(rom, solver)
+        self._newton = rom.newton(solver)
         self._last: tuple[np.ndarray, np.ndarray] | None = None
         self._solve_s: list[float] = []
         self._iterations: list[int] = []

@@ -724,6 +724,15 @@ ROM_FIELDS: dict[str, str] = {
     "interior_pressure_kpa": "f8",  # (I, N) the extra interior training solves
 }
 
+#: Datasets of a local reduced model's rom.h5 (attribute ``model_kind`` "local", softnav.rom.local),
+#: besides ROM_FIELDS: the lattice of full FEM states its cells' bases are made from.
+LOCAL_ROM_FIELDS: dict[str, str] = {
+    "lattice_levels_kpa": "f8",  # (L,) levels per chamber
+    "lattice_index": "i8",  # (m, N) the solved nodes (one per rotation orbit with rotation_copies)
+    "lattice_u_mm": "f8",  # (m, ndof) their full FEM displacement
+    "lattice_du_mm_per_kpa": "f8",  # (m, ndof, N) their displacement sensitivities dU/dp
+}
+
 #: File attributes of rom.h5 besides the common stamp (``errors_json``: the training errors).
 ROM_ATTRS = (
     "sweep_sha256",
@@ -761,6 +770,9 @@ def write_rom(path: str | Path, data: RomData) -> None:
         g = f.create_group("rom")
         for name, dtype in ROM_FIELDS.items():
             g.create_dataset(name, data=np.asarray(data.arrays[name], dtype=dtype))
+        if attrs.get("model_kind") == "local":
+            for name, dtype in LOCAL_ROM_FIELDS.items():
+                g.create_dataset(name, data=np.asarray(data.arrays[name], dtype=dtype))
         fg, wg = g.create_group("faces"), g.create_group("face_weights")
         for k, (ids, w) in enumerate(zip(data.faces, data.face_weights)):
             fg.create_dataset(f"chamber_{k}", data=np.asarray(ids, "i8"))
@@ -774,6 +786,8 @@ def read_rom(path: str | Path) -> RomData:
         try:
             g = f["rom"]
             arrays = {name: g[name][()] for name in ROM_FIELDS}
+            if _scalar(f.attrs.get("model_kind", "global")) == "local":
+                arrays.update({name: g[name][()] for name in LOCAL_ROM_FIELDS})
             n = int(f.attrs["n_chambers"])
             faces = [g["faces"][f"chamber_{k}"][()] for k in range(n)]
             weights = [g["face_weights"][f"chamber_{k}"][()] for k in range(n)]

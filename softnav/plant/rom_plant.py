@@ -76,8 +76,6 @@ class RomPlant:
     def __init__(
         self, rom, solver, pv: RobotPlant, tolerance_kpa: float = 0.05, process: tuple[str, str] | None = None
     ) -> None:
-        from softnav.rom.model import ReducedNewton
-
         if not (np.isfinite(tolerance_kpa) and tolerance_kpa >= 0):
             raise ValueError(f"tolerance_kpa must be finite and >= 0, got {tolerance_kpa}")
         self.rom, self.solver, self.pv = rom, solver, pv
@@ -86,7 +84,7 @@ class RomPlant:
         self.blocking = process is None
         #: sha256 of the rom.h5 this plant's model came from (set by its loader; track.h5 records it)
         self.source_sha256 = ""
-        self._newton = ReducedNewton(rom, solver)
+        self._newton = rom.newton(solver)
         self._lock = threading.RLock()
         self._solve_s: list[float] = []
         self._served, self._carried, self._failures = 0, 0, 0
@@ -270,12 +268,11 @@ def _solve(newton, u: np.ndarray):
 def _serve(conn, config_json: str, rom_path: str) -> None:  # pragma: no cover - the spawned process
     """The solver process: solve the newest requested pressures, warm-started, until told to stop."""
     from softnav.config import Config
-    from softnav.rom.model import ReducedNewton
     from softnav.stages.rom import load_rom
 
     cfg = Config.model_validate_json(config_json)
     rom, _, _ = load_rom(cfg, Path(rom_path))
-    newton = ReducedNewton(rom, cfg.solver)
+    newton = rom.newton(cfg.solver)
     _solve(newton, np.zeros(rom.n_chambers))
     conn.send(("ready", None, None, 0.0))
     while True:

@@ -158,6 +158,9 @@ class RomBuild:
     interior_pressure_kpa: np.ndarray
     timing: dict = field(default_factory=dict)
     rotation_copies: bool = True
+    kind: str = "global"
+    #: the local model's lattice (rom.h5's LOCAL_ROM_FIELDS), else empty
+    lattice: dict = field(default_factory=dict)
 
 
 def rotation_copies(cfg: Config, points: np.ndarray):
@@ -221,6 +224,8 @@ def build_rom(cfg: Config, sweep_path: Path, progress=None) -> RomBuild:
 
     rc = cfg.rom
     progress = progress or (lambda label: None)
+    if rc.kind == "local":
+        return build_local_rom(cfg, sweep_path, progress)
     t0 = time.perf_counter()
     P, U = read_snapshots(Path(sweep_path), cfg)
     model = Model.build(build_mesh(cfg.robot), cfg.robot, cfg.solver)
@@ -306,6 +311,63 @@ def build_rom(cfg: Config, sweep_path: Path, progress=None) -> RomBuild:
     return RomBuild(basis, sv, sample, errors, P_val, val_pos, val_ax, P_int, timing, maps is not None)
 
 
+def build_local_rom(cfg: Config, sweep_path: Path, progress) -> RomBuild:
+    """The local model of ``cfg`` (``rom.kind: local``, :mod:`softnav.rom.local`): the
+    lattice of full FEM states, then its validation against full FEM solves at
+    ``rom.validation_points`` random pressures (seeded, held out)."""
+    from softnav.fem.model import Model
+    from softnav.mesh.build import build_mesh
+    from softnav.rom.local import LocalRom, build_lattice, lattice_levels
+
+    rc = cfg.rom
+    t0 = time.perf_counter()
+    P, U = read_snapshots(Path(sweep_path), cfg)
+    model = Model.build(build_mesh(cfg.robot), cfg.robot, cfg.solver)
+    N = model.mesh.n_chambers
+    if U.shape[1:] != model.u.shape:
+        raise InputError(f"{sweep_path}: displacements of shape {U.shape[1:]}, the mesh has {model.u.shape}")
+    maps = rotation_copies(cfg, model.mesh.points)
+    snaps = SnapshotSet(P, U, maps)
+    timing = {"read_s": time.perf_counter() - t0}
+    t = time.perf_counter()
+    lat = build_lattice(model, snaps, lattice_levels(cfg.robot.u_max_kpa, rc.lattice_levels), maps, progress)
+    timing["lattice_s"] = time.perf_counter() - t
+    t = time.perf_counter()
+    rng = np.random.default_rng(rc.seed)
+    P_val = rng.uniform(0.0, cfg.robot.u_max_kpa, size=(rc.validation_points, N))
+    validation = _fem_states(model, snaps, P_val, progress, "validation")
+    timing["fem_s"] = time.perf_counter() - t
+    t = time.perf_counter()
+    val_pos, val_ax = _rom_errors(LocalRom(model, lat), cfg, validation)
+    timing["validation_s"] = time.perf_counter() - t
+    errors = {
+        "lattice_nodes_solved": len(lat.index),
+        "validation_tip_error_max_mm": float(val_pos.max(initial=0.0)),
+        "validation_axis_error_max_deg": float(val_ax.max(initial=0.0)),
+    }
+    timing["total_s"] = time.perf_counter() - t0
+    arrays = {
+        "lattice_levels_kpa": lat.levels_kpa,
+        "lattice_index": lat.index,
+        "lattice_u_mm": lat.u,
+        "lattice_du_mm_per_kpa": lat.du,
+    }
+    return RomBuild(
+        np.zeros((model.ndof, 0)),
+        np.zeros(0),
+        RomSample.full(model),
+        errors,
+        P_val,
+        val_pos,
+        val_ax,
+        np.zeros((0, N)),
+        timing,
+        maps is not None,
+        kind="local",
+        lattice=arrays,
+    )
+
+
 def _tangents(model, basis, Q, P) -> list:
     """LU factors of the unreduced reduced tangent (every element, weight 1) at each
     training state q_s with its pressures."""
@@ -318,12 +380,11 @@ def _tangents(model, basis, Q, P) -> list:
 
 
 def _rom_errors(rom, cfg, states: FemState):
-    """Tip position (mm) and axis (deg) errors of the reduced model, solved from rest."""
-    from softnav.rom.model import ReducedNewton
-
+    """Tip position (mm) and axis (deg) errors of the reduced model, solved from rest
+    (the local model: from its cell's corner state)."""
     pos, ax = [], []
     for p, tip, axis in zip(states.pressure_kpa, states.tip_mm, states.axis):
-        res = ReducedNewton(rom, cfg.solver).solve(p)
+        res = rom.newton(cfg.solver).solve(p)
         if not res.converged:
             pos.append(math.inf)
             ax.append(math.inf)

@@ -137,6 +137,11 @@ class ReducedModel:
         x = self.X_tip + (self.Phi_tip @ q).reshape(-1, 3)
         return _kabsch(self._Xtc, x)
 
+    def newton(self, solver) -> "ReducedNewton":
+        """The warm-started solver of this model (:class:`ReducedNewton`; the local model's
+        is :class:`softnav.rom.local.LocalNewton`)."""
+        return ReducedNewton(self, solver)
+
     def pose(self, q: np.ndarray):
         """The full model's :class:`softnav.fem.solve.TipPose` of the tip at q."""
         R, c = self.tip(q)

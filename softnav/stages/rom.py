@@ -38,8 +38,17 @@ class RomSummary(Summary):
     validation_tip_error_max_mm: float
     validation_axis_error_max_deg: float
     seconds: float
+    kind: str = "global"
+    lattice_nodes: int = 0
 
     def line(self) -> str:
+        if self.kind == "local":
+            return (
+                f"{self.name}: local model on a lattice of {self.lattice_nodes} full FEM states (one per rotation "
+                f"orbit), cell bases of up to {self.basis_size} modes, every element; held-out tip error max "
+                f"{self.validation_tip_error_max_mm:.3f} mm, {self.validation_axis_error_max_deg:.3f} deg "
+                f"({self.seconds:.1f} s) -> {self.output}"
+            )
         return (
             f"{self.name}: {self.basis_size} modes, ECSW sample {self.hexes} cells + {self.trusses} trusses + "
             f"{self.faces} faces; held-out tip error max {self.validation_tip_error_max_mm:.3f} mm, "
@@ -106,8 +115,13 @@ def build_rom_file(cfg: Config, sweep_path: Path, output: Path, ctx: RunContext)
     from softnav.rom.build import build_rom, interior_points, rom_hash
 
     n = cfg.robot.geometry.n_chambers
-    n_int = len(interior_points(cfg.robot.u_max_kpa, cfg.rom.interior_levels, n, orbits=cfg.sweep.symmetry_copies))
-    update, stop = _progress(ctx.progress, n_int + cfg.rom.validation_points + 3 + cfg.robot.geometry.n_chambers)
+    if cfg.rom.kind == "local":  # the lattice's solves, then the validation's
+        from softnav.rom.local import lattice_orbits
+
+        steps = len(lattice_orbits(len(cfg.rom.lattice_levels), n, cfg.sweep.symmetry_copies))
+    else:  # the interior solves, POD, ECSW of 2 + N families, after the validation's
+        steps = len(interior_points(cfg.robot.u_max_kpa, cfg.rom.interior_levels, n, cfg.sweep.symmetry_copies)) + 3 + n
+    update, stop = _progress(ctx.progress, steps + cfg.rom.validation_points)
     try:
         b = build_rom(cfg, sweep_path, progress=update)
     finally:
@@ -123,6 +137,7 @@ def build_rom_file(cfg: Config, sweep_path: Path, output: Path, ctx: RunContext)
         "basis_size": int(b.basis.shape[1]),
         "ecsw_tolerance": float(cfg.rom.ecsw_tolerance),
         "rotation_copies": bool(b.rotation_copies),
+        "model_kind": b.kind,
         "errors_json": json.dumps(dict(b.errors, **{f"timing_{k}": v for k, v in b.timing.items()})),
     }
     arrays = {
@@ -137,18 +152,21 @@ def build_rom_file(cfg: Config, sweep_path: Path, output: Path, ctx: RunContext)
         "validation_tip_error_mm": b.validation_tip_error_mm,
         "validation_axis_error_deg": b.validation_axis_error_deg,
         "interior_pressure_kpa": b.interior_pressure_kpa,
+        **b.lattice,
     }
     schema.write_rom(output, schema.RomData(arrays, list(s.faces), list(s.face_w), attrs))
     return RomSummary(
         output=Path(output),
         name=cfg.name,
-        basis_size=int(b.basis.shape[1]),
+        basis_size=int(b.basis.shape[1]) if b.kind == "global" else 2**n * (n + 1) - 1,
         hexes=len(s.hexes),
         trusses=len(s.trusses),
         faces=int(sum(len(f) for f in s.faces)),
         validation_tip_error_max_mm=float(b.errors["validation_tip_error_max_mm"]),
         validation_axis_error_max_deg=float(b.errors["validation_axis_error_max_deg"]),
         seconds=float(b.timing["total_s"]),
+        kind=b.kind,
+        lattice_nodes=int(b.errors.get("lattice_nodes_solved", 0)),
     )
 
 
@@ -169,6 +187,13 @@ def load_rom(cfg: Config, path: Path):
         )
     model = Model.build(build_mesh(cfg.robot), cfg.robot, cfg.solver)
     a = data.arrays
+    if str(data.attrs.get("model_kind", "global")) == "local":
+        from softnav.rom.basis import rotation_maps
+        from softnav.rom.local import Lattice, LocalRom
+
+        maps = rotation_maps(model.mesh.points, model.mesh.n_chambers) if data.attrs.get("rotation_copies") else None
+        lat = Lattice(a["lattice_levels_kpa"], a["lattice_index"], a["lattice_u_mm"], a["lattice_du_mm_per_kpa"], maps)
+        return LocalRom(model, lat), model, data
     sample = RomSample(a["hexes"], a["hex_weights"], a["trusses"], a["truss_weights"], data.faces, data.face_weights)
     return ReducedModel(model, a["basis"], sample, offset=a["offset_mm"]), model, data
 
@@ -212,12 +237,11 @@ class RomSolveSummary:
 
 def rom_solve(cfg: Config, rom_path: Path, pressure_kpa, full_residual: bool = False) -> RomSolveSummary:
     """Solve the reduced model of ``cfg`` (rom.h5 at ``rom_path``) from rest at ``pressure_kpa``."""
-    from softnav.rom.model import ReducedNewton
     from softnav.stages.solve import check_pressure
 
     p = check_pressure(cfg, pressure_kpa)
     rom, model, _ = load_rom(cfg, Path(rom_path))
-    res = ReducedNewton(rom, cfg.solver).solve(p, with_sensitivity=True)
+    res = rom.newton(cfg.solver).solve(p, with_sensitivity=True)
     fr = frel = None
     if full_residual and res.converged:
         model.set_displacement(rom.displacement(res.q))

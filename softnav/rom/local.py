@@ -1,0 +1,270 @@
+"""Local affine reduced bases on a lattice of full FEM states (``rom.kind: local``).
+
+Why local (measured, docs/rom.md): one global POD basis of the paper robot locks. Its
+Galerkin solution is 12-27 mm off at random pressures although the basis represents
+every snapshot to 0.03 mm, because the near-inextensible Kevlar rings and the nearly
+incompressible cells punish any combination of modes that leaves the curved solution
+manifold. Within a small box of pressure space that manifold is nearly flat, and a basis
+that holds the exact tangent directions dU/dp there does not lock to first order:
+K (dU/dp) = dF/dp, so the Galerkin error's load on the stiff directions is the pressure
+loads' work on the approximation error, which is small.
+
+The lattice: levels l_0 = 0 < ... < l_{L-1} = u_max per chamber (``rom.lattice_levels``,
+fractions of u_max, graded towards 0 where the rings switch between slack and taut), and
+at every node the full FEM state u and its displacement sensitivities dU/dp (one full
+solve per rotation orbit, continued from the nearest solved state; the rotated copies are
+exact, :mod:`softnav.rom.basis`).
+
+A query p lies in one lattice box (cell). Its model: offset u0 the state of the box
+corner nearest p; basis the orthonormalised [h dU/dp at u0, every other corner's state
+minus u0, h dU/dp at every other corner] (h the mean level spacing; 31 vectors for three
+chambers), zero on the clamp; the physics the same :class:`~softnav.rom.model.ReducedModel`
+(every element, weight 1: no hyper-reduction yet) solved by the same reduced Newton.
+Measured on the paper robot (/tmp prototype, then ``softnav rom`` validation): tip error
+max 0.171 mm, axis max 0.124 deg at 20 random held-out pressures; with the uniform-ish
+levels 0, .1, .25, .4, ... 0.31 mm (at a chamber at 1.1 kPa, the rings' band).
+
+The state carried between solves (``RomResult.q`` of this model) is the reconstructed
+displacement u (ndof,), so a query that crosses into another cell starts from the
+previous state projected on the new cell's space (state transfer), and after a reset
+from the new cell's corner state, an exact equilibrium of the full model with gravity
+(no load path from rest is ever needed). At a cell boundary the two cells' Galerkin
+solutions differ by their errors (hundredths of a millimetre where measured): the pose is
+continuous to that.
+"""
+
+from __future__ import annotations
+
+import itertools
+import time
+from collections import OrderedDict
+from dataclasses import dataclass
+
+import numpy as np
+
+from softnav.rom.model import ReducedModel, ReducedNewton, RomResult, RomSample
+
+#: cells whose models are kept built (a cell's model costs ~0.1 s to build)
+CELL_CACHE = 16
+
+
+def lattice_levels(u_max: float, fractions) -> np.ndarray:
+    """(L,) kPa of the lattice's levels per chamber."""
+    return float(u_max) * np.asarray(fractions, float)
+
+
+def lattice_orbits(L: int, N: int, rotations: bool) -> list[tuple[int, ...]]:
+    """The lattice nodes to solve: one per rotation orbit (the lexicographically smallest
+    rotation), ordered by index sum so that each has a solved neighbour to start from."""
+    idx = list(itertools.product(range(L), repeat=N))
+    if rotations:
+        idx = sorted({min(tuple(np.roll(i, k).tolist()) for k in range(N)) for i in idx})
+    return sorted(idx, key=lambda i: (sum(i), i))
+
+
+def rotate_node(ix, u: np.ndarray, du: np.ndarray, maps, k: int):
+    """The lattice node ix rolled by k sectors with its state (ndof,) and sensitivities
+    (ndof, N): chamber c's pressure becomes chamber c + k's."""
+    from softnav.rom.basis import rotate_field
+
+    N = len(ix)
+    key = tuple(np.roll(np.asarray(ix), k).tolist())
+    if k == 0:
+        return key, u, du
+    ur = rotate_field(u.reshape(-1, 3), maps[k], k, N).ravel()
+    dur = np.zeros_like(du)
+    for c in range(N):
+        dur[:, (c + k) % N] = rotate_field(du[:, c].reshape(-1, 3), maps[k], k, N).ravel()
+    return key, ur, dur
+
+
+@dataclass
+class Lattice:
+    """The solved lattice nodes: levels (L,) kPa, index (m, N) int, u (m, ndof) mm,
+    du (m, ndof, N) mm/kPa; ``maps`` the rotation node maps (None: every node solved)."""
+
+    levels_kpa: np.ndarray
+    index: np.ndarray
+    u: np.ndarray
+    du: np.ndarray
+    maps: list | None
+
+    def nodes(self) -> dict:
+        """index tuple -> (u, du) of every lattice node (the rotated copies filled in)."""
+        out: dict = {}
+        N = self.index.shape[1]
+        for ix, u, du in zip(self.index, self.u, self.du):
+            ix = tuple(int(i) for i in ix)
+            for k in range(N if self.maps is not None else 1):
+                key, ur, dur = rotate_node(ix, u, du, self.maps, k)
+                out.setdefault(key, (ur, dur))
+        L = len(self.levels_kpa)
+        if len(out) != L**N:
+            raise ValueError(f"lattice: {len(out)} of {L**N} nodes (a rotation copy is missing)")
+        return out
+
+
+def build_lattice(model, snaps, levels_kpa: np.ndarray, maps, progress=None) -> Lattice:
+    """Full FEM states and sensitivities at the lattice nodes (one per orbit with ``maps``),
+    each continued from the nearest solved node or sweep snapshot (``snaps``)."""
+    from softnav.errors import InputError
+    from softnav.fem.solve import Newton
+
+    progress = progress or (lambda label: None)
+    N = model.mesh.n_chambers
+    todo = lattice_orbits(len(levels_kpa), N, maps is not None)
+    solved_p: list = []
+    solved: list = []  # (u, du) of solved_p rows (rotated copies included)
+    index, U, DU = [], [], []
+    for ix in todo:
+        p = levels_kpa[list(ix)]
+        i = snaps.nearest(p)
+        d_snap = float(np.linalg.norm(snaps.P[i] - p))
+        start_u, start_p, inc = snaps.field(i), snaps.P[i], 4
+        if solved_p:
+            dist = np.linalg.norm(np.asarray(solved_p) - p, axis=1)
+            j = int(np.argmin(dist))
+            if dist[j] < d_snap:
+                start_u, start_p, inc = solved[j][0].reshape(-1, 3), solved_p[j], 2
+        model.set_displacement(start_u)
+        nw = Newton(model)
+        nw.p_kpa, nw.gscale = np.asarray(start_p, float).copy(), 1.0
+        res = nw.solve(p, increments=inc, with_sensitivity=True)
+        if not res.converged:
+            raise InputError(f"rom: the full FEM solve at lattice node {np.round(p, 3).tolist()} kPa did not converge")
+        u, du = model.u.ravel().copy(), nw.dU_dp.copy()
+        index.append(ix)
+        U.append(u)
+        DU.append(du)
+        for k in range(N if maps is not None else 1):
+            key, ur, dur = rotate_node(ix, u, du, maps, k)
+            solved_p.append(levels_kpa[list(key)])
+            solved.append((ur, dur))
+        progress("lattice")
+    return Lattice(np.asarray(levels_kpa, float), np.asarray(index, np.int64), np.asarray(U), np.asarray(DU), maps)
+
+
+class LocalRom:
+    """The local reduced model of a full :class:`softnav.fem.model.Model` on a :class:`Lattice`.
+
+    Same interface as :class:`softnav.rom.model.ReducedModel` where the rest of softnav
+    uses one (``n_chambers``, ``n``, ``displacement(q)``, ``newton(solver)``), with the
+    state q the full displacement (ndof,)."""
+
+    def __init__(self, model, lattice: Lattice):
+        self.model = model
+        self.lattice = lattice
+        self.levels = np.asarray(lattice.levels_kpa, float)
+        self._nodes = lattice.nodes()
+        self.n_chambers = model.mesh.n_chambers
+        self.n = model.ndof
+        self.size_mm = model.size_mm
+        self.h = float(np.mean(np.diff(self.levels)))
+        self._mid = 0.5 * (self.levels[1:] + self.levels[:-1])
+        self._cells: OrderedDict = OrderedDict()
+        self.sample = RomSample.full(model)
+
+    def cell(self, p: np.ndarray) -> tuple[tuple[int, ...], tuple[int, ...]]:
+        """(lower corner, nearest corner) lattice indices of the box holding p (N,) kPa
+        (clamped to the lattice)."""
+        L = len(self.levels)
+        lo = tuple(min(max(int(np.searchsorted(self.levels, x)) - 1, 0), L - 2) for x in p)
+        near = tuple(int(np.searchsorted(self._mid, x)) for x in p)
+        c = tuple(min(max(ci, li), li + 1) for ci, li in zip(near, lo))
+        return lo, c
+
+    def cell_model(self, lo, c):
+        """(ReducedModel, offset u0 (ndof,), basis B (ndof, n)) of a cell (cached)."""
+        key = (lo, c)
+        if key in self._cells:
+            self._cells.move_to_end(key)
+            return self._cells[key]
+        N = self.n_chambers
+        u0, du0 = self._nodes[c]
+        D = [du0[:, k] * self.h for k in range(N)]
+        for d in itertools.product((0, 1), repeat=N):
+            nb = tuple(a + b for a, b in zip(lo, d))
+            if nb == c:
+                continue
+            u, du = self._nodes[nb]
+            D.append(u - u0)
+            D += [du[:, k] * self.h for k in range(N)]
+        A = np.array(D).T
+        A[self.model._fixed] = 0.0
+        Uq, s, _ = np.linalg.svd(A, full_matrices=False)
+        B = np.ascontiguousarray(Uq[:, s > 1e-8 * s[0]])
+        out = (ReducedModel(self.model, B, self.sample, offset=u0), u0, B)
+        self._cells[key] = out
+        if len(self._cells) > CELL_CACHE:
+            self._cells.popitem(last=False)
+        return out
+
+    def corner_state(self, c):
+        """(u (ndof,), du (ndof, N), p (N,) kPa) of lattice node c."""
+        u, du = self._nodes[c]
+        return u, du, self.levels[list(c)]
+
+    def displacement(self, q: np.ndarray) -> np.ndarray:
+        """(n_nodes, 3): the state q is the displacement itself."""
+        return np.asarray(q, float).reshape(-1, 3)
+
+    def newton(self, solver) -> "LocalNewton":
+        return LocalNewton(self, solver)
+
+
+class LocalNewton:
+    """Warm-started solves of a :class:`LocalRom`: the cell of the target pressure, its
+    reduced Newton (:class:`softnav.rom.model.ReducedNewton`, tangent predictor) from the
+    current state projected on the cell's space; from the cell's corner state when there
+    is none (after :meth:`reset`) or the transferred start fails."""
+
+    def __init__(self, rom: LocalRom, solver):
+        self.rom, self.solver = rom, solver
+        self.reset()
+
+    def reset(self) -> None:
+        self.u: np.ndarray | None = None
+        self.dU: np.ndarray | None = None
+        self.p_kpa = np.zeros(self.rom.n_chambers)
+        self._key: tuple | None = None
+        self._inner: ReducedNewton | None = None
+
+    def _start(self, key, from_state: bool) -> ReducedNewton:
+        rm, u0, B = self.rom.cell_model(*key)
+        inner = ReducedNewton(rm, self.solver)
+        if from_state and self.u is not None:
+            u, du, p = self.u, self.dU, self.p_kpa
+        else:
+            u, du, p = self.rom.corner_state(key[1])
+        inner.q = B.T @ (u - u0)
+        inner.p_kpa, inner.gscale = np.asarray(p, float).copy(), 1.0
+        inner._dq_dp = None if du is None else B.T @ du
+        return inner
+
+    def solve(
+        self, p_kpa, with_sensitivity: bool = False, predictor: bool = True, increments: int | None = None
+    ) -> RomResult:
+        t0 = time.perf_counter()
+        p = np.asarray(p_kpa, float)
+        key = self.rom.cell(p)
+        if key == self._key and self._inner is not None:
+            inner = self._inner
+        else:
+            inner = self._start(key, from_state=True)
+        res = inner.solve(p, with_sensitivity, predictor, increments)
+        if not res.converged and self.u is not None:
+            inner = self._start(key, from_state=False)
+            res = inner.solve(p, with_sensitivity, predictor, increments)
+        if res.converged:
+            rm, u0, B = self.rom.cell_model(*key)
+            self.u = u0 + B @ res.q
+            self.dU = B @ res.dq_dp if res.dq_dp is not None else None
+            self.p_kpa, self._key, self._inner = p.copy(), key, inner
+            res.q = self.u.copy()
+            res.dq_dp = self.dU
+        elif self.u is not None:
+            res.q = self.u.copy()
+        else:
+            res.q = np.zeros(self.rom.n)
+        res.seconds = time.perf_counter() - t0
+        return res

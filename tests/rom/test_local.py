@@ -1,0 +1,158 @@
+"""The local reduced model (``rom.kind: local``, softnav.rom.local) on the ci robot at its
+production settings (element, K/mu, fibres, gravity of configs/ci.yaml), against the full
+FEM: at its lattice states, between them at random pressures, along a warm path that
+crosses cells, and its sensitivities against finite differences of its own solves."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+pytestmark = pytest.mark.slow
+
+ROOT = Path(__file__).resolve().parents[2]
+LEVELS = [0.0, 0.1, 0.3, 0.6, 1.0]
+
+
+@pytest.fixture(scope="module")
+def local(tmp_path_factory):
+    """(cfg, rom.h5 path, LocalRom, full Model) of the ci robot on a 5-level lattice."""
+    from softnav.config import Config
+    from softnav.stages.base import RunContext
+    from softnav.stages.rom import build_rom_file, load_rom
+    from softnav.sweep.engine import run_sweep
+
+    folder = tmp_path_factory.mktemp("local_rom")
+    raw = yaml.safe_load((ROOT / "configs" / "ci.yaml").read_text())
+    raw["sweep"] = {"points_per_axis": 3, "store_displacements": True}
+    raw["rom"] = {"kind": "local", "lattice_levels": LEVELS, "validation_points": 0}
+    cfg = Config.model_validate(raw)
+    (folder / "local.yaml").write_text(yaml.safe_dump(raw))
+    sweep = folder / "sweep.h5"
+    run_sweep(cfg, sweep, workers=0)
+    path = folder / "rom.h5"
+    summary = build_rom_file(cfg, sweep, path, RunContext())
+    assert summary.lattice_nodes == 45  # 5^3 nodes, one per rotation orbit: (125 - 5) / 3 + 5
+    rom, model, _ = load_rom(cfg, path)
+    return cfg, path, rom, model
+
+
+def _full(cfg, p):
+    from softnav.fem.model import Model
+    from softnav.fem.solve import solve_from_rest
+    from softnav.mesh.build import build_mesh
+
+    model = Model.build(build_mesh(cfg.robot), cfg.robot, cfg.solver)
+    res = solve_from_rest(model, p)
+    assert res.converged
+    return res.pose
+
+
+def test_local_model_is_exact_at_its_lattice_states(local):
+    from softnav.rom.local import LocalRom
+
+    cfg, _, rom, _ = local
+    assert isinstance(rom, LocalRom)
+    for frac in ([0.3, 0.0, 1.0], [0.6, 0.6, 0.1]):
+        p = cfg.robot.u_max_kpa * np.array(frac)
+        res = rom.newton(cfg.solver).solve(p)
+        ref = _full(cfg, p)
+        assert res.converged
+        assert np.linalg.norm(res.pose.position_mm - ref.position_mm) < 1e-3
+
+
+def test_local_model_matches_the_full_fem_between_lattice_states(local):
+    """Random pressures (not lattice nodes) against full solves from rest. The bound is
+    about 3x the one measured on this 5-level lattice (max 0.018 mm, 0.024 deg over these
+    points; the paper robot's 9-level default: 0.17 mm at 20 points, docs/rom.md); a broken
+    basis, offset or state transfer is millimetres off (the 3-level lattice: 0.6 mm)."""
+    cfg, _, rom, _ = local
+    rng = np.random.default_rng(3)
+    newton = rom.newton(cfg.solver)
+    errs, axes = [], []
+    for p in rng.uniform(0.0, cfg.robot.u_max_kpa, size=(4, 3)):
+        res = newton.solve(p)  # warm from the previous point: a state transfer across cells
+        ref = _full(cfg, p)
+        assert res.converged
+        errs.append(np.linalg.norm(res.pose.position_mm - ref.position_mm))
+        axes.append(np.degrees(np.arccos(min(1.0, float(res.pose.axis @ ref.axis)))))
+    assert max(errs) < 0.05, errs
+    assert max(axes) < 0.05, axes
+
+
+def test_warm_path_across_cells_gives_the_cold_solution(local):
+    """The Galerkin solution in a cell does not depend on where the Newton started: a warm
+    path crossing cell boundaries ends where a solve from the cell's corner state does."""
+    cfg, _, rom, _ = local
+    warm = rom.newton(cfg.solver)
+    um = cfg.robot.u_max_kpa
+    path = np.linspace([0.02 * um, 0.5 * um, 0.2 * um], [0.7 * um, 0.15 * um, 0.45 * um], 9)
+    keys = set()
+    for p in path:
+        res = warm.solve(p)
+        assert res.converged
+        keys.add(rom.cell(p))
+    assert len(keys) >= 3  # it did cross cells
+    cold = rom.newton(cfg.solver).solve(path[-1])
+    assert np.linalg.norm(res.pose.position_mm - cold.pose.position_mm) < 1e-5
+    np.testing.assert_allclose(res.q, cold.q, atol=1e-6)
+
+
+def test_local_sensitivities_match_finite_differences_of_its_solves(local):
+    cfg, _, rom, _ = local
+    p = np.array([21.0, 8.0, 40.0])
+    res = rom.newton(cfg.solver).solve(p, with_sensitivity=True)
+    h = 0.05  # kPa, inside the cell (lattice levels 0, 5.5, 16.5, 33, 55 kPa)
+    for k in range(3):
+        dp = np.zeros(3)
+        dp[k] = h
+        assert rom.cell(p + dp) == rom.cell(p - dp) == rom.cell(p)
+        plus = rom.newton(cfg.solver).solve(p + dp).pose.position_mm
+        minus = rom.newton(cfg.solver).solve(p - dp).pose.position_mm
+        fd = (plus - minus) / (2 * h)
+        np.testing.assert_allclose(res.dpos_du[:, k], fd, rtol=2e-3, atol=1e-4)
+
+
+def test_cli_solve_with_a_local_rom_gives_the_full_solve_keys(local):
+    import json
+
+    from typer.testing import CliRunner
+
+    from softnav.cli import app
+
+    cfg, path, _, _ = local
+    yml = path.parent / "local.yaml"
+    res = CliRunner().invoke(app, ["solve", str(yml), "-p", "12,40,3", "--rom", str(path), "--json", "--full-residual"])
+    assert res.exit_code == 0, res.output
+    got = json.loads(res.output)
+    assert got["model"] == "rom" and got["converged"]
+    ref = _full(cfg, np.array([12.0, 40.0, 3.0]))
+    assert np.linalg.norm(np.subtract(got["tip_position_mm"], ref.position_mm)) < 0.05
+    assert len(got["dpos_du_mm_per_kpa"]) == 3 and got["full_residual"] > 0
+
+
+def test_local_rom_file_is_refused_for_another_lattice(local, tmp_path):
+    from softnav.config import Config
+    from softnav.errors import InputError
+    from softnav.stages.rom import load_rom
+
+    cfg, path, _, _ = local
+    other = Config.model_validate(
+        cfg.model_dump() | {"rom": cfg.rom.model_copy(update={"lattice_levels": [0.0, 0.5, 1.0]}).model_dump()}
+    )
+    with pytest.raises(InputError, match="a reduced model of another config"):
+        load_rom(other, path)
+
+
+@pytest.mark.parametrize("levels", [[0.1, 1.0], [0.0, 0.5, 0.4, 1.0], [0.0, 0.9], [0.0]])
+def test_bad_lattice_levels_name_the_key(levels):
+    from softnav.config import Config
+    from softnav.errors import ConfigError
+
+    raw = yaml.safe_load((ROOT / "configs" / "ci.yaml").read_text())
+    raw["rom"] = {"kind": "local", "lattice_levels": levels}
+    with pytest.raises((ConfigError, ValueError), match="lattice_levels"):
+        Config.model_validate(raw)
