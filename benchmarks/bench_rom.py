@@ -2,6 +2,8 @@
 
     python benchmarks/bench_rom.py [--sweep SWEEP.h5] [--rom ROM.h5] [--points 20] [--steps 400]
 
+* ``--kind``: ``local`` (default; ``rom.kind: local``, the lattice-cell bases of
+  softnav.rom.local) or ``global`` (one POD basis with ECSW).
 * Build: ``softnav rom`` on the sweep (timed; skipped with --rom). Without --sweep, the
   paper sweep with displacement snapshots is made first into benchmarks/.cache/ (about
   3.5 min of both cores idle) and reused by later runs.
@@ -67,17 +69,21 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=400, help="figure-eight steps per loop")
     ap.add_argument("--fem-steps", type=int, default=30, help="of those, solved by the full FEM too")
     ap.add_argument("--seed", type=int, default=12)
+    ap.add_argument(
+        "--kind", choices=["local", "global"], default="local", help="rom.kind: local lattice bases or one POD basis"
+    )
     args = ap.parse_args()
 
     from softnav.fem.solve import Newton
     from softnav.rom.basis import rotation_maps
     from softnav.rom.build import SnapshotSet, fem_solve_near, read_snapshots
-    from softnav.rom.model import ReducedNewton
     from softnav.stages import ROM, SWEEP
     from softnav.stages.base import RunContext
     from softnav.stages.rom import load_rom
 
     cfg = paper_config(args.config)
+    cfg = cfg.model_copy(update={"rom": cfg.rom.model_copy(update={"kind": args.kind})})
+    print(f"rom.kind: {args.kind}")
     print(f"load average at start: {load_avg()}")
     sweep = args.sweep
     if sweep is None:
@@ -87,7 +93,7 @@ def main() -> None:
     build_s = None
     rom_path = args.rom
     if rom_path is None:
-        rom_path = CACHE / f"{cfg.name}_rom.h5"
+        rom_path = CACHE / f"{cfg.name}_{args.kind}_rom.h5"
         CACHE.mkdir(parents=True, exist_ok=True)
         t = time.perf_counter()
         print(ROM.run(cfg, {"sweep": sweep}, rom_path, RunContext(progress=None)).line())
@@ -97,7 +103,7 @@ def main() -> None:
 
     # warm-started figure-eight steps
     path = eight_pressures(cfg, args.steps)
-    rn = ReducedNewton(rom, cfg.solver)
+    rn = rom.newton(cfg.solver)
     rn.solve(path[0], with_sensitivity=True)
     rom_ms, rom_cpu, rom_ms_nosens, rom_it = [], [], [], []
     for p in np.concatenate([path[1:], path[:1]]):
@@ -148,7 +154,7 @@ def main() -> None:
     for p in Ptest:
         f = fem_solve_near(model, snaps, p)
         assert f.converged, f.message
-        r = ReducedNewton(rom, cfg.solver).solve(p)
+        r = rom.newton(cfg.solver).solve(p)
         assert r.converged and r.pose is not None, r.message
         pos_err.append(float(np.linalg.norm(r.pose.position_mm - f.pose.position_mm)))
         ax_err.append(math.degrees(math.acos(float(np.clip(r.pose.axis @ f.pose.axis, -1.0, 1.0)))))
@@ -171,7 +177,8 @@ def main() -> None:
         "axis_error_median_deg": float(np.median(ax_err_a)),
         "rom_newton_iterations_mean": float(np.mean(rom_it)),
         "fem_newton_iterations_mean": float(np.mean(fem_it)),
-        "basis_size": int(a["basis_size"]),
+        "kind": args.kind,
+        "basis_size": int(a["basis_size"]) if args.kind == "global" else 2**3 * 4 - 1,
         "sampled_cells": len(rom.sample.hexes),
         "sampled_trusses": len(rom.sample.trusses),
         "sampled_faces": int(sum(len(f) for f in rom.sample.faces)),

@@ -120,16 +120,23 @@ def build_lattice(model, snaps, levels_kpa: np.ndarray, maps, progress=None) -> 
         p = levels_kpa[list(ix)]
         i = snaps.nearest(p)
         d_snap = float(np.linalg.norm(snaps.P[i] - p))
-        start_u, start_p, inc = snaps.field(i), snaps.P[i], 4
+        start_u, start_p, pred = snaps.field(i), snaps.P[i], None
         if solved_p:
             dist = np.linalg.norm(np.asarray(solved_p) - p, axis=1)
             j = int(np.argmin(dist))
             if dist[j] < d_snap:
-                start_u, start_p, inc = solved[j][0].reshape(-1, 3), solved_p[j], 2
-        model.set_displacement(start_u)
-        nw = Newton(model)
-        nw.p_kpa, nw.gscale = np.asarray(start_p, float).copy(), 1.0
-        res = nw.solve(p, increments=inc, with_sensitivity=True)
+                start_u, start_p, pred = solved[j][0].reshape(-1, 3), solved_p[j], solved[j][1]
+        res = None
+        if pred is not None:  # the sweep's continuation: tangent predictor, one increment
+            model.set_displacement(start_u + (pred @ (p - start_p)).reshape(-1, 3))
+            nw = Newton(model)
+            nw.p_kpa, nw.gscale = p.copy(), 1.0
+            res = nw.solve(p, increments=1, with_sensitivity=True)
+        if res is None or not res.converged:
+            model.set_displacement(start_u)
+            nw = Newton(model)
+            nw.p_kpa, nw.gscale = np.asarray(start_p, float).copy(), 1.0
+            res = nw.solve(p, increments=4, with_sensitivity=True)
         if not res.converged:
             raise InputError(f"rom: the full FEM solve at lattice node {np.round(p, 3).tolist()} kPa did not converge")
         u, du = model.u.ravel().copy(), nw.dU_dp.copy()
