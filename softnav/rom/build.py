@@ -214,7 +214,7 @@ def read_snapshots(sweep_path: Path, cfg: Config):
     return P, U
 
 
-def build_rom(cfg: Config, sweep_path: Path, progress=None) -> RomBuild:
+def build_rom(cfg: Config, sweep_path: Path, progress=None, workers: int = 1) -> RomBuild:
     """The reduced model of ``cfg`` from the snapshots of ``sweep_path`` (see module doc)."""
     from softnav.fem.model import Model
     from softnav.mesh.build import build_mesh
@@ -225,7 +225,7 @@ def build_rom(cfg: Config, sweep_path: Path, progress=None) -> RomBuild:
     rc = cfg.rom
     progress = progress or (lambda label: None)
     if rc.kind == "local":
-        return build_local_rom(cfg, sweep_path, progress)
+        return build_local_rom(cfg, sweep_path, progress, workers)
     t0 = time.perf_counter()
     P, U = read_snapshots(Path(sweep_path), cfg)
     model = Model.build(build_mesh(cfg.robot), cfg.robot, cfg.solver)
@@ -311,10 +311,10 @@ def build_rom(cfg: Config, sweep_path: Path, progress=None) -> RomBuild:
     return RomBuild(basis, sv, sample, errors, P_val, val_pos, val_ax, P_int, timing, maps is not None)
 
 
-def build_local_rom(cfg: Config, sweep_path: Path, progress) -> RomBuild:
+def build_local_rom(cfg: Config, sweep_path: Path, progress, workers: int = 1) -> RomBuild:
     """The local model of ``cfg`` (``rom.kind: local``, :mod:`softnav.rom.local`): the
-    lattice of full FEM states, then its validation against full FEM solves at
-    ``rom.validation_points`` random pressures (seeded, held out)."""
+    lattice of full FEM states (on ``workers`` processes), then its validation against
+    full FEM solves at ``rom.validation_points`` random pressures (seeded, held out)."""
     from softnav.fem.model import Model
     from softnav.mesh.build import build_mesh
     from softnav.rom.local import LocalRom, build_lattice, lattice_levels
@@ -330,7 +330,8 @@ def build_local_rom(cfg: Config, sweep_path: Path, progress) -> RomBuild:
     snaps = SnapshotSet(P, U, maps)
     timing = {"read_s": time.perf_counter() - t0}
     t = time.perf_counter()
-    lat = build_lattice(model, snaps, lattice_levels(cfg.robot.u_max_kpa, rc.lattice_levels), maps, progress)
+    levels = lattice_levels(cfg.robot.u_max_kpa, rc.lattice_levels)
+    lat = build_lattice(model, snaps, levels, maps, progress, cfg=cfg, workers=workers)
     timing["lattice_s"] = time.perf_counter() - t
     t = time.perf_counter()
     rng = np.random.default_rng(rc.seed)

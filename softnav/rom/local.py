@@ -104,51 +104,108 @@ class Lattice:
         return out
 
 
-def build_lattice(model, snaps, levels_kpa: np.ndarray, maps, progress=None) -> Lattice:
-    """Full FEM states and sensitivities at the lattice nodes (one per orbit with ``maps``),
-    each continued from the nearest solved node or sweep snapshot (``snaps``)."""
-    from softnav.errors import InputError
+def _solve_node(model, p, start_u, start_p, pred, snap_u, snap_p):
+    """u (ndof,), dU/dp (ndof, N) of the full FEM at p: from a solved neighbour with the
+    tangent predictor in one increment (the sweep's continuation), else (or when that
+    fails) from (start_u, start_p) in 4 increments; None if that fails too."""
     from softnav.fem.solve import Newton
+
+    res = None
+    if pred is not None:
+        model.set_displacement(start_u + (pred @ (p - start_p)).reshape(-1, 3))
+        nw = Newton(model)
+        nw.p_kpa, nw.gscale = p.copy(), 1.0
+        res = nw.solve(p, increments=1, with_sensitivity=True)
+    if res is None or not res.converged:
+        model.set_displacement(snap_u if pred is None else start_u)
+        nw = Newton(model)
+        nw.p_kpa, nw.gscale = np.asarray(snap_p if pred is None else start_p, float).copy(), 1.0
+        res = nw.solve(p, increments=4, with_sensitivity=True)
+    if not res.converged:
+        return None
+    return model.u.ravel().copy(), nw.dU_dp.copy()
+
+
+_WORKER: dict = {}
+
+
+def _node_task(args):  # pragma: no cover - runs in a worker process
+    cfg_json, rest = args[0], args[1:]
+    if _WORKER.get("cfg") != cfg_json:
+        from softnav.config import Config
+        from softnav.fem.model import Model
+        from softnav.mesh.build import build_mesh
+
+        cfg = Config.model_validate_json(cfg_json)
+        _WORKER.update(cfg=cfg_json, model=Model.build(build_mesh(cfg.robot), cfg.robot, cfg.solver))
+    return _solve_node(_WORKER["model"], *rest)
+
+
+def build_lattice(model, snaps, levels_kpa: np.ndarray, maps, progress=None, cfg=None, workers: int = 1) -> Lattice:
+    """Full FEM states and sensitivities at the lattice nodes (one per orbit with ``maps``).
+
+    In waves of equal index sum: every node of a wave starts from the nearest state solved
+    in the waves before (or the nearest sweep snapshot, if nearer), so the nodes of a wave
+    are independent and run on ``workers`` processes (``cfg`` given; one BLAS thread each),
+    and the lattice is the same whatever the worker count."""
+    from softnav.errors import InputError
 
     progress = progress or (lambda label: None)
     N = model.mesh.n_chambers
     todo = lattice_orbits(len(levels_kpa), N, maps is not None)
     solved_p: list = []
     solved: list = []  # (u, du) of solved_p rows (rotated copies included)
-    index, U, DU = [], [], []
-    for ix in todo:
-        p = levels_kpa[list(ix)]
-        i = snaps.nearest(p)
-        d_snap = float(np.linalg.norm(snaps.P[i] - p))
-        start_u, start_p, pred = snaps.field(i), snaps.P[i], None
-        if solved_p:
-            dist = np.linalg.norm(np.asarray(solved_p) - p, axis=1)
-            j = int(np.argmin(dist))
-            if dist[j] < d_snap:
-                start_u, start_p, pred = solved[j][0].reshape(-1, 3), solved_p[j], solved[j][1]
-        res = None
-        if pred is not None:  # the sweep's continuation: tangent predictor, one increment
-            model.set_displacement(start_u + (pred @ (p - start_p)).reshape(-1, 3))
-            nw = Newton(model)
-            nw.p_kpa, nw.gscale = p.copy(), 1.0
-            res = nw.solve(p, increments=1, with_sensitivity=True)
-        if res is None or not res.converged:
-            model.set_displacement(start_u)
-            nw = Newton(model)
-            nw.p_kpa, nw.gscale = np.asarray(start_p, float).copy(), 1.0
-            res = nw.solve(p, increments=4, with_sensitivity=True)
-        if not res.converged:
-            raise InputError(f"rom: the full FEM solve at lattice node {np.round(p, 3).tolist()} kPa did not converge")
-        u, du = model.u.ravel().copy(), nw.dU_dp.copy()
-        index.append(ix)
-        U.append(u)
-        DU.append(du)
-        for k in range(N if maps is not None else 1):
-            key, ur, dur = rotate_node(ix, u, du, maps, k)
-            solved_p.append(levels_kpa[list(key)])
-            solved.append((ur, dur))
-        progress("lattice")
-    return Lattice(np.asarray(levels_kpa, float), np.asarray(index, np.int64), np.asarray(U), np.asarray(DU), maps)
+    found: dict = {}
+    pool = None
+    if workers > 1 and cfg is not None:
+        import concurrent.futures as cf
+        import multiprocessing as mp
+
+        from softnav.sweep.executors import thread_limits
+
+        with thread_limits(1):
+            pool = cf.ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"))
+    cfg_json = cfg.model_dump_json() if cfg is not None else ""
+    try:
+        for wave in sorted({sum(ix) for ix in todo}):
+            nodes = [ix for ix in todo if sum(ix) == wave]
+            tasks = []
+            for ix in nodes:
+                p = levels_kpa[list(ix)]
+                i = snaps.nearest(p)
+                snap_u, snap_p = snaps.field(i), snaps.P[i]
+                start_u, start_p, pred = snap_u, snap_p, None
+                if solved_p:
+                    dist = np.linalg.norm(np.asarray(solved_p) - p, axis=1)
+                    j = int(np.argmin(dist))
+                    if dist[j] < float(np.linalg.norm(snap_p - p)):
+                        start_u, start_p, pred = solved[j][0].reshape(-1, 3), solved_p[j], solved[j][1]
+                tasks.append((p, start_u, start_p, pred, snap_u, snap_p))
+            if pool is not None:
+                results = list(pool.map(_node_task, [(cfg_json, *t) for t in tasks]))
+            else:
+                results = [_solve_node(model, *t) for t in tasks]
+            for ix, t, r in zip(nodes, tasks, results):
+                if r is None:
+                    at = np.round(t[0], 3).tolist()
+                    raise InputError(f"rom: the full FEM solve at lattice node {at} kPa did not converge")
+                found[ix] = r
+                for k in range(N if maps is not None else 1):
+                    key, ur, dur = rotate_node(ix, r[0], r[1], maps, k)
+                    solved_p.append(levels_kpa[list(key)])
+                    solved.append((ur, dur))
+                progress("lattice")
+    finally:
+        if pool is not None:
+            pool.shutdown(cancel_futures=True)
+    index = list(found)
+    return Lattice(
+        np.asarray(levels_kpa, float),
+        np.asarray(index, np.int64),
+        np.asarray([found[i][0] for i in index]),
+        np.asarray([found[i][1] for i in index]),
+        maps,
+    )
 
 
 class LocalRom:

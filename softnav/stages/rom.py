@@ -123,7 +123,9 @@ def build_rom_file(cfg: Config, sweep_path: Path, output: Path, ctx: RunContext)
         steps = len(interior_points(cfg.robot.u_max_kpa, cfg.rom.interior_levels, n, cfg.sweep.symmetry_copies)) + 3 + n
     update, stop = _progress(ctx.progress, steps + cfg.rom.validation_points)
     try:
-        b = build_rom(cfg, sweep_path, progress=update)
+        from softnav.sweep.executors import cpu_count
+
+        b = build_rom(cfg, sweep_path, progress=update, workers=ctx.workers or cpu_count())
     finally:
         stop()
     s = b.sample
