@@ -791,9 +791,12 @@ class Rom(_Model):
     ``interior_levels`` per axis, all chambers pressurised), ECSW of the solid, fibre and
     pressure forces to the relative tolerance ``ecsw_tolerance`` on ``training_states``
     snapshots, validated at ``validation_points`` random pressures (``seed``). The
-    defaults are the best measured so far on the paper robot (basis 48: 1.5-4.5 mm at the
-    held-out points tried, 24: 3.5-30 mm); they do not meet issue 12's 0.2 mm target
-    (docs/rom.md says why: the linear Galerkin model locks)."""
+    defaults are the best measured so far on the paper robot for that global basis (basis
+    48: 1.5-27 mm at held-out points, 24: 3.5-30 mm; the linear Galerkin model locks,
+    docs/rom.md). ``kind: local`` (softnav.rom.local) is accurate instead (0.171 mm / 0.124
+    deg max at 20 held-out points on the paper robot) but evaluates every element (a warm
+    step 74 ms against the full FEM's 115 ms); ``interior_levels``, ``basis_size``,
+    ``ecsw_tolerance`` and ``training_states`` do not apply to it."""
 
     basis_size: PosInt = 48
     ecsw_tolerance: Annotated[float, Field(gt=0, lt=1, allow_inf_nan=False)] = 1e-3

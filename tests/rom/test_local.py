@@ -156,3 +156,19 @@ def test_bad_lattice_levels_name_the_key(levels):
     raw["rom"] = {"kind": "local", "lattice_levels": levels}
     with pytest.raises((ConfigError, ValueError), match="lattice_levels"):
         Config.model_validate(raw)
+
+
+def test_lattice_is_the_same_on_one_and_two_workers(local):
+    """The waves give every node the same start whatever the worker count."""
+    from softnav.rom.build import SnapshotSet, read_snapshots, rotation_copies
+    from softnav.rom.local import build_lattice, lattice_levels
+
+    cfg, path, _, model = local
+    P, U = read_snapshots(path.parent / "sweep.h5", cfg)
+    maps = rotation_copies(cfg, model.mesh.points)
+    levels = lattice_levels(cfg.robot.u_max_kpa, [0.0, 1.0])
+    one = build_lattice(model, SnapshotSet(P, U, maps), levels, maps, cfg=cfg, workers=1)
+    two = build_lattice(model, SnapshotSet(P, U, maps), levels, maps, cfg=cfg, workers=2)
+    assert one.index.tolist() == two.index.tolist() == [[0, 0, 0], [0, 0, 1], [0, 1, 1], [1, 1, 1]]
+    np.testing.assert_allclose(one.u, two.u, atol=1e-9)
+    np.testing.assert_allclose(one.du, two.du, atol=1e-9)
