@@ -15,10 +15,10 @@ at every node the full FEM state u and its displacement sensitivities dU/dp (one
 solve per rotation orbit, continued from the nearest solved state; the rotated copies are
 exact, :mod:`softnav.rom.basis`).
 
-A query p lies in one lattice box (cell). Its model: offset u0 the state of the box
-corner nearest p; basis the orthonormalised [h dU/dp at u0, every other corner's state
-minus u0, h dU/dp at every other corner] (h the mean level spacing; 31 vectors for three
-chambers), zero on the clamp; the physics the same :class:`~softnav.rom.model.ReducedModel`
+A query p lies in one lattice box (cell). Its model: offset u0 the state of the box's
+lower corner; basis the orthonormalised [every other corner's state minus u0, h dU/dp at
+every corner] (h the mean level spacing; 31 vectors for three chambers), zero on the
+clamp (the same affine space whichever corner is the offset); the physics the same :class:`~softnav.rom.model.ReducedModel`
 (every element, weight 1: no hyper-reduction yet) solved by the same reduced Newton.
 Measured on the paper robot (/tmp prototype, then ``softnav rom`` validation): tip error
 max 0.171 mm, axis max 0.124 deg at 20 random held-out pressures; with the uniform-ish
@@ -27,7 +27,7 @@ levels 0, .1, .25, .4, ... 0.31 mm (at a chamber at 1.1 kPa, the rings' band).
 The state carried between solves (``RomResult.q`` of this model) is the reconstructed
 displacement u (ndof,), so a query that crosses into another cell starts from the
 previous state projected on the new cell's space (state transfer), and after a reset
-from the new cell's corner state, an exact equilibrium of the full model with gravity
+from the state of the box corner nearest p, an exact equilibrium of the full model with gravity
 (no load path from rest is ever needed). At a cell boundary the two cells' Galerkin
 solutions differ by their errors (hundredths of a millimetre where measured): the pose is
 continuous to that.
@@ -237,28 +237,29 @@ class LocalRom:
         c = tuple(min(max(ci, li), li + 1) for ci, li in zip(near, lo))
         return lo, c
 
-    def cell_model(self, lo, c):
-        """(ReducedModel, offset u0 (ndof,), basis B (ndof, n)) of a cell (cached)."""
-        key = (lo, c)
-        if key in self._cells:
-            self._cells.move_to_end(key)
-            return self._cells[key]
+    def cell_model(self, lo):
+        """(ReducedModel, offset u0 (ndof,), basis B (ndof, n)) of the box with lower corner
+        lo (cached). The affine space u_c + span{u_j - u_c, dU_j} of the corners j is the same
+        whichever corner c is the offset, so one model serves the whole box; its offset is
+        the lower corner."""
+        if lo in self._cells:
+            self._cells.move_to_end(lo)
+            return self._cells[lo]
         N = self.n_chambers
-        u0, du0 = self._nodes[c]
-        D = [du0[:, k] * self.h for k in range(N)]
+        u0, _ = self._nodes[lo]
+        D = []
         for d in itertools.product((0, 1), repeat=N):
             nb = tuple(a + b for a, b in zip(lo, d))
-            if nb == c:
-                continue
             u, du = self._nodes[nb]
-            D.append(u - u0)
+            if nb != lo:
+                D.append(u - u0)
             D += [du[:, k] * self.h for k in range(N)]
         A = np.array(D).T
         A[self.model._fixed] = 0.0
         Uq, s, _ = np.linalg.svd(A, full_matrices=False)
         B = np.ascontiguousarray(Uq[:, s > 1e-8 * s[0]])
         out = (ReducedModel(self.model, B, self.sample, offset=u0), u0, B)
-        self._cells[key] = out
+        self._cells[lo] = out
         if len(self._cells) > CELL_CACHE:
             self._cells.popitem(last=False)
         return out
@@ -293,13 +294,13 @@ class LocalNewton:
         self._key: tuple | None = None
         self._inner: ReducedNewton | None = None
 
-    def _start(self, key, from_state: bool) -> ReducedNewton:
-        rm, u0, B = self.rom.cell_model(*key)
+    def _start(self, lo, near, from_state: bool) -> ReducedNewton:
+        rm, u0, B = self.rom.cell_model(lo)
         inner = ReducedNewton(rm, self.solver)
         if from_state and self.u is not None:
             u, du, p = self.u, self.dU, self.p_kpa
         else:
-            u, du, p = self.rom.corner_state(key[1])
+            u, du, p = self.rom.corner_state(near)
         inner.q = B.T @ (u - u0)
         inner.p_kpa, inner.gscale = np.asarray(p, float).copy(), 1.0
         inner._dq_dp = None if du is None else B.T @ du
@@ -310,20 +311,20 @@ class LocalNewton:
     ) -> RomResult:
         t0 = time.perf_counter()
         p = np.asarray(p_kpa, float)
-        key = self.rom.cell(p)
-        if key == self._key and self._inner is not None:
+        lo, near = self.rom.cell(p)
+        if lo == self._key and self._inner is not None:
             inner = self._inner
         else:
-            inner = self._start(key, from_state=True)
+            inner = self._start(lo, near, from_state=True)
         res = inner.solve(p, with_sensitivity, predictor, increments)
         if not res.converged and self.u is not None:
-            inner = self._start(key, from_state=False)
+            inner = self._start(lo, near, from_state=False)
             res = inner.solve(p, with_sensitivity, predictor, increments)
         if res.converged:
-            rm, u0, B = self.rom.cell_model(*key)
+            rm, u0, B = self.rom.cell_model(lo)
             self.u = u0 + B @ res.q
             self.dU = B @ res.dq_dp if res.dq_dp is not None else None
-            self.p_kpa, self._key, self._inner = p.copy(), key, inner
+            self.p_kpa, self._key, self._inner = p.copy(), lo, inner
             res.q = self.u.copy()
             res.dq_dp = self.dU
         elif self.u is not None:

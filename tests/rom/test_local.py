@@ -94,7 +94,7 @@ def test_warm_path_across_cells_gives_the_cold_solution(local):
     for p in path:
         res = warm.solve(p)
         assert res.converged
-        keys.add(rom.cell(p))
+        keys.add(rom.cell(p)[0])
     assert len(keys) >= 3  # it did cross cells
     cold = rom.newton(cfg.solver).solve(path[-1])
     assert np.linalg.norm(res.pose.position_mm - cold.pose.position_mm) < 1e-5
@@ -109,7 +109,7 @@ def test_local_sensitivities_match_finite_differences_of_its_solves(local):
     for k in range(3):
         dp = np.zeros(3)
         dp[k] = h
-        assert rom.cell(p + dp) == rom.cell(p - dp) == rom.cell(p)
+        assert rom.cell(p + dp)[0] == rom.cell(p - dp)[0] == rom.cell(p)[0]
         plus = rom.newton(cfg.solver).solve(p + dp).pose.position_mm
         minus = rom.newton(cfg.solver).solve(p - dp).pose.position_mm
         fd = (plus - minus) / (2 * h)
