@@ -18,8 +18,9 @@ exact, :mod:`softnav.rom.basis`).
 A query p lies in one lattice box (cell). Its model: offset u0 the state of the box's
 lower corner; basis the orthonormalised [every other corner's state minus u0, h dU/dp at
 every corner] (h the mean level spacing; 31 vectors for three chambers), zero on the
-clamp (the same affine space whichever corner is the offset); the physics the same :class:`~softnav.rom.model.ReducedModel`
-(every element, weight 1: no hyper-reduction yet) solved by the same reduced Newton.
+clamp (the same affine space whichever corner is the offset); the physics the same
+:class:`~softnav.rom.model.ReducedModel` (every element, weight 1: no hyper-reduction yet)
+solved by the same reduced Newton.
 Measured on the paper robot (/tmp prototype, then ``softnav rom`` validation): tip error
 max 0.171 mm, axis max 0.124 deg at 20 random held-out pressures; with the uniform-ish
 levels 0, .1, .25, .4, ... 0.31 mm (at a chamber at 1.1 kPa, the rings' band).
