@@ -72,6 +72,7 @@ def main() -> None:
     ap.add_argument(
         "--kind", choices=["local", "global"], default="local", help="rom.kind: local lattice bases or one POD basis"
     )
+    ap.add_argument("--local-ecsw", default=None, help="rom.local_ecsw_tolerance ('none': every cell)")
     args = ap.parse_args()
 
     from softnav.fem.solve import Newton
@@ -82,7 +83,11 @@ def main() -> None:
     from softnav.stages.rom import load_rom
 
     cfg = paper_config(args.config)
-    cfg = cfg.model_copy(update={"rom": cfg.rom.model_copy(update={"kind": args.kind})})
+    rom_update: dict = {"kind": args.kind}
+    if args.local_ecsw is not None:
+        rom_update["local_ecsw_tolerance"] = None if args.local_ecsw == "none" else float(args.local_ecsw)
+    cfg = cfg.model_copy(update={"rom": cfg.rom.model_copy(update=rom_update)})
+    print(f"rom.local_ecsw_tolerance: {cfg.rom.local_ecsw_tolerance}")
     print(f"rom.kind: {args.kind}")
     print(f"load average at start: {load_avg()}")
     sweep = args.sweep
@@ -93,7 +98,7 @@ def main() -> None:
     build_s = None
     rom_path = args.rom
     if rom_path is None:
-        rom_path = CACHE / f"{cfg.name}_{args.kind}_rom.h5"
+        rom_path = CACHE / f"{cfg.name}_{args.kind}_{cfg.rom.local_ecsw_tolerance}_rom.h5"
         CACHE.mkdir(parents=True, exist_ok=True)
         t = time.perf_counter()
         print(ROM.run(cfg, {"sweep": sweep}, rom_path, RunContext(progress=None)).line())
@@ -179,7 +184,11 @@ def main() -> None:
         "fem_newton_iterations_mean": float(np.mean(fem_it)),
         "kind": args.kind,
         "basis_size": int(a["basis_size"]) if args.kind == "global" else 2**3 * 4 - 1,
-        "sampled_cells": len(rom.sample.hexes),
+        "sampled_cells": (
+            len(rom.sample.hexes)
+            if getattr(rom, "boxes", None) is None
+            else [int(min(len(b[0]) for b in rom.boxes.values())), int(max(len(b[0]) for b in rom.boxes.values()))]
+        ),
         "sampled_trusses": len(rom.sample.trusses),
         "sampled_faces": int(sum(len(f) for f in rom.sample.faces)),
         "rom_build_s": build_s,

@@ -731,6 +731,10 @@ LOCAL_ROM_FIELDS: dict[str, str] = {
     "lattice_index": "i8",  # (m, N) the solved nodes (one per rotation orbit with rotation_copies)
     "lattice_u_mm": "f8",  # (m, ndof) their full FEM displacement
     "lattice_du_mm_per_kpa": "f8",  # (m, ndof, N) their displacement sensitivities dU/dp
+    "box_index": "i8",  # (b, N) lower corners of the boxes with an ECSW cell sample (b = 0: none)
+    "box_offsets": "i8",  # (b + 1,) box i's cells are box_cells[box_offsets[i]:box_offsets[i + 1]]
+    "box_cells": "i8",  # sampled solid cells of every box, concatenated
+    "box_weights": "f8",  # their ECSW weights
 }
 
 #: File attributes of rom.h5 besides the common stamp (``errors_json``: the training errors).

@@ -338,11 +338,29 @@ def build_local_rom(cfg: Config, sweep_path: Path, progress, workers: int = 1) -
     P_val = rng.uniform(0.0, cfg.robot.u_max_kpa, size=(rc.validation_points, N))
     validation = _fem_states(model, snaps, P_val, progress, "validation")
     timing["fem_s"] = time.perf_counter() - t
+    boxes, box_arrays = (
+        None,
+        {"box_index": np.zeros((0, N)), "box_offsets": np.zeros(1), "box_cells": [], "box_weights": []},
+    )
+    if rc.local_ecsw_tolerance is not None:
+        from softnav.rom.box_ecsw import train_boxes
+        from softnav.rom.local import expand_boxes
+
+        t = time.perf_counter()
+        box_arrays = train_boxes(cfg, model, lat, rc.local_ecsw_tolerance, progress, workers)
+        boxes = expand_boxes(
+            box_arrays["box_index"], box_arrays["box_offsets"], box_arrays["box_cells"], box_arrays["box_weights"],
+            model, maps,
+        )  # fmt: skip
+        timing["ecsw_s"] = time.perf_counter() - t
     t = time.perf_counter()
-    val_pos, val_ax = _rom_errors(LocalRom(model, lat), cfg, validation)
+    val_pos, val_ax = _rom_errors(LocalRom(model, lat, boxes), cfg, validation)
     timing["validation_s"] = time.perf_counter() - t
+    n_cells = np.diff(np.asarray(box_arrays["box_offsets"], int))
     errors = {
         "lattice_nodes_solved": len(lat.index),
+        "box_cells_min": int(n_cells.min(initial=len(model.conn))),
+        "box_cells_max": int(n_cells.max(initial=len(model.conn))),
         "validation_tip_error_max_mm": float(val_pos.max(initial=0.0)),
         "validation_axis_error_max_deg": float(val_ax.max(initial=0.0)),
     }
@@ -352,6 +370,7 @@ def build_local_rom(cfg: Config, sweep_path: Path, progress, workers: int = 1) -
         "lattice_index": lat.index,
         "lattice_u_mm": lat.u,
         "lattice_du_mm_per_kpa": lat.du,
+        **box_arrays,
     }
     return RomBuild(
         np.zeros((model.ndof, 0)),

@@ -209,6 +209,25 @@ def build_lattice(model, snaps, levels_kpa: np.ndarray, maps, progress=None, cfg
     )
 
 
+def expand_boxes(index, offsets, cells, weights, model, maps) -> dict | None:
+    """lower corner -> (cell ids, weights) of every box from the stored orbit
+    representatives (rom.h5's box_*), the rotated boxes' samples the rotated cells; None
+    when no box has a sample (every cell)."""
+    from softnav.rom.box_ecsw import cell_maps
+
+    if len(index) == 0:
+        return None
+    cmaps = cell_maps(model.conn, maps) if maps is not None else [np.arange(len(model.conn))]
+    out: dict = {}
+    for i, lo in enumerate(np.asarray(index)):
+        ids = np.asarray(cells[offsets[i] : offsets[i + 1]], np.int64)
+        w = np.asarray(weights[offsets[i] : offsets[i + 1]], float)
+        for k in range(len(cmaps)):
+            key = tuple(np.roll(lo, k).tolist())
+            out.setdefault(key, (cmaps[k][ids], w))
+    return out
+
+
 class LocalRom:
     """The local reduced model of a full :class:`softnav.fem.model.Model` on a :class:`Lattice`.
 
@@ -216,9 +235,12 @@ class LocalRom:
     uses one (``n_chambers``, ``n``, ``displacement(q)``, ``newton(solver)``), with the
     state q the full displacement (ndof,)."""
 
-    def __init__(self, model, lattice: Lattice):
+    def __init__(self, model, lattice: Lattice, boxes: dict | None = None):
         self.model = model
         self.lattice = lattice
+        #: lower corner -> (cell ids, weights): the ECSW sample of each box's solid cells
+        #: (softnav.rom.box_ecsw); None: every cell
+        self.boxes = boxes
         self.levels = np.asarray(lattice.levels_kpa, float)
         self._nodes = lattice.nodes()
         self.n_chambers = model.mesh.n_chambers
@@ -259,7 +281,12 @@ class LocalRom:
         A[self.model._fixed] = 0.0
         Uq, s, _ = np.linalg.svd(A, full_matrices=False)
         B = np.ascontiguousarray(Uq[:, s > 1e-8 * s[0]])
-        out = (ReducedModel(self.model, B, self.sample, offset=u0), u0, B)
+        sample = self.sample
+        if self.boxes is not None:
+            ids, w = self.boxes[lo]
+            full = self.sample
+            sample = RomSample(ids, w, full.trusses, full.truss_w, full.faces, full.face_w)
+        out = (ReducedModel(self.model, B, sample, offset=u0), u0, B)
         self._cells[lo] = out
         if len(self._cells) > CELL_CACHE:
             self._cells.popitem(last=False)

@@ -40,12 +40,13 @@ class RomSummary(Summary):
     seconds: float
     kind: str = "global"
     lattice_nodes: int = 0
+    cells: str = "every element"
 
     def line(self) -> str:
         if self.kind == "local":
             return (
                 f"{self.name}: local model on a lattice of {self.lattice_nodes} full FEM states (one per rotation "
-                f"orbit), cell bases of up to {self.basis_size} modes, every element; held-out tip error max "
+                f"orbit), cell bases of up to {self.basis_size} modes, {self.cells}; held-out tip error max "
                 f"{self.validation_tip_error_max_mm:.3f} mm, {self.validation_axis_error_max_deg:.3f} deg "
                 f"({self.seconds:.1f} s) -> {self.output}"
             )
@@ -119,6 +120,10 @@ def build_rom_file(cfg: Config, sweep_path: Path, output: Path, ctx: RunContext)
         from softnav.rom.local import lattice_orbits
 
         steps = len(lattice_orbits(len(cfg.rom.lattice_levels), n, cfg.sweep.symmetry_copies))
+        if cfg.rom.local_ecsw_tolerance is not None:
+            from softnav.rom.box_ecsw import box_orbits
+
+            steps += len(box_orbits(len(cfg.rom.lattice_levels), n, cfg.sweep.symmetry_copies))
     else:  # the interior solves, POD, ECSW of 2 + N families, after the validation's
         steps = len(interior_points(cfg.robot.u_max_kpa, cfg.rom.interior_levels, n, cfg.sweep.symmetry_copies)) + 3 + n
     update, stop = _progress(ctx.progress, steps + cfg.rom.validation_points)
@@ -169,6 +174,11 @@ def build_rom_file(cfg: Config, sweep_path: Path, output: Path, ctx: RunContext)
         seconds=float(b.timing["total_s"]),
         kind=b.kind,
         lattice_nodes=int(b.errors.get("lattice_nodes_solved", 0)),
+        cells=(
+            "every element"
+            if cfg.rom.local_ecsw_tolerance is None
+            else f"ECSW {b.errors['box_cells_min']}-{b.errors['box_cells_max']} cells per box (all trusses, faces)"
+        ),
     )
 
 
@@ -191,11 +201,12 @@ def load_rom(cfg: Config, path: Path):
     a = data.arrays
     if str(data.attrs.get("model_kind", "global")) == "local":
         from softnav.rom.basis import rotation_maps
-        from softnav.rom.local import Lattice, LocalRom
+        from softnav.rom.local import Lattice, LocalRom, expand_boxes
 
         maps = rotation_maps(model.mesh.points, model.mesh.n_chambers) if data.attrs.get("rotation_copies") else None
         lat = Lattice(a["lattice_levels_kpa"], a["lattice_index"], a["lattice_u_mm"], a["lattice_du_mm_per_kpa"], maps)
-        return LocalRom(model, lat), model, data
+        boxes = expand_boxes(a["box_index"], a["box_offsets"], a["box_cells"], a["box_weights"], model, maps)
+        return LocalRom(model, lat, boxes), model, data
     sample = RomSample(a["hexes"], a["hex_weights"], a["trusses"], a["truss_weights"], data.faces, data.face_weights)
     return ReducedModel(model, a["basis"], sample, offset=a["offset_mm"]), model, data
 

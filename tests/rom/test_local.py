@@ -28,7 +28,7 @@ def local(tmp_path_factory):
     folder = tmp_path_factory.mktemp("local_rom")
     raw = yaml.safe_load((ROOT / "configs" / "ci.yaml").read_text())
     raw["sweep"] = {"points_per_axis": 3, "store_displacements": True}
-    raw["rom"] = {"kind": "local", "lattice_levels": LEVELS, "validation_points": 0}
+    raw["rom"] = {"kind": "local", "lattice_levels": LEVELS, "validation_points": 0, "local_ecsw_tolerance": None}
     cfg = Config.model_validate(raw)
     (folder / "local.yaml").write_text(yaml.safe_dump(raw))
     sweep = folder / "sweep.h5"
@@ -172,3 +172,58 @@ def test_lattice_is_the_same_on_one_and_two_workers(local):
     assert one.index.tolist() == two.index.tolist() == [[0, 0, 0], [0, 0, 1], [0, 1, 1], [1, 1, 1]]
     np.testing.assert_allclose(one.u, two.u, atol=1e-9)
     np.testing.assert_allclose(one.du, two.du, atol=1e-9)
+
+
+@pytest.fixture(scope="module")
+def hyper(local, tmp_path_factory):
+    """(cfg, LocalRom with ECSW, the same lattice's LocalRom with every cell) on 3 levels."""
+    from softnav.config import Config
+    from softnav.stages.base import RunContext
+    from softnav.stages.rom import build_rom_file, load_rom
+
+    cfg0, path0, _, _ = local
+    raw = cfg0.model_dump()
+    raw["rom"] = {"kind": "local", "lattice_levels": [0.0, 0.5, 1.0], "validation_points": 0}
+    cfg = Config.model_validate(raw)  # local_ecsw_tolerance: its default
+    assert cfg.rom.local_ecsw_tolerance is not None
+    folder = tmp_path_factory.mktemp("local_ecsw")
+    build_rom_file(cfg, path0.parent / "sweep.h5", folder / "rom.h5", RunContext())
+    rom, model, data = load_rom(cfg, folder / "rom.h5")
+    assert data.arrays["box_index"].tolist() == [[0, 0, 0], [0, 0, 1], [0, 1, 1], [1, 1, 1]]
+    raw["rom"]["local_ecsw_tolerance"] = None
+    full_cfg = Config.model_validate(raw)
+    build_rom_file(full_cfg, path0.parent / "sweep.h5", folder / "full.h5", RunContext())
+    full, _, _ = load_rom(full_cfg, folder / "full.h5")
+    return cfg, rom, full, model
+
+
+def test_box_ecsw_samples_few_cells_and_stays_near_every_cell(hyper):
+    """The hyper-reduced model against the same boxes with every cell (what it
+    approximates): measured 0.006-0.015 mm over these points with 227-261 of the 552
+    cells; the bound is 3x that (a wrong weight or cell map is millimetres off)."""
+    cfg, rom, full, model = hyper
+    sizes = [len(ids) for ids, _ in rom.boxes.values()]
+    assert len(rom.boxes) == 8 and max(sizes) < len(model.conn)
+    rng = np.random.default_rng(4)
+    errs = []
+    for p in rng.uniform(0.0, cfg.robot.u_max_kpa, size=(4, 3)):
+        a = rom.newton(cfg.solver).solve(p)
+        b = full.newton(cfg.solver).solve(p)
+        assert a.converged and b.converged
+        errs.append(float(np.linalg.norm(a.pose.position_mm - b.pose.position_mm)))
+    assert max(errs) < 0.05, errs
+
+
+def test_rotated_box_samples_give_the_rotated_solution(hyper):
+    """Box (0, 0, 1)'s sample is box (1, 0, 0)'s rotated (cell maps): the solution at the
+    rolled pressures is the rotated solution, tip position R_k x."""
+    from softnav.sweep.grid import rotation_z
+
+    cfg, rom, _, _ = hyper
+    p = np.array([12.0, 7.0, 40.0])
+    a = rom.newton(cfg.solver).solve(p).pose
+    for k in (1, 2):
+        b = rom.newton(cfg.solver).solve(np.roll(p, k)).pose
+        R = rotation_z(2 * np.pi * k / 3)
+        np.testing.assert_allclose(b.position_mm, R @ a.position_mm, atol=1e-6)
+        np.testing.assert_allclose(b.axis, R @ a.axis, atol=1e-8)
