@@ -44,6 +44,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from softnav.rom.model import ReducedModel, ReducedNewton, RomResult, RomSample
+from softnav.rom.sampled import QuadraticFaces
 
 #: cells whose models are kept built (a cell's model costs ~0.1 s to build)
 CELL_CACHE = 16
@@ -286,7 +287,9 @@ class LocalRom:
             ids, w = self.boxes[lo]
             full = self.sample
             sample = RomSample(ids, w, full.trusses, full.truss_w, full.faces, full.face_w)
-        out = (ReducedModel(self.model, B, sample, offset=u0), u0, B)
+        rm = ReducedModel(self.model, B, sample, offset=u0)
+        rm.faces = [QuadraticFaces(f) for f in rm.faces]  # type: ignore[misc]
+        out = (rm, u0, B)
         self._cells[lo] = out
         if len(self._cells) > CELL_CACHE:
             self._cells.popitem(last=False)

@@ -277,3 +277,43 @@ class FaceFamily(Family):
             self.data[:] = 0.0
         pos = self.pos if (tangent and self.p_mpa != 0.0) else self._nopos
         compiled.assemble_pressure(u, self.X, self.faces, float(self.p_mpa), pos, self.r, self.data)
+
+
+class QuadraticFaces:
+    """A chamber's complete follower-pressure load in reduced coordinates as its exact
+    quadratic polynomial: L(q) = L0 + M q + Q(q, q) / 2, the load stiffness -p (M + Q q).
+
+    Exact because the load on a bilinear face, -sum_gauss N_a (x_xi x x_eta), is quadratic
+    in the nodal positions and the 2 x 2 Gauss rule integrates it exactly (degree 2 per
+    direction). Built from a :class:`FaceFamily` (every face, weight 1): L0 and M at q = 0,
+    Q by central differences of M along each mode, exact for a linear M whatever the step.
+    Evaluating it costs ~n^3 flops (0.03 ms at n = 31) against ~0.4 ms per chamber for the
+    faces themselves (measured on the paper robot)."""
+
+    def __init__(self, fam: FaceFamily):
+        n = fam.n
+        self.E = fam.E
+        self.p_mpa = 0.0
+        fam.p_mpa = 1.0
+
+        def load_and_slope(q):
+            L = np.zeros(n)
+            K = np.zeros((n, n))
+            fam.add(q, L, K, True)
+            return L, -K  # the family adds -p dL/dq at p = 1
+
+        self.L0, self.M = load_and_slope(np.zeros(n))
+        Q = np.zeros((n, n, n))
+        for c in range(n):
+            e = np.zeros(n)
+            e[c] = 1.0
+            Q[:, :, c] = 0.5 * (load_and_slope(e)[1] - load_and_slope(-e)[1])
+        self.Q = Q
+        fam.p_mpa = 0.0
+
+    def add(self, q, fr, Kr, tangent: bool) -> None:
+        """fr += L(q) (the load per unit pressure); Kr += -p dL/dq with p = self.p_mpa."""
+        S = self.M + self.Q @ q
+        fr += self.L0 + (self.M + 0.5 * (self.Q @ q)) @ q
+        if tangent and self.p_mpa != 0.0:
+            Kr -= self.p_mpa * S

@@ -227,3 +227,27 @@ def test_rotated_box_samples_give_the_rotated_solution(hyper):
         R = rotation_z(2 * np.pi * k / 3)
         np.testing.assert_allclose(b.position_mm, R @ a.position_mm, atol=1e-6)
         np.testing.assert_allclose(b.axis, R @ a.axis, atol=1e-8)
+
+
+def test_quadratic_faces_are_the_pressure_faces_exactly(local):
+    """The follower load on bilinear faces is quadratic in the positions and the 2 x 2 Gauss
+    rule integrates it exactly: the polynomial equals the faces' own load and load
+    stiffness at states far from the expansion point."""
+    from softnav.rom.sampled import FaceFamily, QuadraticFaces
+
+    cfg, _, rom, model = local
+    rm, u0, B = rom.cell_model((1, 2, 0))
+    rng = np.random.default_rng(9)
+    for k in range(3):
+        poly = rm.faces[k]
+        assert isinstance(poly, QuadraticFaces)
+        ref = FaceFamily(model, k, np.arange(len(model.mesh.pressure_faces[k])), B, np.ones(poly.E), u0)
+        for _ in range(3):
+            q = rng.normal(size=B.shape[1]) * 5.0  # mm per mode
+            ref.p_mpa = poly.p_mpa = 0.03
+            a, Ka = np.zeros(B.shape[1]), np.zeros((B.shape[1],) * 2)
+            b, Kb = np.zeros_like(a), np.zeros_like(Ka)
+            ref.add(q, a, Ka, True)
+            poly.add(q, b, Kb, True)
+            np.testing.assert_allclose(b, a, rtol=1e-9, atol=1e-12 * np.abs(a).max())
+            np.testing.assert_allclose(Kb, Ka, rtol=1e-9, atol=1e-12 * np.abs(Ka).max())
