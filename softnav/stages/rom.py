@@ -176,7 +176,7 @@ def build_rom_file(cfg: Config, sweep_path: Path, output: Path, ctx: RunContext)
         lattice_nodes=int(b.errors.get("lattice_nodes_solved", 0)),
         cells=(
             "every element"
-            if cfg.rom.local_ecsw_tolerance is None
+            if b.kind != "local" or cfg.rom.local_ecsw_tolerance is None
             else f"ECSW {b.errors['box_cells_min']}-{b.errors['box_cells_max']} cells per box (all trusses, faces)"
         ),
     )
