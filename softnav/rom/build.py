@@ -357,10 +357,12 @@ def build_local_rom(cfg: Config, sweep_path: Path, progress, workers: int = 1) -
     val_pos, val_ax = _rom_errors(LocalRom(model, lat, boxes), cfg, validation)
     timing["validation_s"] = time.perf_counter() - t
     n_cells = np.diff(np.asarray(box_arrays["box_offsets"], int))
+    if n_cells.size == 0:  # every cell
+        n_cells = np.array([len(model.conn)])
     errors = {
         "lattice_nodes_solved": len(lat.index),
-        "box_cells_min": int(n_cells.min(initial=len(model.conn))),
-        "box_cells_max": int(n_cells.max(initial=len(model.conn))),
+        "box_cells_min": int(n_cells.min()),
+        "box_cells_max": int(n_cells.max()),
         "validation_tip_error_max_mm": float(val_pos.max(initial=0.0)),
         "validation_axis_error_max_deg": float(val_ax.max(initial=0.0)),
     }
