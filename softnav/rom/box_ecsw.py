@@ -12,7 +12,9 @@ at random p in the box (k the nearest corner) plus a random perturbation of
 ``PERTURBATION_MM`` per mode, so that forces off the solution manifold (the Newton
 iterates') are trained too. Each state's rows are K_s^-1/2 Phi^T f_e(q_s) of every cell
 e, normalised by the norm of their sum, with K_s the unreduced reduced tangent at the
-state's nearest corner (one tangent per corner, not per state: 3x cheaper to train).
+state itself. (Measured: K_s of the nearest corner instead, 3x cheaper to train, keeps
+94-236 cells per box and gives 0.367 mm / 0.242 deg at bench_rom's 20 points: the target
+missed.)
 Why K^-1/2, measured (prototypes on the paper robot, 20 held-out points): plain rows keep
 120-460 cells and the Newton does not converge at some points; K^-1 rows (the global
 model's) keep 2-16 cells and do not converge; K^-1/2 measures the force error in the
@@ -58,29 +60,28 @@ def train_box(rom, lo, tol: float, seed: int = 0):
     rm, u0, B = rom.cell_model(lo)
     N, n = rom.n_chambers, B.shape[1]
     corners = [tuple(a + b for a, b in zip(lo, d)) for d in itertools.product((0, 1), repeat=N)]
-    states = []  # (u, index of the nearest corner)
-    metric = []  # K^-1/2 of the unreduced reduced tangent at each corner
-    for i, k in enumerate(corners):
+    states = []  # (u, p)
+    for k in corners:
         u, du, p = rom.corner_state(k)
-        states.append((u, i))
-        Ks = rm.residual(B.T @ (u - u0), p)[1]
-        ev, V = np.linalg.eigh(0.5 * (Ks + Ks.T))
-        metric.append((V / np.sqrt(np.abs(ev))) @ V.T)
+        states.append((u, p))
         for j in range(N):
             dp = np.zeros(N)
             dp[j] = 0.5 * (rom.levels[lo[j] + 1] - rom.levels[lo[j]]) * (1 if k[j] == lo[j] else -1)
-            states.append((u + du @ dp, i))
+            states.append((u + du @ dp, p + dp))
     plo, phi = rom.levels[list(lo)], rom.levels[[i + 1 for i in lo]]
     for _ in range(RANDOM_STATES):
         ps = rng.uniform(plo, phi)
-        i = min(range(len(corners)), key=lambda c: float(np.linalg.norm(rom.levels[list(corners[c])] - ps)))
-        u, du, p = rom.corner_state(corners[i])
-        states.append((u + du @ (ps - p) + B @ (PERTURBATION_MM * rng.normal(size=n)), i))
+        k = min(corners, key=lambda c: float(np.linalg.norm(rom.levels[list(c)] - ps)))
+        u, du, p = rom.corner_state(k)
+        states.append((u + du @ (ps - p) + B @ (PERTURBATION_MM * rng.normal(size=n)), ps))
     fam = rm.solid
     rows = []
-    for u, i in states:
-        C = fam.contributions(B.T @ (u - u0))  # (E, n)
-        blk = metric[i] @ C.T  # (n, E)
+    for u, p in states:
+        q = B.T @ (u - u0)
+        C = fam.contributions(q)  # (E, n)
+        Ks = rm.residual(q, p)[1]
+        ev, V = np.linalg.eigh(0.5 * (Ks + Ks.T))
+        blk = ((V / np.sqrt(np.abs(ev))) @ V.T) @ C.T  # (n, E)
         nb = float(np.linalg.norm(blk.sum(1)))
         if nb > 0:
             rows.append(blk / nb)

@@ -199,8 +199,8 @@ def hyper(local, tmp_path_factory):
 
 def test_box_ecsw_samples_few_cells_and_stays_near_every_cell(hyper):
     """The hyper-reduced model against the same boxes with every cell (what it
-    approximates): measured 0.006-0.015 mm over these points with 227-261 of the 552
-    cells; the bound is 3x that (a wrong weight or cell map is millimetres off)."""
+    approximates): measured 0.004-0.011 mm over these points with 305-346 of the 552
+    cells; the bound is ~5x that (a wrong weight or cell map is millimetres off)."""
     cfg, rom, full, model = hyper
     sizes = [len(ids) for ids, _ in rom.boxes.values()]
     assert len(rom.boxes) == 8 and max(sizes) < len(model.conn)
