@@ -251,3 +251,30 @@ def test_quadratic_faces_are_the_pressure_faces_exactly(local):
             poly.add(q, b, Kb, True)
             np.testing.assert_allclose(b, a, rtol=1e-9, atol=1e-12 * np.abs(a).max())
             np.testing.assert_allclose(Kb, Ka, rtol=1e-9, atol=1e-12 * np.abs(Ka).max())
+
+
+def test_rom_plant_and_online_jacobian_run_on_the_local_model(hyper):
+    """The live parts take the local model as they take the global one: the plant's warm
+    sequence across boxes gives the model's cold solves, its displacement is a full field,
+    and the online Jacobian's sensitivities are the model's."""
+    from softnav.control.online import OnlineRomSensitivities
+    from softnav.plant.robot import LinearPlant
+    from softnav.plant.rom_plant import RomPlant
+
+    cfg, rom, _, model = hyper
+    plant = RomPlant(rom, cfg.solver, LinearPlant(), tolerance_kpa=0.05)
+    path = np.array([[0.0, 0.0, 0.0], [8.0, 2.0, 0.0], [30.0, 6.0, 3.0], [22.0, 34.0, 16.0], [45.0, 20.0, 50.0]])
+    for p in path:
+        pos, axis = plant.tip_pose(p)
+        ref = rom.newton(cfg.solver).solve(p).pose
+        assert np.linalg.norm(pos - ref.position_mm) < 2e-3
+    assert plant.displacement().shape == model.u.shape
+    online = OnlineRomSensitivities(rom, cfg.solver)
+    out = online(path[-1])
+    assert out is not None
+    dpos, _ = out
+    ref = rom.newton(cfg.solver).solve(path[-1], with_sensitivity=True)
+    # two equilibria reached from different starts agree to the Newton tolerance; their
+    # tangents (taken at the last iterate, tension-only rings) to ~0.2 % (measured: 0.7-2.1e-3
+    # relative on the large entries, 8e-5 absolute on the smallest)
+    np.testing.assert_allclose(dpos, ref.dpos_du, rtol=5e-3, atol=1e-4)
