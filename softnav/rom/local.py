@@ -19,19 +19,21 @@ A query p lies in one lattice box (cell). Its model: offset u0 the state of the 
 lower corner; basis the orthonormalised [every other corner's state minus u0, h dU/dp at
 every corner] (h the mean level spacing; 31 vectors for three chambers), zero on the
 clamp (the same affine space whichever corner is the offset); the physics the same
-:class:`~softnav.rom.model.ReducedModel` (every element, weight 1: no hyper-reduction yet)
+:class:`~softnav.rom.model.ReducedModel` (the rubber cells sampled per box by
+:mod:`softnav.rom.box_ecsw`, the trusses complete, the faces as their exact polynomial)
 solved by the same reduced Newton.
-Measured on the paper robot (/tmp prototype, then ``softnav rom`` validation): tip error
-max 0.171 mm, axis max 0.124 deg at 20 random held-out pressures; with the uniform-ish
-levels 0, .1, .25, .4, ... 0.31 mm (at a chamber at 1.1 kPa, the rings' band).
+Measured on the paper robot (``benchmarks/bench_rom.py``, 20 random held-out pressures):
+tip error max 0.181 mm, axis max 0.136 deg with the default ECSW (0.171 mm / 0.124 deg
+with every cell); with the uniform-ish levels 0, .1, .25, .4, ... (unreduced prototype)
+0.31 mm, at a chamber at 1.1 kPa, the rings' band.
 
 The state carried between solves (``RomResult.q`` of this model) is the reconstructed
 displacement u (ndof,), so a query that crosses into another cell starts from the
 previous state projected on the new cell's space (state transfer), and after a reset
 from the state of the box corner nearest p, an exact equilibrium of the full model with gravity
-(no load path from rest is ever needed). At a cell boundary the two cells' Galerkin
-solutions differ by their errors (hundredths of a millimetre where measured): the pose is
-continuous to that.
+(no load path from rest is ever needed). At a box face the two boxes' (hyper-reduced)
+Galerkin solutions differ by their errors: measured on the paper robot at 12 random face
+points, the tip jumps by max 0.071 mm (median 0.028), the axis by max 0.051 deg.
 """
 
 from __future__ import annotations
