@@ -793,10 +793,10 @@ class Rom(_Model):
     snapshots, validated at ``validation_points`` random pressures (``seed``). The
     defaults are the best measured so far on the paper robot for that global basis (basis
     48: 1.5-27 mm at held-out points, 24: 3.5-30 mm; the linear Galerkin model locks,
-    docs/rom.md). ``kind: local`` (softnav.rom.local) is accurate instead (0.171 mm / 0.124
-    deg max at 20 held-out points on the paper robot) but evaluates every element (a warm
-    step 74 ms against the full FEM's 115 ms); ``interior_levels``, ``basis_size``,
-    ``ecsw_tolerance`` and ``training_states`` do not apply to it."""
+    docs/rom.md). ``kind: local`` (softnav.rom.local) is accurate instead: on the paper
+    robot 0.181 mm / 0.136 deg max at 20 held-out points with its default ECSW, a warm step
+    15.7 ms against the full FEM's 113 ms, but 500 s to build; ``interior_levels``,
+    ``basis_size``, ``ecsw_tolerance`` and ``training_states`` do not apply to it."""
 
     basis_size: PosInt = 48
     ecsw_tolerance: Annotated[float, Field(gt=0, lt=1, allow_inf_nan=False)] = 1e-3
