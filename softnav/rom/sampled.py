@@ -286,7 +286,7 @@ class QuadraticFaces:
     Exact because the load on a bilinear face, -sum_gauss N_a (x_xi x x_eta), is quadratic
     in the nodal positions and the 2 x 2 Gauss rule integrates it exactly (degree 2 per
     direction). Built from a :class:`FaceFamily` (every face, weight 1): L0 and M at q = 0,
-    Q by central differences of M along each mode, exact for a linear M whatever the step.
+    Q by differences of M along each mode, exact for a linear M whatever the step.
     Evaluating it costs ~n^3 flops (0.03 ms at n = 31) against ~0.4 ms per chamber for the
     faces themselves (measured on the paper robot)."""
 
@@ -307,7 +307,7 @@ class QuadraticFaces:
         for c in range(n):
             e = np.zeros(n)
             e[c] = 1.0
-            Q[:, :, c] = 0.5 * (load_and_slope(e)[1] - load_and_slope(-e)[1])
+            Q[:, :, c] = load_and_slope(e)[1] - self.M
         self.Q = Q
         fam.p_mpa = 0.0
 
