@@ -108,6 +108,12 @@ def _init_worker(cfg_json: str, lattice_arrays: tuple, rotations: bool) -> None:
     _WORKER["rom"] = LocalRom(model, Lattice(levels, index, u, du, maps))
 
 
+def _pid(_) -> int:  # pragma: no cover - runs in a worker process
+    import os
+
+    return os.getpid()
+
+
 def _box_task(args):  # pragma: no cover - runs in a worker process
     lo, tol, seed = args
     return train_box(_WORKER["rom"], lo, tol, seed)
@@ -137,6 +143,9 @@ def train_boxes(cfg, model, lattice, tol: float, progress=None, workers: int = 1
                 initializer=_init_worker,
                 initargs=(cfg.model_dump_json(), arrays, lattice.maps is not None),
             )
+            # start the workers (and their initializer) while the thread limits hold: a pool
+            # spawns lazily, and later its workers ran 2 BLAS threads each on 2 cores (4x slower)
+            list(pool.map(_pid, range(workers)))
         try:
             for r in pool.map(_box_task, tasks):
                 results.append(r)

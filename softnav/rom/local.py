@@ -133,6 +133,12 @@ def _solve_node(model, p, start_u, start_p, pred, snap_u, snap_p):
 _WORKER: dict = {}
 
 
+def _pid(_) -> int:  # pragma: no cover - runs in a worker process
+    import os
+
+    return os.getpid()
+
+
 def _node_task(args):  # pragma: no cover - runs in a worker process
     cfg_json, rest = args[0], args[1:]
     if _WORKER.get("cfg") != cfg_json:
@@ -169,6 +175,9 @@ def build_lattice(model, snaps, levels_kpa: np.ndarray, maps, progress=None, cfg
 
         with thread_limits(1):
             pool = cf.ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"))
+            # start the interpreters now, while the environment holds the thread limits (a
+            # pool spawns lazily: started later, its workers ran 2 BLAS threads each on 2 cores)
+            list(pool.map(_pid, range(workers)))
     cfg_json = cfg.model_dump_json() if cfg is not None else ""
     try:
         for wave in sorted({sum(ix) for ix in todo}):
