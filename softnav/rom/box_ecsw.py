@@ -108,12 +108,6 @@ def _init_worker(cfg_json: str, lattice_arrays: tuple, rotations: bool) -> None:
     _WORKER["rom"] = LocalRom(model, Lattice(levels, index, u, du, maps))
 
 
-def _pid(_) -> int:  # pragma: no cover - runs in a worker process
-    import os
-
-    return os.getpid()
-
-
 def _box_task(args):  # pragma: no cover - runs in a worker process
     lo, tol, seed = args
     return train_box(_WORKER["rom"], lo, tol, seed)
@@ -133,6 +127,7 @@ def train_boxes(cfg, model, lattice, tol: float, progress=None, workers: int = 1
         import concurrent.futures as cf
         import multiprocessing as mp
 
+        from softnav.rom.local import _pid
         from softnav.sweep.executors import thread_limits
 
         arrays = (lattice.levels_kpa, lattice.index, lattice.u, lattice.du)

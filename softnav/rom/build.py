@@ -214,10 +214,24 @@ def read_snapshots(sweep_path: Path, cfg: Config):
     return P, U
 
 
-def build_rom(cfg: Config, sweep_path: Path, progress=None, workers: int = 1) -> RomBuild:
-    """The reduced model of ``cfg`` from the snapshots of ``sweep_path`` (see module doc)."""
+def _snapshots_and_model(cfg: Config, sweep_path: Path):
+    """(P, U, full Model, rotation maps or None, SnapshotSet) of a rom build: the sweep's
+    snapshots (refused if of another config or without displacements) and the model."""
     from softnav.fem.model import Model
     from softnav.mesh.build import build_mesh
+
+    P, U = read_snapshots(Path(sweep_path), cfg)
+    model = Model.build(build_mesh(cfg.robot), cfg.robot, cfg.solver)
+    if U.shape[1:] != model.u.shape:
+        raise InputError(f"{sweep_path}: displacements of shape {U.shape[1:]}, the mesh has {model.u.shape}")
+    maps = rotation_copies(cfg, model.mesh.points)
+    if maps is None:
+        log.info("rom %s: no rotation copies (sweep.symmetry_copies false or an asymmetric mesh)", cfg.name)
+    return P, U, model, maps, SnapshotSet(P, U, maps)
+
+
+def build_rom(cfg: Config, sweep_path: Path, progress=None, workers: int = 1) -> RomBuild:
+    """The reduced model of ``cfg`` from the snapshots of ``sweep_path`` (see module doc)."""
     from softnav.rom.basis import pod
     from softnav.rom.ecsw import nnls_sparse
     from softnav.rom.sampled import FaceFamily, SolidFamily, TrussFamily
@@ -227,15 +241,8 @@ def build_rom(cfg: Config, sweep_path: Path, progress=None, workers: int = 1) ->
     if rc.kind == "local":
         return build_local_rom(cfg, sweep_path, progress, workers)
     t0 = time.perf_counter()
-    P, U = read_snapshots(Path(sweep_path), cfg)
-    model = Model.build(build_mesh(cfg.robot), cfg.robot, cfg.solver)
+    P, U, model, maps, snaps = _snapshots_and_model(cfg, sweep_path)
     N = model.mesh.n_chambers
-    if U.shape[1:] != model.u.shape:
-        raise InputError(f"{sweep_path}: displacements of shape {U.shape[1:]}, the mesh has {model.u.shape}")
-    maps = rotation_copies(cfg, model.mesh.points)
-    if maps is None:
-        log.info("rom %s: no rotation copies (sweep.symmetry_copies false or an asymmetric mesh)", cfg.name)
-    snaps = SnapshotSet(P, U, maps)
     timing = {"read_s": time.perf_counter() - t0}
 
     # 1. interior training solves and held-out validation solves (full FEM)
@@ -315,19 +322,12 @@ def build_local_rom(cfg: Config, sweep_path: Path, progress, workers: int = 1) -
     """The local model of ``cfg`` (``rom.kind: local``, :mod:`softnav.rom.local`): the
     lattice of full FEM states (on ``workers`` processes), then its validation against
     full FEM solves at ``rom.validation_points`` random pressures (seeded, held out)."""
-    from softnav.fem.model import Model
-    from softnav.mesh.build import build_mesh
     from softnav.rom.local import LocalRom, build_lattice, lattice_levels
 
     rc = cfg.rom
     t0 = time.perf_counter()
-    P, U = read_snapshots(Path(sweep_path), cfg)
-    model = Model.build(build_mesh(cfg.robot), cfg.robot, cfg.solver)
+    _, _, model, maps, snaps = _snapshots_and_model(cfg, sweep_path)
     N = model.mesh.n_chambers
-    if U.shape[1:] != model.u.shape:
-        raise InputError(f"{sweep_path}: displacements of shape {U.shape[1:]}, the mesh has {model.u.shape}")
-    maps = rotation_copies(cfg, model.mesh.points)
-    snaps = SnapshotSet(P, U, maps)
     timing = {"read_s": time.perf_counter() - t0}
     t = time.perf_counter()
     levels = lattice_levels(cfg.robot.u_max_kpa, rc.lattice_levels)
