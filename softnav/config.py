@@ -434,10 +434,24 @@ class Controller(_Model):
     step_cap: Positive = 0.05
     jacobian: JacobianMode = "fitted"
     sensitivity_k: PosInt = 4
+    # jacobian: online in real time: the longest a control step waits for the reduced solve
+    # at its own pressures (the solve runs in a process of its own; past the deadline the
+    # step takes the newest finished sensitivities; softnav.control.online). None: half the
+    # control period (25 ms at 20 Hz; the paper robot's warm local step is ~16 ms, a box
+    # entered for the first time 50-250 ms). Fake-clock runs solve every step in the loop.
+    online_budget_s: NonNeg | None = None
     # reference feedforward: dy = dy_ref + gain * e (dy_ref: the reference's own motion over
     # the next step in the camera image) instead of the paper's dy = gain * (e + dy_ref),
     # which trails the path by v (1 - g) / g; measured in docs/controller.md
     feedforward: bool = True
+
+    @model_serializer(mode="wrap")
+    def _dump(self, handler):
+        # the online budget stays out of dumps of the other Jacobians: existing hashes hold
+        d = handler(self)
+        if self.jacobian != "online":
+            d.pop("online_budget_s", None)
+        return d
 
     @model_validator(mode="after")
     def _fov(self) -> "Controller":
@@ -924,6 +938,11 @@ class Config(_Model):
             raise ValueError(
                 f"track.timeout_s = {tr.timeout_s}: timeout_s * (1 + retries) = {budget:.3g} s must stay below "
                 f"plant.watchdog_s = {pl.watchdog_s} (a retried setpoint must arrive before the watchdog vents)"
+            )
+        if c.online_budget_s is not None and c.online_budget_s >= 1.0 / tr.rate_hz:
+            raise ValueError(
+                f"controller.online_budget_s = {c.online_budget_s}: must stay below one control period "
+                f"(1 / track.rate_hz = {1.0 / tr.rate_hz:.3g} s)"
             )
         if pl.hysteresis_kpa >= umax:
             raise ValueError(f"plant.hysteresis_kpa = {pl.hysteresis_kpa}: must be below robot.u_max_kpa = {umax}")

@@ -420,6 +420,7 @@ def controller_params(cfg, **overrides) -> ControllerParams:
     from softnav.errors import ConfigError
 
     fields = {**cfg.controller.model_dump(), "u_max_kpa": float(cfg.robot.u_max_kpa), **overrides}
+    fields.pop("online_budget_s", None)  # the track stage's wiring of the online model, not the step's
     try:
         return ControllerParams(**fields)
     except ValueError as exc:

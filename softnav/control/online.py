@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["OnlineRomSensitivities"]
+__all__ = ["BudgetedRomSensitivities", "OnlineRomSensitivities"]
 
 log = logging.getLogger(__name__)
 
@@ -79,3 +79,184 @@ class OnlineRomSensitivities:
             "mean_iterations": float(np.mean(self._iterations)),
             "failures": self._failures,
         }
+
+
+def _serve(conn, config_json: str, rom_path: str) -> None:  # pragma: no cover - the spawned process
+    """The online model's process: solve the newest requested pressures, warm-started (a
+    failed solve resets, so the next one starts cold from the nearest lattice corner or
+    rest), until told to stop."""
+    from pathlib import Path
+
+    from softnav.config import Config
+    from softnav.stages.rom import load_rom
+
+    cfg = Config.model_validate_json(config_json)
+    rom, _, _ = load_rom(cfg, Path(rom_path))
+    newton = rom.newton(cfg.solver)
+    rest = newton.solve(np.zeros(rom.n_chambers))
+    conn.send(("ready", None, None, None, 0.0, 0) if rest.converged else ("failed", None, rest.message, None, 0.0, 0))
+    while True:
+        msg = conn.recv()
+        while conn.poll():  # only the newest request counts
+            msg = conn.recv()
+        if msg is None:
+            return
+        u = np.asarray(msg, float)
+        t0 = time.perf_counter()
+        res = newton.solve(u, with_sensitivity=True)
+        seconds = time.perf_counter() - t0
+        if not res.converged or res.dpos_du is None or res.daxis_du is None:
+            newton.reset()
+            conn.send(("failed", u, res.message, None, seconds, int(res.newton_iterations)))
+            continue
+        conn.send(("result", u, res.dpos_du, res.daxis_du, seconds, int(res.newton_iterations)))
+
+
+class BudgetedRomSensitivities:
+    """The online Jacobian of a real-time run: the same reduced solve at the current
+    pressures as :class:`OnlineRomSensitivities`, in a process of its own, with a deadline.
+
+    Why: a synchronous solve holds the control thread for as long as Newton takes. On the
+    paper robot's local model (``rom.kind: local``) that was up to 246 ms while the approach
+    phase stepped several kPa into boxes not yet built (a box model costs 48-111 ms), and
+    the host missed the pump's 0.2 s watchdog (docs/rom.md). Here the control step posts
+    ``u`` (the newest request replaces an older one not yet started) and waits at most
+    ``budget_s`` for the solve at ``u``; when that solve finishes in time (the normal case:
+    the warm figure-eight step is ~16 ms), the Jacobian is exactly the synchronous one.
+    Past the deadline the step uses the newest finished sensitivities, computed at earlier
+    pressures, and the late solve's result serves the next step. ``stats()`` measures how
+    often that happened (``fresh_fraction``) and how far the stale ones lagged (kPa).
+
+    Before the first result it returns None (the controller falls back to the table's
+    sensitivities, as ``fem_async`` does). The process is spawned with one BLAS thread and
+    stopped by :meth:`close` (a context manager), also when the loop aborts.
+
+    Parameters
+    ----------
+    config_json : str
+        The controller's config (its ``robot``, ``solver`` and ``rom`` sections load rom.h5).
+    rom_path : str
+        The controller's rom.h5 (``softnav rom``).
+    budget_s : float
+        The longest a control step waits for the solve at its own pressures.
+    """
+
+    def __init__(self, config_json: str, rom_path: str, budget_s: float, start_timeout_s: float = 300.0) -> None:
+        import multiprocessing as mp
+
+        from softnav.sweep.executors import thread_limits
+
+        if not (np.isfinite(budget_s) and budget_s >= 0):
+            raise ValueError(f"budget_s must be finite and >= 0, got {budget_s}")
+        self.budget_s = float(budget_s)
+        ctx = mp.get_context("spawn")
+        self._conn, child = ctx.Pipe()
+        self._proc: Any = None
+        with thread_limits(1):
+            self._proc = ctx.Process(
+                target=_serve, args=(child, config_json, rom_path), daemon=True, name="softnav-online-rom"
+            )
+            self._proc.start()
+        child.close()
+        if not self._conn.poll(start_timeout_s):
+            self.close()
+            raise RuntimeError(f"the online model's process did not start within {start_timeout_s} s")
+        kind, _, message, *_ = self._conn.recv()
+        if kind != "ready":
+            self.close()
+            raise ValueError(f"the reduced model does not converge at rest (0 kPa): {message}")
+        self._latest: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._inflight: np.ndarray | None = None
+        self._solve_s: list[float] = []
+        self._iterations: list[int] = []
+        self._wait_s: list[float] = []
+        self._lag: list[float] = []
+        self._calls, self._fresh, self._failures = 0, 0, 0
+
+    def __call__(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        u = np.asarray(u, float)
+        t0 = time.perf_counter()
+        deadline = t0 + self.budget_s
+        self._calls += 1
+        while True:
+            self._collect(0.0)
+            if self._inflight is None and (self._latest is None or not np.array_equal(self._latest[0], u)):
+                self._conn.send(u.tolist())
+                self._inflight = u.copy()
+            if self._latest is not None and np.array_equal(self._latest[0], u):
+                break
+            left = deadline - time.perf_counter()
+            if left <= 0 or not self._collect(left):
+                break
+        self._wait_s.append(time.perf_counter() - t0)
+        if self._latest is None:
+            return None
+        at, dpos, daxis = self._latest
+        lag = float(np.linalg.norm(u - at))
+        self._fresh += lag == 0.0
+        self._lag.append(lag)
+        return dpos, daxis
+
+    def _collect(self, timeout: float) -> bool:
+        """Take the finished results (waiting up to ``timeout`` s for one); True if any came."""
+        got = False
+        while self._conn.poll(timeout):
+            kind, u, a, b, seconds, iterations = self._conn.recv()
+            timeout, got = 0.0, True
+            self._inflight = None
+            self._solve_s.append(seconds)
+            self._iterations.append(iterations)
+            if kind == "result":
+                self._latest = (np.asarray(u, float), np.asarray(a), np.asarray(b))
+            else:
+                self._failures += 1
+                log.warning("online Jacobian: no reduced equilibrium at %s kPa (%s)", np.asarray(u).tolist(), a)
+        return got
+
+    def stats(self) -> dict[str, Any]:
+        """Solves and their times where they ran (median, p95, max, ms), mean Newton
+        iterations, failures; the control steps' waits (median, max, ms), the fraction of
+        steps served the solve at their own pressures, and the stale ones' lag (kPa)."""
+        t = np.asarray(self._solve_s) * 1e3
+        w = np.asarray(self._wait_s) * 1e3
+        lag = np.asarray(self._lag)
+        stale = lag[lag > 0]
+
+        def q(x, f) -> float:
+            return float(f(x)) if x.size else float("nan")
+
+        return {
+            "solves": int(t.size),
+            "solve_median_ms": q(t, np.median),
+            "solve_p95_ms": q(t, lambda x: np.percentile(x, 95)),
+            "solve_max_ms": q(t, np.max),
+            "mean_iterations": q(np.asarray(self._iterations, float), np.mean),
+            "failures": self._failures,
+            "budget_ms": self.budget_s * 1e3,
+            "wait_median_ms": q(w, np.median),
+            "wait_max_ms": q(w, np.max),
+            "fresh_fraction": self._fresh / self._calls if self._calls else float("nan"),
+            "stale_lag_mean_kpa": q(stale, np.mean),
+            "stale_lag_max_kpa": q(stale, np.max),
+        }
+
+    def close(self) -> None:
+        proc = getattr(self, "_proc", None)
+        if proc is None:
+            return
+        self._proc = None
+        try:
+            self._conn.send(None)
+        except (OSError, ValueError):
+            pass
+        proc.join(timeout=5.0)
+        if proc.is_alive():
+            proc.terminate()
+            proc.join(timeout=5.0)
+        self._conn.close()
+
+    def __enter__(self) -> "BudgetedRomSensitivities":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

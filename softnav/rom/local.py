@@ -48,8 +48,9 @@ import numpy as np
 from softnav.rom.model import ReducedModel, ReducedNewton, RomResult, RomSample
 from softnav.rom.sampled import QuadraticFaces
 
-#: cells whose models are kept built (a cell's model costs ~0.1 s to build)
-CELL_CACHE = 16
+#: cells whose models are kept built. A cell's model costs 46-111 ms to build and ~9 MB
+#: (paper robot); the paper's figure-eight visits 26 boxes (54 crossings), so 16 thrashed
+CELL_CACHE = 64
 
 
 def lattice_levels(u_max: float, fractions) -> np.ndarray:

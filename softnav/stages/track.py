@@ -236,7 +236,7 @@ class TrackStage(Stage):
             plant = None
             # before the simulated robot starts ticking: the fem_async process's start and the
             # online model's first (cold) solve must not hold up the device
-            parts = live_jacobian(cfg, controller, inputs, stack)
+            parts = live_jacobian(cfg, controller, inputs, stack, cfg.track.realtime or ctx.port is not None)
             if ctx.port is None:
                 truth, trom = inputs.get("truth"), inputs.get("truth_rom")
                 plant, truth_sha = truth_plant(
@@ -287,11 +287,12 @@ def model_inputs(cfg: Config) -> tuple[str, ...]:
     )
 
 
-def live_jacobian(cfg: Config, controller, inputs: Mapping[str, Path], stack) -> list:
+def live_jacobian(cfg: Config, controller, inputs: Mapping[str, Path], stack, realtime: bool = False) -> list:
     """Wire the live Jacobian of ``controller.jacobian`` into ``controller`` (fem_async: the
     background full FEM; online: the controller's reduced model, rom.h5 of the ``rom``
-    stage); returns the callables giving its track.h5 attributes (``fem_async_*``,
-    ``online_*``) after the run."""
+    stage; ``realtime``: solved in a process of its own with the deadline
+    ``controller.online_budget_s`` per step); returns the callables giving its track.h5 attributes
+    (``fem_async_*``, ``online_*``) after the run."""
     parts: list = []
     if cfg.controller.jacobian == "fem_async":
         from softnav.control.async_fem import AsyncFemSensitivities
@@ -308,8 +309,18 @@ def live_jacobian(cfg: Config, controller, inputs: Mapping[str, Path], stack) ->
                 "controller.jacobian = 'online': needs the controller's reduced model (softnav rom CONFIG "
                 "--sweep SWEEP -o rom.h5, then --rom rom.h5; softnav run builds it)"
             )
-        rom, _, _ = load_rom(cfg, Path(inputs["rom"]))
-        online = OnlineRomSensitivities(rom, cfg.solver)
+        budget = cfg.controller.online_budget_s
+        if budget is None:
+            budget = 0.5 / cfg.track.rate_hz
+        online: Any
+        if realtime:  # in a process of its own, with a deadline
+            from softnav.control.online import BudgetedRomSensitivities
+
+            rom_cfg = Config.model_validate(cfg.model_dump()).model_dump_json()
+            online = stack.enter_context(BudgetedRomSensitivities(rom_cfg, str(inputs["rom"]), budget))
+        else:  # the fake clock: no deadline to keep, the solve at every step's own pressures
+            rom, _, _ = load_rom(cfg, Path(inputs["rom"]))
+            online = OnlineRomSensitivities(rom, cfg.solver)
         controller.sensitivities = online
         parts.append(lambda: {f"online_{k}": v for k, v in online.stats().items()})
     return parts

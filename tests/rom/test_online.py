@@ -149,6 +149,46 @@ def test_online_jacobian_is_the_projected_reduced_sensitivity_and_matches_finite
     np.testing.assert_allclose(step.jacobian, fd, rtol=0, atol=2e-2 * np.abs(fd).max())
 
 
+@pytest.mark.slow  # the solver process's start (imports, numba, the model): ~10 s
+def test_budgeted_online_jacobian_serves_the_solve_at_its_own_pressures_or_the_newest_older_one(tiny):
+    """The real-time online Jacobian: with a budget the solve fits in, every step gets the
+    reduced sensitivities at its own pressures (those of independent solves from rest);
+    with a zero budget the step never waits, gets the newest older result, and the stats
+    count those steps as stale with their lag in kPa."""
+    from softnav.control.online import BudgetedRomSensitivities
+
+    cfg, _, rom_path, rom = tiny
+    cfg_json = Config.model_validate(cfg.model_dump()).model_dump_json()
+    with BudgetedRomSensitivities(cfg_json, str(rom_path), budget_s=5.0) as online:
+        for p in PATH_KPA[1:]:
+            dpos, daxis = online(p)
+            ref = _cold(rom, cfg.solver, p)
+            np.testing.assert_allclose(dpos, ref.dpos_du, rtol=0, atol=1e-4 * np.abs(ref.dpos_du).max())
+            np.testing.assert_allclose(daxis, ref.daxis_du, rtol=0, atol=1e-4 * np.abs(ref.daxis_du).max())
+        st = online.stats()
+        assert st["fresh_fraction"] == 1.0 and st["solves"] == 4 and st["failures"] == 0
+    with BudgetedRomSensitivities(cfg_json, str(rom_path), budget_s=0.0) as online:
+        t0 = time.perf_counter()
+        assert online(PATH_KPA[1]) is None  # nothing solved yet, and no waiting for it
+        waited = time.perf_counter() - t0
+        deadline = time.monotonic() + 20.0
+        while online.stats()["solves"] < 1 and time.monotonic() < deadline:
+            online._collect(0.05)
+        dpos, _ = online(PATH_KPA[2])  # the solve at PATH_KPA[1], handed to a step at PATH_KPA[2]
+        np.testing.assert_allclose(dpos, _cold(rom, cfg.solver, PATH_KPA[1]).dpos_du, atol=1e-4 * np.abs(dpos).max())
+        st = online.stats()
+        assert st["fresh_fraction"] == 0.0
+        np.testing.assert_allclose(st["stale_lag_max_kpa"], np.linalg.norm(PATH_KPA[2] - PATH_KPA[1]))
+    assert waited < 0.05
+
+
+def test_online_budget_must_stay_below_one_control_period():
+    raw = _tiny_raw()
+    raw["controller"] = dict(raw.get("controller") or {}, jacobian="online", online_budget_s=0.06)
+    with pytest.raises(ValueError, match="online_budget_s"):
+        Config.model_validate(raw)
+
+
 def test_online_modes_refuse_a_sweep_without_displacements(tmp_path):
     raw = _tiny_raw()
     raw["sweep"]["store_displacements"] = False

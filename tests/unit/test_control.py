@@ -370,7 +370,8 @@ def test_controller_params_from_config(ci_config):
     params = controller_params(ci_config)
     assert params.u_max_kpa == ci_config.robot.u_max_kpa
     assert params.fov_half_angle_deg == ci_config.controller.fov_half_angle_deg
-    shared = set(ControllerCfg.model_fields) - {"u_max_kpa"}
+    # online_budget_s: the track stage's wiring of the online model (a deadline), not a step parameter
+    shared = set(ControllerCfg.model_fields) - {"u_max_kpa", "online_budget_s"}
     assert all(getattr(params, k) == getattr(ci_config.controller, k) for k in shared)
     # the config refuses an unknown weighting when it is loaded ...
     with pytest.raises(ValueError, match="weighting"):
