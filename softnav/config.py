@@ -800,17 +800,21 @@ class Calibrate(_Model):
 
 
 class Rom(_Model):
-    """The hyper-reduced online model (``softnav rom``, softnav.rom, docs/rom.md): POD
-    ``basis_size`` modes of the sweep's snapshots (plus full solves at the interior grid of
-    ``interior_levels`` per axis, all chambers pressurised), ECSW of the solid, fibre and
-    pressure forces to the relative tolerance ``ecsw_tolerance`` on ``training_states``
-    snapshots, validated at ``validation_points`` random pressures (``seed``). The
-    defaults are the best measured so far on the paper robot for that global basis (basis
-    48: 1.5-27 mm at held-out points, 24: 3.5-30 mm; the linear Galerkin model locks,
-    docs/rom.md). ``kind: local`` (softnav.rom.local) is accurate instead: on the paper
-    robot 0.181 mm / 0.136 deg max at 20 held-out points with its default ECSW, a warm step
-    15.7 ms against the full FEM's 113 ms, but 500 s to build; ``interior_levels``,
-    ``basis_size``, ``ecsw_tolerance`` and ``training_states`` do not apply to it."""
+    """The hyper-reduced online model (``softnav rom``, softnav.rom, docs/rom.md).
+
+    ``kind: local`` (the default; softnav.rom.local): local affine bases on a lattice of
+    full FEM states (``lattice_levels``), the rubber cells sampled per lattice box by ECSW
+    (``local_ecsw_tolerance``). Measured on the paper robot (benchmarks/bench_rom.py, 20
+    random held-out pressures): tip max 0.181 mm, axis max 0.136 deg; a warm step 15.7 ms
+    against the full FEM's 113 ms; 330-500 s to build on 2 workers.
+
+    ``kind: global``: one POD basis of ``basis_size`` modes of the sweep's snapshots (plus
+    full solves at the interior grid of ``interior_levels`` per axis), ECSW of the solid,
+    fibre and pressure forces to ``ecsw_tolerance`` on ``training_states`` snapshots. It
+    builds in ~90 s and solves in ~8 ms, but on the paper robot it is 1.5-27 mm off at
+    held-out points: the linear Galerkin model locks (docs/rom.md); it serves as a
+    Jacobian, not as a robot. Both are validated at ``validation_points`` random
+    pressures (``seed``)."""
 
     basis_size: PosInt = 48
     ecsw_tolerance: Annotated[float, Field(gt=0, lt=1, allow_inf_nan=False)] = 1e-3
@@ -818,10 +822,11 @@ class Rom(_Model):
     training_states: Annotated[int, Field(ge=2)] = 150
     validation_points: Annotated[int, Field(ge=0)] = 6
     seed: int = 0
-    #: ``global``: the one POD basis above with ECSW; ``local``: local affine bases on a
-    #: lattice of full FEM states (softnav.rom.local), every element evaluated: measured on
-    #: the paper robot 0.17 mm / 0.12 deg at 20 held-out random pressures (global: 27 mm)
-    kind: Literal["global", "local"] = "global"
+    #: ``local``: local affine bases on a lattice of full FEM states (softnav.rom.local):
+    #: measured on the paper robot 0.181 mm / 0.136 deg at 20 held-out random pressures;
+    #: ``global``: the one POD basis (27 mm there). Local became the default when it met
+    #: the accuracy target (a rom plant should be the robot, not a 27 mm-off copy of it)
+    kind: Literal["global", "local"] = "local"
     #: the local lattice's levels per chamber as fractions of u_max, from 0 to 1, graded
     #: towards 0 where the rings switch between slack and taut (measured: the uniform-ish
     #: 8 levels 0, .1, .25, ... gave 0.31 mm at 1.1 kPa; these 9 give 0.17 mm)
@@ -844,10 +849,10 @@ class Rom(_Model):
 
     @model_serializer(mode="wrap")
     def _dump(self, handler):
-        # the local kind's keys stay out of dumps of a global model: existing hashes hold
+        # the local kind's keys stay out of dumps of a global model (its kind stays in: the
+        # default is local, and a dump must load back as the same model)
         d = handler(self)
         if self.kind == "global":
-            d.pop("kind", None)
             d.pop("lattice_levels", None)
             d.pop("local_ecsw_tolerance", None)
         return d

@@ -105,7 +105,7 @@ def _init_worker(cfg_json: str, lattice_arrays: tuple, rotations: bool) -> None:
     model = Model.build(build_mesh(cfg.robot), cfg.robot, cfg.solver)
     maps = rotation_maps(model.mesh.points, model.mesh.n_chambers) if rotations else None
     levels, index, u, du = lattice_arrays
-    _WORKER["rom"] = LocalRom(model, Lattice(levels, index, u, du, maps))
+    _WORKER["rom"] = LocalRom(model, Lattice(levels, index, u, du, maps), cache=1)
 
 
 def _box_task(args):  # pragma: no cover - runs in a worker process
@@ -148,7 +148,7 @@ def train_boxes(cfg, model, lattice, tol: float, progress=None, workers: int = 1
         finally:
             pool.shutdown(cancel_futures=True)
     else:
-        rom = LocalRom(model, lattice)
+        rom = LocalRom(model, lattice, cache=1)  # each box is trained once
         for t in tasks:
             results.append(train_box(rom, *t))
             progress("ecsw")

@@ -48,8 +48,9 @@ import numpy as np
 from softnav.rom.model import ReducedModel, ReducedNewton, RomResult, RomSample
 from softnav.rom.sampled import QuadraticFaces
 
-#: cells whose models are kept built. A cell's model costs 46-111 ms to build and ~9 MB
-#: (paper robot); the paper's figure-eight visits 26 boxes (54 crossings), so 16 thrashed
+#: cells whose models are kept built by a solver. A cell's model costs 46-111 ms to build
+#: and ~9 MB with its ECSW sample (paper robot); the paper's figure-eight visits 26 boxes
+#: (54 crossings), so 16 thrashed
 CELL_CACHE = 64
 
 
@@ -248,8 +249,11 @@ class LocalRom:
     uses one (``n_chambers``, ``n``, ``displacement(q)``, ``newton(solver)``), with the
     state q the full displacement (ndof,)."""
 
-    def __init__(self, model, lattice: Lattice, boxes: dict | None = None):
+    def __init__(self, model, lattice: Lattice, boxes: dict | None = None, cache: int = CELL_CACHE):
         self.model = model
+        #: box models kept built (the ECSW training builds each box once: it keeps 1; an
+        #: unsampled box model is ~4x the size of a sampled one)
+        self.cache = int(cache)
         self.lattice = lattice
         #: lower corner -> (cell ids, weights): the ECSW sample of each box's solid cells
         #: (softnav.rom.box_ecsw); None: every cell
@@ -303,7 +307,7 @@ class LocalRom:
         rm.faces = [QuadraticFaces(f) for f in rm.faces]  # type: ignore[misc]
         out = (rm, u0, B)
         self._cells[lo] = out
-        if len(self._cells) > CELL_CACHE:
+        if len(self._cells) > self.cache:
             self._cells.popitem(last=False)
         return out
 

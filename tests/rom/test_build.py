@@ -26,6 +26,7 @@ def test_rom_stage_builds_a_model_that_reproduces_its_interior_training_state(tm
     raw = yaml.safe_load((Path(__file__).resolve().parents[2] / "configs" / "ci.yaml").read_text())
     raw["sweep"] = {"points_per_axis": 3, "store_displacements": True}
     raw["rom"] = {
+        "kind": "global",
         "basis_size": 20,
         "ecsw_tolerance": 1e-6,
         "interior_levels": 1,

@@ -25,6 +25,7 @@ def _tiny_raw() -> dict:
     raw = yaml.safe_load((ROOT / "configs" / "ci.yaml").read_text())
     raw["sweep"] = {"points_per_axis": 3, "store_displacements": True}
     raw["rom"] = {
+        "kind": "global",
         "basis_size": 12,
         "ecsw_tolerance": 1e-3,
         "interior_levels": 1,
