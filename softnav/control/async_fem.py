@@ -41,7 +41,9 @@ def _serve(conn, config_json: str) -> None:  # pragma: no cover - runs in the sp
     from softnav.fem.model import Model
     from softnav.fem.solve import Newton, reset_to_rest
     from softnav.mesh.build import build_mesh
+    from softnav.sweep.executors import lower_priority
 
+    lower_priority()  # the loop and the device tick come first
     cfg = Config.model_validate_json(config_json)
     model = Model.build(build_mesh(cfg.robot), cfg.robot, cfg.solver)
     newton = Newton(model)

@@ -146,6 +146,12 @@ def _execute(
     n = min(workers or os.cpu_count() or 1, len(payloads))
     in_process_only = registry is not None and not isinstance(registry, str)
     if scheduler is None and (n <= 1 or in_process_only):
+        # one variant at a time: its stages get the machine's cores (a sweep's or a local
+        # rom's solves); measured: the paper's local rom took 1507 s on one stage worker in
+        # the online study, 360 s on 2 in a pipeline
+        cores = max(1, os.cpu_count() or 1) if n <= 1 else 1
+        for p in payloads:
+            p["options"] = dict(p["options"], workers=cores)
         return [_serial(p, registry, echo) for p in payloads]
     if scheduler is not None:
         from dask.distributed import Client

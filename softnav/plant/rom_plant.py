@@ -269,7 +269,9 @@ def _serve(conn, config_json: str, rom_path: str) -> None:  # pragma: no cover -
     """The solver process: solve the newest requested pressures, warm-started, until told to stop."""
     from softnav.config import Config
     from softnav.stages.rom import load_rom
+    from softnav.sweep.executors import lower_priority
 
+    lower_priority()  # the loop and the device tick come first
     cfg = Config.model_validate_json(config_json)
     rom, _, _ = load_rom(cfg, Path(rom_path))
     newton = rom.newton(cfg.solver)

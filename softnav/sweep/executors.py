@@ -40,6 +40,21 @@ def thread_limits(threads: int) -> Iterator[None]:
                 os.environ[v] = val
 
 
+#: the niceness of the live models' solver processes (the rom plant's, the online
+#: Jacobian's, fem_async's): below the control loop and the simulated device's tick
+BACKGROUND_NICENESS = 5
+
+
+def lower_priority(increment: int = BACKGROUND_NICENESS) -> None:
+    """Lower this process's CPU priority by ``increment`` (a background solver of a
+    real-time run: on 2 cores, the loop, the device's 2 ms tick and two solver processes
+    compete, and the tick must win); a no-op where the OS has no nice()."""
+    try:
+        os.nice(increment)
+    except (AttributeError, OSError):  # pragma: no cover - not POSIX
+        pass
+
+
 def cpu_count() -> int:
     try:
         return len(os.sched_getaffinity(0))
