@@ -130,8 +130,10 @@ class BudgetedRomSensitivities:
     often that happened (``fresh_fraction``) and how far the stale ones lagged (kPa).
 
     Before the first result it returns None (the controller falls back to the table's
-    sensitivities, as ``fem_async`` does). The process is spawned with one BLAS thread and
-    stopped by :meth:`close` (a context manager), also when the loop aborts.
+    sensitivities, as ``fem_async`` does), and so it does for the rest of the run if the
+    solver process dies (``stats()["process_lost_at_step"]``; -1: it did not). The process
+    is spawned with one BLAS thread and stopped by :meth:`close` (a context manager), also
+    when the loop aborts.
 
     Parameters
     ----------
@@ -174,22 +176,32 @@ class BudgetedRomSensitivities:
         self._wait_s: list[float] = []
         self._lag: list[float] = []
         self._calls, self._fresh, self._failures = 0, 0, 0
+        self._lost_at: int | None = None  # the step at which the solver process was found gone
 
     def __call__(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
         u = np.asarray(u, float)
         t0 = time.perf_counter()
         deadline = t0 + self.budget_s
         self._calls += 1
-        while True:
-            self._collect(0.0)
-            if self._inflight is None and (self._latest is None or not np.array_equal(self._latest[0], u)):
-                self._conn.send(u.tolist())
-                self._inflight = u.copy()
-            if self._latest is not None and np.array_equal(self._latest[0], u):
-                break
-            left = deadline - time.perf_counter()
-            if left <= 0 or not self._collect(left):
-                break
+        if self._lost_at is not None:
+            return None
+        try:
+            while True:
+                self._collect(0.0)
+                if self._inflight is None and (self._latest is None or not np.array_equal(self._latest[0], u)):
+                    self._conn.send(u.tolist())
+                    self._inflight = u.copy()
+                if self._latest is not None and np.array_equal(self._latest[0], u):
+                    break
+                left = deadline - time.perf_counter()
+                if left <= 0 or not self._collect(left):
+                    break
+        except (EOFError, OSError) as exc:
+            # the solver process is gone: from now on the controller takes the table's
+            # sensitivities (None), not ones frozen at an old state; track.h5 records when
+            self._lost_at = self._calls
+            log.error("online Jacobian: the solver process is gone (%s); the table's sensitivities from now on", exc)
+            return None
         self._wait_s.append(time.perf_counter() - t0)
         if self._latest is None:
             return None
@@ -240,6 +252,7 @@ class BudgetedRomSensitivities:
             "fresh_fraction": self._fresh / self._calls if self._calls else float("nan"),
             "stale_lag_mean_kpa": q(stale, np.mean),
             "stale_lag_max_kpa": q(stale, np.max),
+            "process_lost_at_step": -1 if self._lost_at is None else self._lost_at,
         }
 
     def close(self) -> None:

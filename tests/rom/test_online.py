@@ -178,8 +178,13 @@ def test_budgeted_online_jacobian_serves_the_solve_at_its_own_pressures_or_the_n
         dpos, _ = online(PATH_KPA[2])  # the solve at PATH_KPA[1], handed to a step at PATH_KPA[2]
         np.testing.assert_allclose(dpos, _cold(rom, cfg.solver, PATH_KPA[1]).dpos_du, atol=1e-4 * np.abs(dpos).max())
         st = online.stats()
-        assert st["fresh_fraction"] == 0.0
+        assert st["fresh_fraction"] == 0.0 and st["process_lost_at_step"] == -1
         np.testing.assert_allclose(st["stale_lag_max_kpa"], np.linalg.norm(PATH_KPA[2] - PATH_KPA[1]))
+        # the solver process dies: the step falls back to the table (None), the run goes on
+        online._proc.kill()
+        online._proc.join(5.0)
+        assert online(PATH_KPA[3]) is None and online(PATH_KPA[4]) is None
+        assert online.stats()["process_lost_at_step"] == 3
     assert waited < 0.05
 
 
