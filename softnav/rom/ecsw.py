@@ -24,10 +24,15 @@ def nnls_sparse(G: np.ndarray, b: np.ndarray, tol: float, max_elements: int | No
 
     G : (m, E) float; b : (m,) float. Returns (w (E,) float >= 0, relative residual).
     Works on the Gram matrix G^T G (E, E) and G^T b, formed once, so that each outer
-    iteration costs a Cholesky solve of the active set (k, k) instead of a least squares
-    of (m, k): on the paper robot (m ~ 4000 rows, E ~ 1152 cells, k ~ 100-300) the
-    difference between seconds and minutes. The squared condition number is harmless at
-    the tolerances used (>= 1e-4); a failed Cholesky falls back to least squares.
+    iteration costs a solve with the active set's (k, k) Cholesky factor instead of a least
+    squares of (m, k): on the paper robot (m ~ 1500-4000 rows, E ~ 1152 cells, k ~ 100-300)
+    the difference between seconds and minutes. The factor grows by one bordered row per
+    added element (O(k^2)) and is refactored only when an element is dropped; one product
+    M w per outer iteration gives both the residual and the gradient. Measured on 4 paper
+    boxes' training matrices (1488 x 1152, 268-324 kept): 0.31-0.49 s against 0.57-0.90 s
+    with a fresh Cholesky per iteration, the same elements, weights within 5e-9. The
+    squared condition number is harmless at the tolerances used (>= 1e-4); a failed
+    Cholesky falls back to least squares.
     """
     import scipy.linalg as sl
 
@@ -40,28 +45,60 @@ def nnls_sparse(G: np.ndarray, b: np.ndarray, tol: float, max_elements: int | No
     c = G.T @ b
     active = np.zeros(E, bool)
     cap = E if max_elements is None else min(E, max_elements)
+    order: list[int] = []  # the active set in the order of the factor's rows
+    L = np.zeros((0, 0))  # lower Cholesky factor of M[order][:, order]
 
-    def rel_res(x):
-        return math.sqrt(max(bb - 2.0 * float(x @ c) + float(x @ (M @ x)), 0.0) / bb)
+    def refactor():
+        nonlocal L
+        idx = np.asarray(order, np.int64)
+        L = np.linalg.cholesky(M[np.ix_(idx, idx)]) if idx.size else np.zeros((0, 0))
+
+    def append(j):
+        nonlocal L
+        k = len(order)
+        col = M[np.asarray(order, np.int64), j] if k else np.zeros(0)
+        ell = sl.solve_triangular(L, col, lower=True, check_finite=False) if k else col
+        d2 = float(M[j, j] - ell @ ell)
+        if not d2 > 1e-14 * max(float(M[j, j]), 1e-300):
+            raise np.linalg.LinAlgError("the Gram matrix of the active set is singular")
+        Ln = np.zeros((k + 1, k + 1))
+        Ln[:k, :k] = L
+        Ln[k, :k] = ell
+        Ln[k, k] = math.sqrt(d2)
+        L = Ln
+        order.append(j)
 
     def sub(idx):
-        try:
-            return sl.cho_solve(sl.cho_factor(M[np.ix_(idx, idx)]), c[idx])
-        except (np.linalg.LinAlgError, sl.LinAlgError):
-            return np.linalg.lstsq(G[:, idx], b, rcond=None)[0]
+        if L.shape[0] == idx.size:
+            try:
+                y = sl.solve_triangular(L, c[idx], lower=True, check_finite=False)
+                return sl.solve_triangular(L.T, y, lower=False, check_finite=False)
+            except (np.linalg.LinAlgError, sl.LinAlgError, ValueError):
+                pass
+        return np.linalg.lstsq(G[:, idx], b, rcond=None)[0]
 
+    factored = True
     for _ in range(3 * cap):
-        if rel_res(w) <= tol or active.sum() >= cap:
+        Mw = M @ w  # one product per outer iteration gives the residual and the gradient
+        if math.sqrt(max(bb - 2.0 * float(w @ c) + float(w @ Mw), 0.0) / bb) <= tol or active.sum() >= cap:
             break
-        grad = c - M @ w
+        grad = c - Mw
         grad[active] = -np.inf
         j = int(np.argmax(grad))
         if grad[j] <= 0.0:
             break
         active[j] = True
+        try:
+            if factored:
+                append(j)
+            else:
+                order.append(j)
+        except np.linalg.LinAlgError:
+            order.append(j)
+            factored = False
         while True:
-            idx = np.flatnonzero(active)
-            z = sub(idx)
+            idx = np.asarray(order, np.int64)
+            z = sub(idx) if factored else np.linalg.lstsq(G[:, idx], b, rcond=None)[0]
             if np.all(z > 0.0):
                 w[:] = 0.0
                 w[idx] = z
@@ -74,6 +111,13 @@ def nnls_sparse(G: np.ndarray, b: np.ndarray, tol: float, max_elements: int | No
             drop = idx[w[idx] <= 1e-14 * max(1.0, float(w.max()))]
             active[drop] = False
             w[drop] = 0.0
+            gone = set(drop.tolist())
+            order[:] = [i for i in order if i not in gone]
+            try:
+                refactor()
+                factored = True
+            except np.linalg.LinAlgError:
+                factored = False
             if not active.any():
                 break
     return w, float(np.linalg.norm(b - G @ w)) / math.sqrt(bb)
