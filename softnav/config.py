@@ -805,8 +805,8 @@ class Rom(_Model):
     ``kind: local`` (the default; softnav.rom.local): local affine bases on a lattice of
     full FEM states (``lattice_levels``), the rubber cells sampled per lattice box by ECSW
     (``local_ecsw_tolerance``). Measured on the paper robot (benchmarks/bench_rom.py, 20
-    random held-out pressures): tip max 0.181 mm, axis max 0.136 deg; a warm step 15.7 ms
-    against the full FEM's 113 ms; 330-500 s to build on 2 workers.
+    random held-out pressures): tip max 0.181 mm, axis max 0.136 deg; a warm step 12.2 ms
+    against the full FEM's 99 ms; ~300 s to build on 2 workers (idle).
 
     ``kind: global``: one POD basis of ``basis_size`` modes of the sweep's snapshots (plus
     full solves at the interior grid of ``interior_levels`` per axis), ECSW of the solid,
