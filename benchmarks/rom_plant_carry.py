@@ -1,6 +1,6 @@
 """The rom plant along a logged run: warm solve times and the error of its first-order carry.
 
-    python benchmarks/rom_plant_carry.py CONFIG TRUTH_ROM.h5 TRACK.h5 [--steps 400]
+    python benchmarks/rom_plant_carry.py CONFIG TRUTH_ROM.h5 TRACK.h5 [--steps 400] [--spans 1,4,16]
 
 Replays the measured chamber pressures of a track.h5 (one row per control step) through the
 plant's reduced model (``RomPlant``, blocking: the solves in this process, timed): a warm
@@ -27,6 +27,12 @@ def main() -> None:
     ap.add_argument("truth_rom", type=Path)
     ap.add_argument("track", type=Path)
     ap.add_argument("--steps", type=int, default=400)
+    ap.add_argument(
+        "--spans",
+        type=lambda t: [int(x) for x in t.split(",")],
+        default=[1],
+        help="carries over these step counts, comma separated (1: to the next step's pressures)",
+    )
     args = ap.parse_args()
 
     from softnav.config import load_config
@@ -41,16 +47,25 @@ def main() -> None:
     u_max = cfg.robot.u_max_kpa
     P = np.clip(np.asarray(schema.read_track(args.track).steps["pressure_kpa"], float), 0.0, u_max)[: args.steps]
     dist, pos_err, ax_err = [], [], []
+    states = []  # every step's solved state, for the carries over several steps
     for u in P:
-        at, pos, axis, dpos, daxis = plant._state
-        du = u - at
-        carried = pos + dpos @ du
-        a = axis + daxis @ du
-        a /= np.linalg.norm(a)
-        solved, s_axis = plant.tip_pose(u)
-        dist.append(float(np.max(np.abs(du))))
-        pos_err.append(float(np.linalg.norm(carried - solved)))
-        ax_err.append(math.degrees(math.acos(min(1.0, float(a @ s_axis)))))
+        states.append(plant._state)
+        plant.tip_pose(u)
+    states.append(plant._state)
+    # a carry from the state solved at step k to the pressures of step k + span: span 1 is
+    # a reading while the next solve is in flight; longer spans are the live runs' carries
+    # while a slow solve (a new box, Newton cycling) is in flight (up to 6-8 kPa measured)
+    for span in args.spans:
+        for k in range(len(P) - span + 1):
+            at, pos, axis, dpos, daxis = states[k]
+            _, s_pos, s_axis, _, _ = states[k + span]  # solved at P[k + span - 1]
+            du = P[k + span - 1] - at
+            carried = pos + dpos @ du
+            a = axis + daxis @ du
+            a /= np.linalg.norm(a)
+            dist.append(float(np.max(np.abs(du))))
+            pos_err.append(float(np.linalg.norm(carried - s_pos)))
+            ax_err.append(math.degrees(math.acos(min(1.0, float(a @ s_axis)))))
     st = plant.stats()
     d, e, ea = np.array(dist), np.array(pos_err), np.array(ax_err)
     print(
@@ -59,7 +74,7 @@ def main() -> None:
     )
     out = {"solves": st["solves"], "solve_median_ms": st["solve_median_ms"], "solve_p95_ms": st["solve_p95_ms"],
            "solve_max_ms": st["solve_max_ms"], "carry": []}  # fmt: skip
-    for lo, hi in ((0.0, 0.25), (0.25, 0.5), (0.5, 1.0), (1.0, 2.0), (2.0, math.inf)):
+    for lo, hi in ((0.0, 0.25), (0.25, 0.5), (0.5, 1.0), (1.0, 2.0), (2.0, 4.0), (4.0, 8.0), (8.0, math.inf)):
         m = (d > lo) & (d <= hi)
         if not m.any():
             continue

@@ -55,6 +55,10 @@ __all__ = ["RomPlant"]
 log = logging.getLogger(__name__)
 
 
+#: carry distances (kPa) whose exceedances the plant counts (stats: carried_beyond_*_kpa)
+CARRY_BANDS_KPA = (1.0, 4.0)
+
+
 class RomPlant:
     """Tip pose from the plant's reduced model; P-V from ``pv`` (see module docstring).
 
@@ -89,6 +93,10 @@ class RomPlant:
         self._solve_s: list[float] = []
         self._served, self._carried, self._failures = 0, 0, 0
         self._carry_kpa = 0.0
+        #: readings carried farther than CARRY_BANDS_KPA (first-order error measured on the
+        #: paper plant, benchmarks/rom_plant_carry.py: max 0.09 mm up to 1 kPa, 0.49 mm at
+        #: 1-2, 1.9 mm at 2-4, 5.5 mm at 4-8 kPa)
+        self._carried_beyond = [0] * len(CARRY_BANDS_KPA)
         self._busy = False
         self._proc: Any = None  # the solver process (non-blocking mode)
         self._q = np.zeros(rom.n)
@@ -126,7 +134,10 @@ class RomPlant:
             if not self.blocking:
                 self._post(u)
                 self._carried += 1
-                self._carry_kpa = max(self._carry_kpa, float(np.max(np.abs(du))))
+                far = float(np.max(np.abs(du)))
+                self._carry_kpa = max(self._carry_kpa, far)
+                for i, band in enumerate(CARRY_BANDS_KPA):
+                    self._carried_beyond[i] += far > band
                 a = axis + daxis @ du
                 return pos + dpos @ du, a / np.linalg.norm(a)
             t0 = time.perf_counter()
@@ -174,6 +185,7 @@ class RomPlant:
             self._collect()
             t = np.asarray(self._solve_s) * 1e3
             served, carried, failures, carry = self._served, self._carried, self._failures, self._carry_kpa
+            beyond = list(self._carried_beyond)
         q = (lambda f: float(f(t))) if t.size else (lambda f: float("nan"))
         return {
             "solves": int(t.size),
@@ -183,6 +195,7 @@ class RomPlant:
             "served_unsolved": served,
             "carried": carried,
             "carry_max_kpa": carry,
+            **{f"carried_beyond_{b:g}_kpa": n for b, n in zip(CARRY_BANDS_KPA, beyond)},
             "failures": failures,
             "tolerance_kpa": self.tolerance_kpa,
             "blocking": self.blocking,
