@@ -21,14 +21,13 @@ manager), also when the loop aborts.
 from __future__ import annotations
 
 import logging
-import multiprocessing as mp
 import time
 from typing import Any
 
 import numpy as np
 
 from softnav.config import Config
-from softnav.sweep.executors import thread_limits
+from softnav.sweep.executors import start_solver_process, stop_solver_process
 
 __all__ = ["AsyncFemSensitivities"]
 
@@ -41,7 +40,7 @@ def _serve(conn, config_json: str) -> None:  # pragma: no cover - runs in the sp
     from softnav.fem.model import Model
     from softnav.fem.solve import Newton, reset_to_rest
     from softnav.mesh.build import build_mesh
-    from softnav.sweep.executors import lower_priority
+    from softnav.sweep.executors import lower_priority, newest_request
 
     lower_priority()  # the loop and the device tick come first
     cfg = Config.model_validate_json(config_json)
@@ -49,12 +48,7 @@ def _serve(conn, config_json: str) -> None:  # pragma: no cover - runs in the sp
     newton = Newton(model)
     warm = False
     conn.send(("ready", None))
-    while True:
-        msg = conn.recv()
-        while conn.poll():  # only the newest request counts
-            msg = conn.recv()
-        if msg is None:
-            return
+    while (msg := newest_request(conn)) is not None:
         u = np.clip(np.asarray(msg, float), 0.0, cfg.robot.u_max_kpa)
         t0 = time.perf_counter()
         res = None
@@ -86,16 +80,9 @@ class AsyncFemSensitivities:
     def __init__(self, cfg: Config, start_timeout_s: float = 120.0) -> None:
         data = {"name": cfg.name, "robot": cfg.robot, "solver": cfg.solver}
         config_json = Config.model_validate(data).model_dump_json()
-        ctx = mp.get_context("spawn")
-        self._conn, child = ctx.Pipe()
-        with thread_limits(1):
-            self._proc = ctx.Process(target=_serve, args=(child, config_json), daemon=True, name="softnav-fem-async")
-            self._proc.start()
-        child.close()
-        if not self._conn.poll(start_timeout_s):
-            self.close()
-            raise RuntimeError(f"the FEM process did not start within {start_timeout_s} s")
-        self._conn.recv()  # "ready"
+        self._proc, self._conn, _ = start_solver_process(  # its first message: "ready"
+            _serve, (config_json,), "softnav-fem-async", "the FEM process", start_timeout_s
+        )
         self._latest: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._busy = False
         self._updates, self._failures, self._solve_s = 0, 0, 0.0
@@ -139,15 +126,9 @@ class AsyncFemSensitivities:
         }
 
     def close(self) -> None:
-        try:
-            self._conn.send(None)
-        except (OSError, ValueError):
-            pass
-        self._proc.join(timeout=5.0)
-        if self._proc.is_alive():
-            self._proc.terminate()
-            self._proc.join(timeout=5.0)
-        self._conn.close()
+        proc, self._proc = self._proc, None
+        if proc is not None:
+            stop_solver_process(proc, self._conn)
 
     def __enter__(self) -> "AsyncFemSensitivities":
         return self

@@ -89,7 +89,7 @@ def _serve(conn, config_json: str, rom_path: str) -> None:  # pragma: no cover -
 
     from softnav.config import Config
     from softnav.stages.rom import load_rom
-    from softnav.sweep.executors import lower_priority
+    from softnav.sweep.executors import lower_priority, newest_request
 
     lower_priority()  # the loop and the device tick come first
     cfg = Config.model_validate_json(config_json)
@@ -97,12 +97,7 @@ def _serve(conn, config_json: str, rom_path: str) -> None:  # pragma: no cover -
     newton = rom.newton(cfg.solver)
     rest = newton.solve(np.zeros(rom.n_chambers))
     conn.send(("ready", None, None, None, 0.0, 0) if rest.converged else ("failed", None, rest.message, None, 0.0, 0))
-    while True:
-        msg = conn.recv()
-        while conn.poll():  # only the newest request counts
-            msg = conn.recv()
-        if msg is None:
-            return
+    while (msg := newest_request(conn)) is not None:
         u = np.asarray(msg, float)
         t0 = time.perf_counter()
         res = newton.solve(u, with_sensitivity=True)
@@ -146,26 +141,16 @@ class BudgetedRomSensitivities:
     """
 
     def __init__(self, config_json: str, rom_path: str, budget_s: float, start_timeout_s: float = 300.0) -> None:
-        import multiprocessing as mp
-
-        from softnav.sweep.executors import thread_limits
+        from softnav.sweep.executors import start_solver_process
 
         if not (np.isfinite(budget_s) and budget_s >= 0):
             raise ValueError(f"budget_s must be finite and >= 0, got {budget_s}")
         self.budget_s = float(budget_s)
-        ctx = mp.get_context("spawn")
-        self._conn, child = ctx.Pipe()
         self._proc: Any = None
-        with thread_limits(1):
-            self._proc = ctx.Process(
-                target=_serve, args=(child, config_json, rom_path), daemon=True, name="softnav-online-rom"
-            )
-            self._proc.start()
-        child.close()
-        if not self._conn.poll(start_timeout_s):
-            self.close()
-            raise RuntimeError(f"the online model's process did not start within {start_timeout_s} s")
-        kind, _, message, *_ = self._conn.recv()
+        self._proc, self._conn, first = start_solver_process(
+            _serve, (config_json, rom_path), "softnav-online-rom", "the online model's process", start_timeout_s
+        )
+        kind, _, message, *_ = first
         if kind != "ready":
             self.close()
             raise ValueError(f"the reduced model does not converge at rest (0 kPa): {message}")
@@ -256,19 +241,11 @@ class BudgetedRomSensitivities:
         }
 
     def close(self) -> None:
-        proc = getattr(self, "_proc", None)
-        if proc is None:
-            return
-        self._proc = None
-        try:
-            self._conn.send(None)
-        except (OSError, ValueError):
-            pass
-        proc.join(timeout=5.0)
-        if proc.is_alive():
-            proc.terminate()
-            proc.join(timeout=5.0)
-        self._conn.close()
+        from softnav.sweep.executors import stop_solver_process
+
+        proc, self._proc = getattr(self, "_proc", None), None
+        if proc is not None:
+            stop_solver_process(proc, self._conn)
 
     def __enter__(self) -> "BudgetedRomSensitivities":
         return self

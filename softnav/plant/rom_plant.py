@@ -203,19 +203,12 @@ class RomPlant:
 
     def close(self) -> None:
         """Stop the solver process (non-blocking mode); idempotent."""
+        from softnav.sweep.executors import stop_solver_process
+
         with self._lock:
             proc, self._proc = self._proc, None
-        if proc is None:
-            return
-        try:
-            self._conn.send(None)
-        except (OSError, ValueError):
-            pass
-        proc.join(timeout=5.0)
-        if proc.is_alive():
-            proc.terminate()
-            proc.join(timeout=5.0)
-        self._conn.close()
+        if proc is not None:
+            stop_solver_process(proc, self._conn)
 
     def __enter__(self) -> "RomPlant":
         return self
@@ -233,22 +226,16 @@ class RomPlant:
         self._state, self._q = state[:5], state[5]
 
     def _start(self, config_json: str, rom_path: str, start_timeout_s: float = 120.0) -> None:
-        import multiprocessing as mp
+        from softnav.sweep.executors import start_solver_process
 
-        from softnav.sweep.executors import thread_limits
-
-        ctx = mp.get_context("spawn")
-        self._conn, child = ctx.Pipe()
-        with thread_limits(1):
-            self._proc = ctx.Process(
-                target=_serve, args=(child, config_json, rom_path), daemon=True, name="softnav-rom-plant"
-            )
-            self._proc.start()
-        child.close()
-        if not self._conn.poll(start_timeout_s):
-            self.close()
-            raise ValueError(f"the rom plant's solver process did not start within {start_timeout_s} s")
-        self._conn.recv()  # "ready"
+        self._proc, self._conn, _ = start_solver_process(  # its first message: "ready"
+            _serve,
+            (config_json, rom_path),
+            "softnav-rom-plant",
+            "the rom plant's solver process",
+            start_timeout_s,
+            error=ValueError,
+        )
 
     def _post(self, u: np.ndarray) -> None:
         if not self._busy and self._proc is not None:
@@ -282,7 +269,7 @@ def _serve(conn, config_json: str, rom_path: str) -> None:  # pragma: no cover -
     """The solver process: solve the newest requested pressures, warm-started, until told to stop."""
     from softnav.config import Config
     from softnav.stages.rom import load_rom
-    from softnav.sweep.executors import lower_priority
+    from softnav.sweep.executors import lower_priority, newest_request
 
     lower_priority()  # the loop and the device tick come first
     cfg = Config.model_validate_json(config_json)
@@ -290,12 +277,7 @@ def _serve(conn, config_json: str, rom_path: str) -> None:  # pragma: no cover -
     newton = rom.newton(cfg.solver)
     _solve(newton, np.zeros(rom.n_chambers))
     conn.send(("ready", None, None, 0.0))
-    while True:
-        msg = conn.recv()
-        while conn.poll():  # only the newest request counts
-            msg = conn.recv()
-        if msg is None:
-            return
+    while (msg := newest_request(conn)) is not None:
         u = np.asarray(msg, float)
         t0 = time.perf_counter()
         state = _solve(newton, u)

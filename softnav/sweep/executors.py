@@ -55,6 +55,48 @@ def lower_priority(increment: int = BACKGROUND_NICENESS) -> None:
         pass
 
 
+def start_solver_process(target, args: tuple, name: str, what: str, timeout_s: float, error=RuntimeError):
+    """(process, connection, its first message) of a live model's solver process: spawned
+    with one BLAS thread running ``target(child_connection, *args)`` (a daemon), after its
+    first message (its "ready"); ``error(...)`` naming ``what`` if none came within
+    ``timeout_s``. The rom plant's, the online Jacobian's and fem_async's processes."""
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")
+    conn, child = ctx.Pipe()
+    with thread_limits(1):
+        proc = ctx.Process(target=target, args=(child, *args), daemon=True, name=name)
+        proc.start()
+    child.close()
+    if not conn.poll(timeout_s):
+        stop_solver_process(proc, conn)
+        raise error(f"{what} did not start within {timeout_s} s")
+    return proc, conn, conn.recv()
+
+
+def newest_request(conn):
+    """In a solver process: the newest request on ``conn`` (waiting for one; older ones
+    still queued are dropped, only the newest pressures count); None asks it to stop."""
+    msg = conn.recv()
+    while conn.poll():
+        msg = conn.recv()
+    return msg
+
+
+def stop_solver_process(proc, conn) -> None:
+    """Ask a solver process to stop (None on its connection), join it (terminate after 5 s)
+    and close the connection; a process already gone is fine."""
+    try:
+        conn.send(None)
+    except (OSError, ValueError):
+        pass
+    proc.join(timeout=5.0)
+    if proc.is_alive():
+        proc.terminate()
+        proc.join(timeout=5.0)
+    conn.close()
+
+
 def cpu_count() -> int:
     try:
         return len(os.sched_getaffinity(0))
