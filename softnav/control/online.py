@@ -12,6 +12,12 @@ frame). The controller projects them into the virtual camera frame exactly as
 A step whose reduced solve fails keeps the last good sensitivities (and the next solve
 starts from rest); before any success it returns None and the controller falls back to the
 table's sensitivities (when the table has them). ``stats()`` gives the solve times.
+
+That synchronous solve serves the fake-clock runs. A real-time run uses
+:class:`BudgetedRomSensitivities`: the same solve in a process of its own, each step
+waiting at most ``controller.online_budget_s`` for it (the local model's slow solves, box
+entries and Newton cycling near the rings' band, once held the control thread past the
+pump's watchdog; docs/rom.md).
 """
 
 from __future__ import annotations
