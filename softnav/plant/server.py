@@ -17,6 +17,7 @@ link itself stops the loop after venting every device.
 from __future__ import annotations
 
 import contextlib
+import gc
 import logging
 import threading
 import time
@@ -29,7 +30,7 @@ from . import protocol as P
 from .framing import Device
 from .link import DEFAULT_BAUDRATE, Link, PtyPair, open_link
 
-__all__ = ["DeviceServer", "ServerStats", "serve_pty", "serve_port"]
+__all__ = ["DeviceServer", "ServerStats", "frozen_heap", "serve_pty", "serve_port"]
 
 log = logging.getLogger(__name__)
 
@@ -235,3 +236,34 @@ def serve_port(
     with open_link(path, baudrate=baudrate, timeout=tick_s / 2) as link:
         with DeviceServer(devices, link, tick_s=tick_s) as server:
             yield server
+
+
+@contextlib.contextmanager
+def frozen_heap() -> Iterator[None]:
+    """Keep the interpreter's full garbage collections short for a real-time run: collect
+    once, then move every object alive (the tables, models and meshes loaded before the run)
+    to the permanent generation (``gc.freeze``), so that the collections during the run scan
+    only what the run allocates; unfrozen after it.
+
+    Why, measured on the paper pipeline (``plant.model: rom``, ``controller.jacobian:
+    online``, the track and the simulated robot in one process, 2 ms device tick): a full
+    (generation 2) collection of the loaded heap held the interpreter for 92-148 ms, once
+    per run, and it was the device's largest tick gap (a 148.3 ms gap at the instant of a
+    147.7 ms collection); the other gaps were below 31 ms. Every thread of the process
+    waits for a collection: the device's tick, the watchdog thread and the control loop.
+
+    Re-entrant: only the outermost one collects, freezes and unfreezes."""
+    outermost = not _FROZEN
+    if outermost:
+        gc.collect()
+        gc.freeze()
+    _FROZEN.append(None)
+    try:
+        yield
+    finally:
+        _FROZEN.pop()
+        if outermost:
+            gc.unfreeze()
+
+
+_FROZEN: list = []  # frozen_heap's depth

@@ -127,6 +127,9 @@ class ProbeStage(Stage):
         from softnav.plant.link import open_link
 
         if ctx.port is not None:
+            from softnav.plant.server import frozen_heap
+
+            stack.enter_context(frozen_heap())  # real time: no full collection of the loaded heap in the run
             return stack.enter_context(open_link(ctx.port)), None, time.monotonic, time.sleep, ctx.port, ""
         from softnav.stages.track import simulated_robot, truth_plant
 

@@ -55,7 +55,10 @@ class PumpSimSummary:
     truth_sha256: str
 
     def line(self) -> str:
-        return f"stopped after {self.seconds:.1f} s: {self.frames} frames, {self.replies} replies"
+        return (
+            f"stopped after {self.seconds:.1f} s: {self.frames} frames, {self.replies} replies, "
+            f"{self.ticks} ticks, largest tick gap {self.max_tick_gap_s * 1e3:.1f} ms"
+        )
 
 
 def serve(
@@ -89,7 +92,7 @@ def serve(
     PumpSimSummary
     """
     from softnav.plant.rig import make_devices
-    from softnav.plant.server import serve_port, serve_pty
+    from softnav.plant.server import frozen_heap, serve_port, serve_pty
     from softnav.stages.track import truth_plant
 
     port = ctx.port
@@ -98,7 +101,10 @@ def serve(
     stop = stop if stop is not None else threading.Event()
     t0 = time.monotonic()
     with contextlib.ExitStack() as stack:
+        if hasattr(plant, "close"):  # the rom plant's solver process
+            stack.callback(plant.close)
         stack.enter_context(_stop_on_sigterm(stop))
+        stack.enter_context(frozen_heap())  # the plant loaded: no full collection of it while ticking
         if port is None:
             path, server = stack.enter_context(serve_pty([pump, tracker], tick_s=tick_s))
         else:

@@ -172,10 +172,12 @@ class SimulatedRobot:
 def simulated_robot(cfg: Config, plant, tick_s: float = 0.002) -> Iterator[SimulatedRobot]:
     """Serve the plant's pump and tracker on a fresh pty; yield a :class:`SimulatedRobot`."""
     from softnav.plant.rig import make_devices
-    from softnav.plant.server import serve_pty
+    from softnav.plant.server import frozen_heap, serve_pty
 
     pump, tracker = make_devices(cfg, plant)
-    with serve_pty([pump, tracker], tick_s=tick_s) as (path, server):
+    # the loaded heap frozen before the tick starts (frozen_heap: the largest tick gaps were
+    # full garbage collections of it)
+    with frozen_heap(), serve_pty([pump, tracker], tick_s=tick_s) as (path, server):
         yield SimulatedRobot(path, pump, tracker, server)
 
 
@@ -201,6 +203,7 @@ class TrackStage(Stage):
         from softnav.geometry.cavity import cavity_from_config
         from softnav.hashing import file_hash
         from softnav.lookup.targets import load_table
+        from softnav.plant.server import frozen_heap
 
         output = Path(output)
         lookup_path = need(inputs, "lookup", self.name)
@@ -249,6 +252,11 @@ class TrackStage(Stage):
                 )
                 if hasattr(plant, "close"):
                     stack.callback(plant.close)
+            if cfg.track.realtime or ctx.port is not None:
+                # everything is loaded: no full collection of that heap inside the run (and
+                # none while the simulated device ticks)
+                stack.enter_context(frozen_heap())
+            if ctx.port is None:
                 if cfg.track.realtime:
                     robot = stack.enter_context(simulated_robot(cfg, plant))
                 else:  # the same firmware and clients on a fake clock (softnav.plant.direct)

@@ -71,15 +71,24 @@ def start_solver_process(target, args: tuple, name: str, what: str, timeout_s: f
     if not conn.poll(timeout_s):
         stop_solver_process(proc, conn)
         raise error(f"{what} did not start within {timeout_s} s")
-    return proc, conn, conn.recv()
+    try:
+        first = conn.recv()
+    except EOFError:  # it died before its "ready" (its traceback is on stderr)
+        stop_solver_process(proc, conn)
+        raise error(f"{what} exited before it was ready (exit code {proc.exitcode})") from None
+    return proc, conn, first
 
 
 def newest_request(conn):
     """In a solver process: the newest request on ``conn`` (waiting for one; older ones
-    still queued are dropped, only the newest pressures count); None asks it to stop."""
-    msg = conn.recv()
-    while conn.poll():
+    still queued are dropped, only the newest pressures count); None asks it to stop, and
+    so does a closed connection (the parent has gone)."""
+    try:
         msg = conn.recv()
+        while conn.poll():
+            msg = conn.recv()
+    except (EOFError, OSError):
+        return None
     return msg
 
 

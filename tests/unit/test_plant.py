@@ -329,3 +329,29 @@ def test_common_mode_layers_reach_the_interior():
     assert (~band).sum() >= 15 and e1[~band].max() > 1.0  # the first-order rule is mm off inside the cube
     assert e5[~band].max() < 0.02 * e1[~band].max()  # Hermite between layers
     assert np.median(e5[band]) < 0.5 * np.median(e1[band])  # the band: at least better
+
+
+def test_frozen_heap_freezes_what_was_loaded_and_nests():
+    """The real-time runs' heap freeze (softnav.plant.server.frozen_heap): the objects alive at
+    entry leave the collected generations (a full collection no longer walks them), the ones
+    made inside do not, the inner of two nested freezes changes nothing, and the exit
+    unfreezes."""
+    import gc
+
+    from softnav.plant.server import frozen_heap
+
+    loaded = [[i] for i in range(20000)]  # a loaded model's containers
+    assert gc.get_freeze_count() == 0
+    with frozen_heap():
+        frozen = gc.get_freeze_count()
+        assert frozen >= len(loaded)
+        collected = {id(o) for g in range(3) for o in gc.get_objects(generation=g)}
+        assert not any(id(x) in collected for x in loaded)
+        made = [[i] for i in range(1000)]
+        with frozen_heap():
+            assert gc.get_freeze_count() == frozen
+        collected = {id(o) for g in range(3) for o in gc.get_objects(generation=g)}
+        assert all(id(x) in collected for x in made) and gc.get_freeze_count() == frozen
+    assert gc.get_freeze_count() == 0
+    collected = {id(o) for g in range(3) for o in gc.get_objects(generation=g)}
+    assert all(id(x) in collected for x in loaded)
