@@ -247,10 +247,11 @@ def frozen_heap() -> Iterator[None]:
 
     Why, measured on the paper pipeline (``plant.model: rom``, ``controller.jacobian:
     online``, the track and the simulated robot in one process, 2 ms device tick): a full
-    (generation 2) collection of the loaded heap held the interpreter for 92-148 ms, once
-    per run, and it was the device's largest tick gap (a 148.3 ms gap at the instant of a
-    147.7 ms collection); the other gaps were below 31 ms. Every thread of the process
-    waits for a collection: the device's tick, the watchdog thread and the control loop.
+    (generation 2) collection of the loaded heap held the interpreter for up to ~150 ms,
+    and it was the device's largest tick gap (a 148.3 ms gap at the instant of a 147.7 ms
+    collection). Every thread of the process waits for a collection: the device's tick,
+    the watchdog thread and the control loop. ``benchmarks/bench_tick.py``: the largest gap
+    8.8-26.4 ms with the freeze, 45.3-83.9 ms without (3 runs each).
 
     Re-entrant: only the outermost one collects, freezes and unfreezes."""
     outermost = not _FROZEN

@@ -355,3 +355,15 @@ def test_frozen_heap_freezes_what_was_loaded_and_nests():
     assert gc.get_freeze_count() == 0
     collected = {id(o) for g in range(3) for o in gc.get_objects(generation=g)}
     assert all(id(x) in collected for x in loaded)
+
+
+def test_a_solver_process_that_dies_before_ready_is_a_clean_error():
+    """start_solver_process: a child that exits before its first message (here: its target
+    raises on the connection it is handed) gives the caller's error naming the process,
+    not an EOFError from the pipe."""
+    import math
+
+    from softnav.sweep.executors import start_solver_process
+
+    with pytest.raises(ValueError, match="the test solver exited before it was ready"):
+        start_solver_process(math.sqrt, (), "softnav-test", "the test solver", 60.0, error=ValueError)
