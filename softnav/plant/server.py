@@ -240,23 +240,25 @@ def serve_port(
 
 @contextlib.contextmanager
 def frozen_heap() -> Iterator[None]:
-    """Keep the interpreter's full garbage collections short for a real-time run: collect
-    once, then move every object alive (the tables, models and meshes loaded before the run)
-    to the permanent generation (``gc.freeze``), so that the collections during the run scan
-    only what the run allocates; unfrozen after it.
+    """Keep the interpreter's full garbage collections short for a real-time run: move every
+    object alive (the tables, models and meshes loaded before the run) to the permanent
+    generation (``gc.freeze``), so that the collections during the run scan only what the
+    run allocates; unfrozen after it. No collection first: it would be one more pause of
+    every thread of the process (in the test suite's large heap it stalled a pump session's
+    heartbeat thread past the pump's watchdog), and the garbage frozen with the heap is
+    collected after the run.
 
     Why, measured on the paper pipeline (``plant.model: rom``, ``controller.jacobian:
     online``, the track and the simulated robot in one process, 2 ms device tick): a full
     (generation 2) collection of the loaded heap held the interpreter for up to ~150 ms,
     and it was the device's largest tick gap (a 148.3 ms gap at the instant of a 147.7 ms
     collection). Every thread of the process waits for a collection: the device's tick,
-    the watchdog thread and the control loop. ``benchmarks/bench_tick.py``: the largest gap
-    8.8-26.4 ms with the freeze, 45.3-83.9 ms without (3 runs each).
+    the watchdog thread and the control loop. ``benchmarks/bench_tick.py`` (6 runs each):
+    the largest gap 10.9-41.6 ms with the freeze, 24.9-125.6 ms without.
 
-    Re-entrant: only the outermost one collects, freezes and unfreezes."""
+    Re-entrant: only the outermost one freezes and unfreezes."""
     outermost = not _FROZEN
     if outermost:
-        gc.collect()
         gc.freeze()
     _FROZEN.append(None)
     try:
