@@ -1,3 +1,5 @@
 """softnav: FEM-based control of fluidic soft manipulators for intracavitary navigation."""
 
-__version__ = "0.1.0"
+#: semantic version, bumped with every change that changes a result (CHANGELOG.md); part of
+#: every pipeline stage's cache key, so a new release re-runs what it may change
+__version__ = "0.2.0"

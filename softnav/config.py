@@ -7,7 +7,9 @@ the edge (:func:`load_config`) and model objects are passed down, never dicts.
 
 from __future__ import annotations
 
+import copy
 import math
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Annotated, Literal
 
@@ -1044,7 +1046,7 @@ def read_yaml(path: str | Path) -> dict:
 def load_config(path: str | Path) -> Config:
     """Read and validate a softnav config file; raise ConfigError with one line on bad input."""
     path = Path(path)
-    data = read_yaml(path)
+    data = _with_base(read_yaml(path), path)
     data.setdefault("name", path.stem)
     try:
         cfg = Config.model_validate(data)
@@ -1061,3 +1063,88 @@ def resolve_file(name: str | Path, base_dir: str | Path | None) -> Path:
     """A file named in a config: absolute, or relative to the config file's folder."""
     p = Path(name)
     return p if p.is_absolute() or base_dir is None else Path(base_dir) / p
+
+
+# ----------------------------------------------------------------------------- overlays
+
+
+#: top-level key of an overlay file (``softnav calibrate``'s calibrated.yaml): the config it extends
+EXTENDS_KEY = "extends"
+#: top-level key naming the config an overlay was fitted on (informational)
+OVERLAY_OF_KEY = "overlay_of"
+
+
+def absolutise_files(data: dict, base_dir: Path) -> dict:
+    """Make the config's file references (cavity.mesh_file, trajectory.csv_file) absolute so
+    that the config is read from any folder or worker (a variant, a base of ``extends``)."""
+    out = copy.deepcopy(data)
+    for section, key in (("cavity", "mesh_file"), ("trajectory", "csv_file")):
+        sec = out.get(section)
+        if isinstance(sec, dict) and isinstance(sec.get(key), str) and not Path(sec[key]).is_absolute():
+            sec[key] = str((Path(base_dir) / sec[key]).resolve())
+    return out
+
+
+def deep_merge(base: dict, over: Mapping) -> dict:
+    """``base`` with the values of ``over`` (mappings merged key by key, anything else replaced)."""
+    out = copy.deepcopy(base)
+    for k, v in over.items():
+        out[k] = deep_merge(out[k], v) if isinstance(v, Mapping) and isinstance(out.get(k), dict) else copy.deepcopy(v)
+    return out
+
+
+def config_overlay(old: Config, new: Config) -> dict:
+    """The values of ``new`` that differ from ``old``, nested as in a config file (lists whole)."""
+
+    def diff(a, b) -> dict:
+        out = {}
+        for k, v in b.items():
+            if isinstance(v, dict) and isinstance(a.get(k), dict):
+                sub = diff(a[k], v)
+                if sub:
+                    out[k] = sub
+            elif a.get(k) != v:
+                out[k] = v
+        return out
+
+    return diff(old.model_dump(mode="json"), new.model_dump(mode="json"))
+
+
+def overlay_config(base: Config, overlay: Mapping, source: Path | str = "overlay") -> Config:
+    """``base`` with ``overlay`` (a nested mapping of config values) applied and validated;
+    a value the overlay makes invalid is a ConfigError naming ``source``."""
+    data = deep_merge(base.model_dump(mode="json"), overlay)
+    try:
+        return Config.model_validate(data)
+    except ValidationError as err:
+        raise ConfigError(_format_error(Path(source), err)) from None
+
+
+def read_overlay(path: Path) -> dict:
+    """The values of an overlay file (``extends`` and ``overlay_of`` left out)."""
+    data = read_yaml(path)
+    return {k: v for k, v in data.items() if k not in (EXTENDS_KEY, OVERLAY_OF_KEY)}
+
+
+def _with_base(data: dict, path: Path, depth: int = 0) -> dict:
+    """``data`` of the config file ``path`` merged over the config it ``extends`` (if any;
+    relative to ``path``'s folder, the base's own file references made absolute)."""
+    of = data.pop(OVERLAY_OF_KEY, None)
+    name = data.pop(EXTENDS_KEY, None)
+    if name is None:
+        if of is not None:
+            raise ConfigError(
+                f"{path}: an overlay of config {of!r} with no {EXTENDS_KEY}: key; "
+                f"add `{EXTENDS_KEY}: PATH` naming the config it was fitted on"
+            )
+        return data
+    if not isinstance(name, str) or not name:
+        raise ConfigError(f"{path}: {EXTENDS_KEY} = {name!r}: expected the path of a config file")
+    if depth >= 8:
+        raise ConfigError(f"{path}: {EXTENDS_KEY}: more than 8 levels (a loop?)")
+    base_path = resolve_file(name, path.parent)
+    if not base_path.is_file():
+        raise ConfigError(f"{path}: {EXTENDS_KEY} = {name!r}: no such file ({base_path})")
+    base = _with_base(read_yaml(base_path), base_path, depth + 1)
+    base.setdefault("name", base_path.stem)
+    return deep_merge(absolutise_files(base, base_path.parent), data)

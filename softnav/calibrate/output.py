@@ -1,17 +1,15 @@
-"""What ``softnav calibrate`` writes: calibration.json and calibrated.yaml (as plain data)."""
+"""What ``softnav calibrate`` writes: calibration.json and the fitted overlay calibrated.yaml (as plain data)."""
 
 from __future__ import annotations
-
-from pathlib import Path
 
 import numpy as np
 
 from softnav.calibrate.fit import Calibration, ProbeSet
 from softnav.calibrate.forward import predict_registered
 from softnav.calibrate.params import DEG
-from softnav.config import Config, resolve_file
+from softnav.config import Config, config_overlay, overlay_config
 
-__all__ = ["calibration_json", "calibrated_config"]
+__all__ = ["calibration_json", "calibrated_overlay"]
 
 
 def _f(v):
@@ -98,25 +96,21 @@ def _rotation(w):
     return rigid.rotation(w)
 
 
-def calibrated_config(cfg: Config, res: Calibration, base_dir: Path | None) -> dict:
-    """The input config with the fitted values, as a YAML-ready mapping: robot.material,
-    robot.wrapping.fibre_modulus_mpa, robot.chamber_gains (and sweep.symmetry_copies: false
-    if they differ), the calibrate registration and the play band calibrate.hysteresis_kpa.
-    The plant section and everything else are the input's values (files named relative to
-    the config made absolute)."""
+def calibrated_overlay(cfg: Config, res: Calibration) -> dict:
+    """What the calibration fitted, as a config overlay (a nested mapping of only the values
+    that differ from ``cfg``): robot.material, robot.wrapping.fibre_modulus_mpa,
+    robot.chamber_gains (and sweep.symmetry_copies: false if they differ), the calibrate
+    registration and the play band calibrate.hysteresis_kpa. Every other value is the
+    config's: the stages after calibrate read the config overlaid with this, never a copy.
+    A fitted value that gives no valid config raises ConfigError."""
     new = res.layout.apply(cfg, res.P_final)
     if res.band is not None:  # the fitted play band, for the open-loop feedforward
         new = new.model_copy(
             update={"calibrate": new.calibrate.model_copy(update={"hysteresis_kpa": float(res.band[0].band_kpa)})}
         )
-    d = new.model_dump(mode="json", exclude_defaults=True)
-    d["name"] = cfg.name
-    d["plant"] = cfg.plant.model_dump(mode="json", exclude_defaults=True)
-    for key, name in cfg.referenced_files().items():
-        sec, field = key.split(".")
-        d.setdefault(sec, {})[field] = str(resolve_file(name, base_dir).resolve())
-    Config.model_validate(d)  # what is written must load (a fitted value out of range raises here)
-    return d
+    overlay = config_overlay(cfg, new)
+    overlay_config(cfg, overlay, "the fitted parameters")  # what is written must load
+    return overlay
 
 
 def shapes_for_figure(res: Calibration, data: ProbeSet, count: int = 4) -> list:

@@ -38,7 +38,8 @@ def user_errors(fn):
         try:
             return fn(*args, **kwargs)
         except SoftnavError as exc:
-            _fail(str(exc))
+            typer.echo(f"error: {exc}", err=True)
+            raise typer.Exit(exc.exit_code) from None
         except KeyboardInterrupt:
             typer.echo("interrupted", err=True)
             raise typer.Exit(130) from None
@@ -55,7 +56,7 @@ def _load(config: Path):
 def _ctx(config: Path, **kw):
     from softnav.stages.base import RunContext
 
-    return RunContext(base_dir=config.parent, **kw)
+    return RunContext(base_dir=config.parent, config_path=config, **kw)
 
 
 def _print_version(value: bool) -> None:
@@ -328,10 +329,21 @@ def run(
     check: Path | None = typer.Option(
         None, "--check", help="Reference stats.json: exit 1 if a statistic is outside its tolerance."
     ),
+    status: bool = typer.Option(
+        False, "--status", help="Run nothing: say for each stage whether it would run, and why (as `dvc status`)."
+    ),
 ):
-    """Run a pipeline of stages with caching (a stage whose config sections and inputs are unchanged is skipped)."""
+    """Run a pipeline of stages with caching (a stage whose config sections, inputs and
+    versions are unchanged is skipped).
+
+    A stage is cached only when it completed: Ctrl-C stops the whole run (exit 130) after
+    the interrupted stage has vented and kept its partial log; a partial stage (unconverged
+    sweep points, unsettled probe points) stops it with exit 1. Either is re-run next time."""
     from softnav.pipeline.runner import check_against, read_reference, run_pipeline
 
+    if status:
+        _run_status(pipeline, results)
+        return
     reference = read_reference(check) if check is not None else None
     done = run_pipeline(
         pipeline,
@@ -351,6 +363,20 @@ def run(
         typer.echo(f"check against {check}: " + ("FAILED" if bad else "all statistics within tolerance"))
         if bad:
             raise typer.Exit(1)
+
+
+def _run_status(pipeline: Path, results: Path | None) -> None:
+    """``softnav run --status``: one line per stage, ``would run`` or ``up to date`` and why."""
+    from softnav.pipeline.model import load_pipeline
+    from softnav.pipeline.runner import load_pipeline_config, pipeline_status
+
+    pipe, config_path, default_results = load_pipeline(pipeline)
+    rows = pipeline_status(load_pipeline_config(config_path), pipe.stages, results or default_results)
+    width = max(len(r[0]) for r in rows)
+    for name, state, why in rows:
+        typer.echo(f"{name:<{width}}  {state:<10}  {why}")
+    n = sum(r[1] != "up to date" for r in rows)
+    typer.echo(f"{pipeline}: {n} of {len(rows)} stages would or may run")
 
 
 @app.command()

@@ -40,8 +40,10 @@ from softnav import __version__
 from softnav.errors import InputError
 from softnav.mesh.build import Mesh
 
-#: Root attribute ``schema_version`` of every file; a reader refuses any other.
-SCHEMA_VERSION = 1
+#: Root attribute ``schema_version`` of every file; a reader refuses any other. Bumped with
+#: every change to a file's layout or to the meaning of a stored value (CHANGELOG.md); part
+#: of every pipeline stage's cache key (softnav.stages.cache).
+SCHEMA_VERSION = 2
 
 # ----------------------------------------------------------------------------- mesh.h5
 # layout: docs/schema.md, "mesh.h5"

@@ -30,7 +30,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, field_validator
 
-from softnav.config import Config, read_yaml
+from softnav.config import Config, absolutise_files, read_yaml
 from softnav.errors import ConfigError
 from softnav.stages import PIPELINE_STAGES as STAGE_ORDER  # the one list of stages
 
@@ -145,17 +145,6 @@ def set_dotted(data: dict, key: str, value) -> dict:
             raise ConfigError(f"vary: {key}: {part!r} is a value, not a section")
         node = nxt
     node[parts[-1]] = value
-    return out
-
-
-def absolutise_files(data: dict, base_dir: Path) -> dict:
-    """Make the config's file references (cavity.mesh_file, trajectory.csv_file) absolute so
-    that a variant runs from any folder or worker."""
-    out = copy.deepcopy(data)
-    for section, key in (("cavity", "mesh_file"), ("trajectory", "csv_file")):
-        sec = out.get(section)
-        if isinstance(sec, dict) and isinstance(sec.get(key), str) and not Path(sec[key]).is_absolute():
-            sec[key] = str((base_dir / sec[key]).resolve())
     return out
 
 

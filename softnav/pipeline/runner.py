@@ -36,6 +36,7 @@ __all__ = [
     "load_pipeline_config",
     "read_reference",
     "check_against",
+    "pipeline_status",
 ]
 
 
@@ -48,6 +49,7 @@ class RunOptions:
     progress: bool = False
     force: bool = False
     force_since: float | None = None  # with force: outputs stamped after this time count as rebuilt (studies)
+    config_path: Path | None = None  # the pipeline's config file (None: a study's variant)
 
     def context(self, base_dir: Path | None = None) -> RunContext:
         return RunContext(
@@ -57,6 +59,7 @@ class RunOptions:
             resume=not self.force,
             replace_stale=True,
             base_dir=base_dir,
+            config_path=self.config_path,
         )
 
 
@@ -210,6 +213,7 @@ def _run_all(
         raise InputError(f"unknown stage {unknown[0]!r} (known: {', '.join(registry)})")
     ctx = options.context()
     skip = _skipper(options)
+    base = cfg
     outputs: dict[str, Path] = {}
     done: dict[str, StageResult] = {}
     for name in _with_implicit(list(stages), registry, cfg):
@@ -225,17 +229,82 @@ def _run_all(
         outputs[name] = res.output
         done[name] = res
         if stage.config_output is not None:
-            # the stages after it run with the config it wrote (e.g. the calibrated model):
-            # their keys hash that config's sections, so a new calibration reruns them
-            path = Path(res.output) / stage.config_output
-            cfg = load_pipeline_config(path)
-            echo(f"{name}: the later stages use {path}")
+            cfg = _overlaid(base, Path(res.output) / stage.config_output)
+            echo(f"{name}: the later stages use the config overlaid with {Path(res.output) / stage.config_output}")
     return done
+
+
+def _overlaid(base: Config, path: Path) -> Config:
+    """The effective config of the stages after a ``config_output`` stage (calibrate): the
+    pipeline's config ``base`` overlaid with the values the stage fitted (its overlay file at
+    ``path``). Their keys hash this config's sections, so a change to any section of the
+    pipeline's config, and a new fit, both reach every stage that reads it."""
+    from softnav.config import overlay_config, read_overlay
+
+    return overlay_config(base, read_overlay(path))
+
+
+def pipeline_status(
+    cfg: Config, stages, results: str | Path, registry: Mapping[str, Stage] | None = None
+) -> list[tuple[str, str, str]]:
+    """``(stage, state, why)`` for each stage a run of ``stages`` would go through, in
+    order, without running anything (``softnav run --status``, as ``dvc status``).
+
+    ``state`` is ``"up to date"``, ``"would run"`` (its own key or output changed: ``why``
+    names the version, config sections or inputs), or ``"may run"``: its own key is current
+    but an upstream stage would run, and the cache keys on the upstream's *content*, which
+    only the run can tell (after a ``config_output`` stage that would run, the effective
+    config of the later stages is not known yet either)."""
+    from softnav.stages.cache import why_stale
+
+    registry = default_registry() if registry is None else registry
+    results = Path(results)
+    unknown = [s for s in stages if s not in registry]
+    if unknown:
+        raise InputError(f"unknown stage {unknown[0]!r} (known: {', '.join(registry)})")
+    base = cfg
+    rows: list[tuple[str, str, str]] = []
+    pending: list[str] = []
+    waiting_for: str | None = None
+    for name in _with_implicit(list(stages), registry, cfg):
+        stage = registry[name]
+        if waiting_for is not None:
+            rows.append((name, "may run", f"its config is the pipeline's overlaid with {waiting_for}'s new fit"))
+            pending.append(name)
+            continue
+        names = [*stage.inputs_for(cfg), *(n for n in stage.optional_inputs if n in {r[0] for r in rows})]
+        paths = {n: results / registry[n].output for n in names}
+        ups = [n for n in names if n in pending]
+        missing = [n for n, p in paths.items() if not p.exists()]
+        if missing and set(missing) <= set(ups):
+            state, why = "may run", f"after {', '.join(ups)}"
+        elif missing:
+            state, why = "would run", f"no output of {', '.join(missing)} (not in this pipeline)"
+        else:
+            try:
+                stale = why_stale(results / stage.output, stage_key(stage, cfg, paths))
+            except InputError as exc:
+                stale = str(exc)
+            if stale is not None:
+                state, why = "would run", stale
+            elif ups:
+                state, why = "may run", f"after {', '.join(ups)}"
+            else:
+                state, why = "up to date", "stamp matches"
+        rows.append((name, state, why))
+        if state != "up to date":
+            pending.append(name)
+        if stage.config_output is not None:
+            if state == "up to date":
+                cfg = _overlaid(base, results / stage.output / stage.config_output)
+            else:
+                waiting_for = name
+    return rows
 
 
 def load_pipeline_config(config_path: Path) -> Config:
     """The config with its file references made absolute (stages may run from any folder)."""
-    from softnav.pipeline.model import absolutise_files
+    from softnav.config import absolutise_files
 
     cfg = load_config(config_path)
     return Config.model_validate(absolutise_files(cfg.model_dump(mode="json"), config_path.parent))
@@ -256,7 +325,13 @@ def run_pipeline(
 
     pipe, config_path, default_results = load_pipeline(path)
     cfg = load_pipeline_config(config_path)
-    options = RunOptions(workers=workers or pipe.workers, scheduler=scheduler, progress=progress, force=force)
+    options = RunOptions(
+        workers=workers or pipe.workers,
+        scheduler=scheduler,
+        progress=progress,
+        force=force,
+        config_path=Path(config_path),
+    )
     out = Path(results) if results is not None else default_results
     return run_stages(cfg, pipe.stages, out, registry, options, echo=echo)
 

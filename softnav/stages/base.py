@@ -65,6 +65,9 @@ class RunContext:
     open_loop : bool
         Track in feedforward: the controller acts on its model's pose, not the tracker's
         (softnav.control.openloop).
+    config_path : Path or None
+        The config file the run was given (None: a config built in memory, e.g. a study's
+        variant); ``calibrate`` names it as the ``extends:`` of its overlay.
     """
 
     workers: int | None = None
@@ -77,6 +80,7 @@ class RunContext:
     trajectory: Path | None = None
     reset_fault: str | None = None
     open_loop: bool = False
+    config_path: Path | None = None
 
 
 @dataclass(frozen=True)
@@ -91,7 +95,10 @@ class Summary:
 
     @property
     def failed(self) -> bool:
-        """True when the run finished but some of its work did not succeed (exit code 1)."""
+        """True when the run finished but some of its work did not succeed (exit code 1).
+
+        A summary that is failed, or whose ``status`` (where it has one) is not
+        ``"completed"``, is never cached (:func:`softnav.stages.cache.completed`)."""
         return False
 
 

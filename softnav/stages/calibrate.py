@@ -1,5 +1,11 @@
 """Stage ``calibrate``: probe.h5 + the config -> DIR/calibrated.yaml, DIR/calibration.json,
-DIR/fig7_calibration.png/pdf (issue 13; the fitting lives in :mod:`softnav.calibrate`)."""
+DIR/fig7_calibration.png/pdf (the fitting lives in :mod:`softnav.calibrate`).
+
+calibrated.yaml holds what the calibration fitted and nothing else (an overlay: the
+robot's material, fibre modulus and chamber gains, the registration, the play band) plus
+``extends:``, the config it was fitted on. In a pipeline the later stages run with the
+pipeline's config overlaid with it (:func:`softnav.config.overlay_config`), so a change
+to any section of the config reaches them, calibrated or not."""
 
 from __future__ import annotations
 
@@ -50,12 +56,13 @@ class CalibrateStage(Stage):
     output = "calibrate"
     sections = ("robot", "solver", "calibrate")
     inputs = ("probe",)
-    #: in a pipeline the stages after calibrate (sweep, lookup, track) run with the fitted model
+    #: in a pipeline the stages after calibrate (sweep, lookup, track) run with the config
+    #: overlaid with this file's fitted values
     config_output = "calibrated.yaml"
 
     def run(self, cfg: Config, inputs: Mapping[str, Path], output: Path, ctx: RunContext) -> CalibrateSummary:
         from softnav.calibrate.fit import calibrate, probe_set
-        from softnav.calibrate.output import calibrated_config, calibration_json, shapes_for_figure
+        from softnav.calibrate.output import calibrated_overlay, calibration_json, shapes_for_figure
         from softnav.io.files import write_text
         from softnav.io.schema import read_probe
         from softnav.report.figures import fig7_calibration, save_figure
@@ -73,10 +80,11 @@ class CalibrateStage(Stage):
             write_text(tmp / "calibration.json", json.dumps(summary, indent=2) + "\n")
             invalid = None
             try:
-                text = yaml.safe_dump(calibrated_config(cfg, res, ctx.base_dir), sort_keys=False)
-                write_text(tmp / "calibrated.yaml", f"# softnav calibrate of {cfg.name} against {probe_path}\n" + text)
+                overlay = calibrated_overlay(cfg, res)
             except ValueError as e:  # the fitted robot is no valid config: keep the fit, say why
                 invalid = _first_error(e)
+            else:
+                write_text(tmp / "calibrated.yaml", _overlay_text(cfg, overlay, probe_path, ctx.config_path, output))
             held = [i in set(res.hold_idx.tolist()) for i in range(len(data.pressure_kpa))]
             fig = fig7_calibration(
                 data.position_mm,
@@ -99,6 +107,21 @@ class CalibrateStage(Stage):
                 "and the figure are written, calibrated.yaml is not (free fewer parameters or tighten them)"
             )
         return CalibrateSummary(output, cfg.name, len(res.fit_idx), len(res.hold_idx), dict(res.rms), res.seconds)
+
+
+def _overlay_text(cfg: Config, overlay: dict, probe_path: Path, config_path: Path | None, output: Path) -> str:
+    """calibrated.yaml: the fitted values over the config they were fitted on (``extends``,
+    relative to the output folder), so ``softnav track DIR/calibrated.yaml`` reads the
+    config as it is now with the fit on top, never a stale copy of it."""
+    from softnav.config import EXTENDS_KEY, OVERLAY_OF_KEY
+
+    head = {OVERLAY_OF_KEY: cfg.name}
+    if config_path is not None:
+        head[EXTENDS_KEY] = os.path.relpath(Path(config_path).resolve(), Path(output).resolve())
+    return (
+        f"# softnav calibrate of {cfg.name} against {probe_path}: the fitted values only, over the config\n"
+        + yaml.safe_dump(head | overlay, sort_keys=False)
+    )
 
 
 def _first_error(e: Exception) -> str:

@@ -23,9 +23,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from softnav.config import Config
+from softnav.hashing import section_hashes
 from softnav.stages.base import RunContext, Stage, Summary
 from softnav.stages.lookup import LookupStage
 from softnav.stages.open_loop import OpenLoopStage
+from softnav.stages.rom import RomStage
 from softnav.stages.sweep import SweepStage
 from softnav.stages.track import TrackStage
 
@@ -59,8 +61,15 @@ class NominalStage(Stage):
     output = "nominal"
     inputs = ("truth",)
 
-    #: the union of the sections of the stages it runs
+    #: the union of the sections of the stages it runs (and the reduced model's with
+    #: ``controller.jacobian: online``: :meth:`key_sections`)
     sections = tuple(dict.fromkeys(SweepStage.sections + LookupStage.sections + OpenLoopStage.sections))
+
+    def key_sections(self, cfg: Config) -> dict[str, str]:
+        """The sections of the stages it runs for ``cfg``: with ``controller.jacobian:
+        online`` it builds the nominal model's reduced model, so ``rom`` is in the key."""
+        online = RomStage.sections if cfg.controller.jacobian == "online" else ()
+        return section_hashes(cfg, dict.fromkeys(self.sections + online))
 
     def inputs_for(self, cfg: Config) -> tuple[str, ...]:
         """``truth``, and ``truth_rom`` with the reduced-model plant (``plant.model: rom``);
@@ -84,8 +93,6 @@ class NominalStage(Stage):
         sweep = run_cached(sweep_st, cfg, {}, out / sweep_st.output, ctx)
         lookup = run_cached(lookup_st, cfg, {"sweep": sweep.output}, out / lookup_st.output, ctx)
         if cfg.controller.jacobian == "online":  # the nominal model's own reduced model
-            from softnav.stages.rom import RomStage
-
             rom = RomStage()
             truth["rom"] = run_cached(rom, cfg, {"sweep": sweep.output}, out / rom.output, ctx).output
         closed = run_cached(track_st, cfg, {"lookup": lookup.output} | truth, out / track_st.output, ctx)

@@ -30,7 +30,7 @@ from types import SimpleNamespace
 import numpy as np
 
 from softnav.config import Config
-from softnav.errors import SoftnavError
+from softnav.errors import EXIT_INTERRUPTED, SoftnavError
 from softnav.stages.base import RunContext, Stage, Summary
 
 log = logging.getLogger(__name__)
@@ -62,13 +62,16 @@ class ProbeSummary(Summary):
 
 
 class ProbeAborted(SoftnavError):
-    """The probe stopped early in the safe state (vented); the partial log is written."""
+    """The probe stopped early in the safe state (vented); the partial log is written.
+    Exit code 1, or 130 when Ctrl-C stopped it."""
 
     exit_code = 1
 
     def __init__(self, message: str, summary: ProbeSummary) -> None:
         super().__init__(message)
         self.summary = summary
+        if summary.message.startswith("interrupted"):  # softnav.control.probe.run_probe's Ctrl-C
+            self.exit_code = EXIT_INTERRUPTED
 
 
 class ProbeStage(Stage):

@@ -48,6 +48,8 @@ class TeleopSummary(Summary):
 class TeleopAborted(SoftnavError):
     """The run stopped on a device fault, reset or dead link; the pump is vented, the log written."""
 
+    exit_code = 1
+
     def __init__(self, message: str, summary: TeleopSummary) -> None:
         super().__init__(message)
         self.summary = summary

@@ -95,9 +95,10 @@ def test_rom_file_round_trip_and_refusals(tmp_path, ci_config):
     assert schema.read_stamp(path, "rom").kind == "rom"
     with h5py.File(path, "a") as f:
         f.attrs["schema_version"] = schema.SCHEMA_VERSION + 1
-    with pytest.raises(InputError, match="expected a softnav 'rom' file of schema version 1"):
+    v = schema.SCHEMA_VERSION
+    with pytest.raises(InputError, match=f"expected a softnav 'rom' file of schema version {v}"):
         schema.read_rom(path)
-    with pytest.raises(InputError, match="expected a softnav 'sweep' file of schema version 1, found kind='rom'"):
+    with pytest.raises(InputError, match=f"expected a softnav 'sweep' file of schema version {v}, found kind='rom'"):
         schema.read_sweep(tmp_path / "rom.h5")
     with pytest.raises(ValueError, match="missing"):
         schema.write_rom(tmp_path / "bad.h5", schema.RomData({}, [], [], {}))

@@ -146,7 +146,7 @@ def test_changed_controller_reruns_track_and_report_only(tmp_path):
     assert fake.calls == ["track", "report"]
 
 
-def test_tampered_output_reruns_and_failed_run_keeps_old_result(tmp_path):
+def test_tampered_output_reruns_and_failed_run_keeps_old_result_unstamped(tmp_path):
     fake = FakeStages()
     pipe = _write_pipeline(tmp_path)
     _run(pipe, fake)
@@ -160,7 +160,12 @@ def test_tampered_output_reruns_and_failed_run_keeps_old_result(tmp_path):
     pipe2 = _write_pipeline(tmp_path, lambda c: c.setdefault("cavity", {}).update(diameter_mm=250.0))
     with pytest.raises(SoftnavError, match="on purpose"):
         _run(pipe2, fake)
-    assert lookup.read_bytes() == before and read_stamp(lookup) == stamp
+    # the old output is kept, but its stamp went before the stage started: it is never
+    # taken for the new key, nor for the old one
+    assert lookup.read_bytes() == before and stamp is not None and read_stamp(lookup) is None
+    fake.fail, fake.calls = set(), []
+    _run(_write_pipeline(tmp_path), fake)  # the old config back: the old key, but no stamp
+    assert fake.calls == ["lookup"]
 
 
 def test_stage_subset_needs_existing_upstream(tmp_path):
@@ -378,11 +383,12 @@ def test_study_failed_variant_is_reported_and_exits_1(tmp_path, monkeypatch):
 
 
 def test_a_config_output_stage_feeds_the_later_stages(tmp_path):
-    """A stage with ``config_output`` (calibrate: calibrated.yaml) changes the config of the
-    stages after it; a new calibration reaches them on the next run."""
+    """A stage with ``config_output`` (calibrate: calibrated.yaml) writes an overlay; the
+    stages after it run with the pipeline's config overlaid with it: a new fit reaches them,
+    and so does a change to a section the overlay does not hold."""
     from softnav.stages.base import Stage
 
-    seen: list[float] = []
+    seen: list[tuple[float, float]] = []
 
     class Fit(Stage):
         name, output, sections = "fit", "fit", ("robot",)
@@ -391,27 +397,35 @@ def test_a_config_output_stage_feeds_the_later_stages(tmp_path):
         def run(self, cfg, inputs, output, ctx):
             output = Path(output)
             output.mkdir(parents=True, exist_ok=True)
-            data = cfg.model_dump(mode="json")
-            data["robot"]["material"]["shear_modulus_mpa"] = TARGET[0]
-            (output / "fitted.yaml").write_text(yaml.safe_dump(data))
+            overlay = {"robot": {"material": {"shear_modulus_mpa": TARGET[0]}}}
+            (output / "fitted.yaml").write_text(yaml.safe_dump(overlay))
             return Summary(output=output)
 
     class Use(Stage):
-        name, output, sections, inputs = "use", "use.json", ("robot",), ("fit",)
+        name, output, sections, inputs = "use", "use.json", ("robot", "controller"), ("fit",)
 
         def run(self, cfg, inputs, output, ctx):
-            seen.append(cfg.robot.material.shear_modulus_mpa)
+            seen.append((cfg.robot.material.shear_modulus_mpa, cfg.controller.gain))
             Path(output).write_text(json.dumps(seen[-1]))
             return Summary(output=Path(output))
 
     TARGET = [0.041]
     registry = {"fit": Fit(), "use": Use()}
     cfg, res = load_config(ROOT / "configs" / "ci.yaml"), tmp_path / "res"
+    gain = cfg.controller.gain
     echo: list[str] = []
     run_mod.run_stages(cfg, ["fit", "use"], res, registry, echo=echo.append)
-    assert seen == [0.041] and any("the later stages use" in line for line in echo)
+    assert seen == [(0.041, gain)] and any("the later stages use" in line for line in echo)
     run_mod.run_stages(cfg, ["fit", "use"], res, registry, echo=echo.append)
-    assert seen == [0.041]  # cached: same calibration, same key
+    assert len(seen) == 1  # cached: same calibration, same key
     TARGET[0] = 0.043
     run_mod.run_stages(cfg, ["fit", "use"], res, registry, run_mod.RunOptions(force=True), echo=echo.append)
-    assert seen == [0.041, 0.043]
+    assert seen[-1] == (0.043, gain)
+    # a section the fit does not touch, changed in the pipeline's config: "use" re-runs
+    # with it (the stale-copy bug: calibrated.yaml used to be a whole copy of the config)
+    other = cfg.model_copy(update={"controller": cfg.controller.model_copy(update={"gain": 0.63})})
+    status = run_mod.pipeline_status(other, ["fit", "use"], res, registry)
+    assert status[0] == ("fit", "up to date", "stamp matches")
+    assert status[1][:2] == ("use", "would run") and "config controller changed" in status[1][2]
+    run_mod.run_stages(other, ["fit", "use"], res, registry, echo=echo.append)
+    assert seen[-1] == (0.043, 0.63) and len(seen) == 3

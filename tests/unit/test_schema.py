@@ -194,22 +194,24 @@ def test_every_reader_refuses_another_kind(tmp_path):
             with pytest.raises(InputError) as exc:
                 reader(path)
             msg = str(exc.value)
-            assert str(path) in msg and f"expected a softnav '{want}' file of schema version 1" in msg
-            assert f"found kind='{got}', schema_version=1" in msg
+            v = schema.SCHEMA_VERSION
+            assert str(path) in msg and f"expected a softnav '{want}' file of schema version {v}" in msg
+            assert f"found kind='{got}', schema_version={v}" in msg
 
 
 @pytest.mark.parametrize("kind", schema.KINDS)
 def test_every_reader_refuses_another_schema_version(tmp_path, kind):
     path = _write_all(tmp_path)[kind]
+    v = schema.SCHEMA_VERSION
     with h5py.File(path, "a") as f:
-        f.attrs["schema_version"] = schema.SCHEMA_VERSION + 1
+        f.attrs["schema_version"] = v + 1
     with pytest.raises(
         InputError,
-        match=rf"{kind}\.h5: expected a softnav '{kind}' file of schema version 1, "
-        rf"found kind='{kind}', schema_version=2",
+        match=rf"{kind}\.h5: expected a softnav '{kind}' file of schema version {v}, "
+        rf"found kind='{kind}', schema_version={v + 1}",
     ):
         READERS[kind](path)
-    with pytest.raises(InputError, match="schema_version=2"):
+    with pytest.raises(InputError, match=f"schema_version={v + 1}"):
         schema.read_stamp(path, kind)
 
 

@@ -14,6 +14,7 @@ import json
 
 import numpy as np
 import pytest
+import yaml
 
 from softnav.calibrate.forward import Forward
 from softnav.calibrate.params import Layout
@@ -119,7 +120,8 @@ def test_calibration_recovers_known_deviations(ci_config, synthetic_probe, tmp_p
 
     path, truth = synthetic_probe
     out = tmp_path / "cal"
-    summary = CALIBRATE.run(ci_config, {"probe": path}, out, RunContext(base_dir=ROOT / "configs"))
+    ctx = RunContext(base_dir=ROOT / "configs", config_path=ROOT / "configs" / "ci.yaml")
+    summary = CALIBRATE.run(ci_config, {"probe": path}, out, ctx)
     res = json.loads((out / "calibration.json").read_text())
     par, reg, rms = res["parameters"], res["registration"], res["prediction_rms_mm"]
     mu = par["shear_modulus_mpa"]
@@ -139,7 +141,11 @@ def test_calibration_recovers_known_deviations(ci_config, synthetic_probe, tmp_p
     # band (softnav.calibrate.hysteresis) must not invent one
     band = par["hysteresis_band_kpa"]
     assert res["hysteresis"]["method"] == "sequence" and band["value"] < 4 * band["std"] + 0.02
-    # calibrated.yaml: a valid config, same plant, fitted values in
+    # calibrated.yaml: the fitted values only, over the config (extends:), which loads as a
+    # valid config with the same plant and the fitted values in
+    written = yaml.safe_load((out / "calibrated.yaml").read_text())
+    assert set(written) <= {"extends", "overlay_of", "robot", "sweep", "calibrate"}
+    assert "controller" not in written and "plant" not in written and "geometry" not in written["robot"]
     cal = load_config(out / "calibrated.yaml")
     assert section_hashes(cal, ["plant"]) == section_hashes(ci_config, ["plant"])
     assert cal.robot.material.shear_modulus_mpa == pytest.approx(mu["value"])
