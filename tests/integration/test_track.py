@@ -303,6 +303,37 @@ def test_ctrl_c_stops_cleanly_vents_and_keeps_the_log(files, ci_config, captured
     assert not out.exists() and schema.read_track(info.output).attrs["status"] == "interrupted"
 
 
+def test_ctrl_c_under_the_cache_never_stamps_the_old_track(files, ci_config, captured, monkeypatch):
+    """The review's case on the real track stage: a completed run is stamped; after a gain
+    change, Ctrl-C in the run vents, keeps its log (track.aborted.h5) and raises Interrupted
+    (exit 130); the old track.h5 is kept but no longer stamped, so neither key takes it."""
+    from softnav.errors import Interrupted
+    from softnav.stages.cache import read_stamp, run_cached, stage_key, up_to_date
+
+    out, inputs = files / "cached" / "track.h5", {"lookup": files / "lookup.h5", "truth": files / "truth.h5"}
+    first = _cfg(ci_config, 8)
+    run_cached(TRACK, first, inputs, out, RunContext(), echo=lambda s: None)
+    old, key1 = out.read_bytes(), stage_key(TRACK, first, inputs).key
+    assert up_to_date(out, key1)
+    original, calls = Controller.step, [0]
+
+    def interrupted_step(self, *args):
+        calls[0] += 1
+        if calls[0] == 6:
+            raise KeyboardInterrupt
+        return original(self, *args)
+
+    monkeypatch.setattr(Controller, "step", interrupted_step)
+    second = _cfg(ci_config, 40, gain=0.63)
+    with pytest.raises(Interrupted, match="track did not complete") as err:
+        run_cached(TRACK, second, inputs, out, RunContext(), echo=lambda s: None)
+    assert err.value.exit_code == 130
+    assert out.read_bytes() == old and read_stamp(out) is None
+    assert not up_to_date(out, key1) and not up_to_date(out, stage_key(TRACK, second, inputs).key)
+    aborted = schema.read_track(out.with_name("track.aborted.h5"))
+    assert aborted.attrs["status"] == "interrupted" and not captured[-1].pump.armed
+
+
 def test_cli_pump_sim_prints_its_pty_and_stops_on_sigterm(files, ci_config, tmp_path):
     import os
     import signal
