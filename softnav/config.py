@@ -417,7 +417,7 @@ PlantModel = Literal["table", "rom"]
 class Controller(_Model):
     """Kinematic FOV neighbours, Jacobian and QP inverse kinematics (softnav.control);
     field meanings in softnav.control.controller.ControllerParams, which is built from
-    this section by :func:`softnav.stages.params.controller_params` (the only place).
+    this section by :func:`softnav.control.controller.controller_params` (the only place).
     Rules: ``fov_half_angle_deg <= fov_max_deg < 90``; ``h_min`` above the chamber count."""
 
     fov_half_angle_deg: Positive = 10.0

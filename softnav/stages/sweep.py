@@ -89,7 +89,7 @@ class TruthStage(Stage):
     """The simulated robot's own FEM sweep: the sweep of ``plant_config(cfg)`` (the robot
     the plant section describes). The one cache of a truth sweep: ``softnav run`` runs it
     as an implicit stage, and ``softnav track`` / ``pump-sim`` without ``--truth`` run it
-    through the same cache (softnav.pipeline.runner.ensure)."""
+    through the same cache (softnav.stages.cache.run_cached)."""
 
     name = "truth"
     output = "truth_sweep.h5"
