@@ -9,20 +9,54 @@ from __future__ import annotations
 
 import copy
 import math
+import re
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Annotated, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_serializer, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    Strict,
+    StrictBool,
+    StrictInt,
+    StrictStr,
+    ValidationError,
+    model_serializer,
+    model_validator,
+)
 
 from softnav.errors import ConfigError
 
-Finite = Annotated[float, Field(allow_inf_nan=False)]
-Positive = Annotated[float, Field(gt=0, allow_inf_nan=False)]
-NonNeg = Annotated[float, Field(ge=0, allow_inf_nan=False)]
-PosInt = Annotated[int, Field(gt=0)]
+Finite = Annotated[float, Strict(), Field(allow_inf_nan=False)]
+Positive = Annotated[float, Strict(), Field(gt=0, allow_inf_nan=False)]
+NonNeg = Annotated[float, Strict(), Field(ge=0, allow_inf_nan=False)]
+PosInt = Annotated[int, Strict(), Field(gt=0)]
 Vec3 = tuple[Finite, Finite, Finite]
+
+#: the least bulk-to-shear modulus ratio K / mu0 of ``robot.material``. The volumetric term
+#: K/2 (J - 1)^2 with the Q1/P0 mean-dilatation element is the model of a *nearly
+#: incompressible* rubber; K / mu0 = 20 is Poisson's ratio nu = (3 K/mu0 - 2) / (6 K/mu0 + 2)
+#: = 0.475, the compressibility Abaqus/Explicit assumes for a rubber given as incompressible,
+#: and the lowest value commonly still called nearly incompressible. Silicones are ~1e4-1e5
+#: (the robots: 500, nu = 0.499); a K at or below mu0 is a unit slip or a swapped key, not a
+#: material.
+MIN_BULK_TO_SHEAR = 20.0
+#: the gap the cavity must leave around the robot at rest, in mm: twice the tracker's
+#: position noise (``plant.position_noise_mm`` 0.5 mm) and above the lab's residual
+#: registration error (``plant.deviations.registration_translation_mm``, ~0.9 mm): a body
+#: closer than this to S may touch it in the lab
+REST_CLEARANCE_MM = 1.0
+#: joins the problems one validator found; :func:`format_errors` reports each as its own item
+PROBLEM_SEP = "\n"
+
+
+def _refuse(problems: list[str]) -> None:
+    """Raise one ValueError carrying every problem found (none: return)."""
+    if problems:
+        raise ValueError(PROBLEM_SEP.join(problems))
 
 
 class _Model(BaseModel):
@@ -50,7 +84,7 @@ class ChamberGeometry(_Model):
 class Geometry(_Model):
     """Cross-section and length of the N-chamber actuator (robot frame: base at z=0, axis +z)."""
 
-    n_chambers: Annotated[int, Field(ge=2, le=8)] = 3
+    n_chambers: Annotated[int, Strict(), Field(ge=2, le=8)] = 3
     outer_radius_mm: Positive
     chamber_inner_radius_mm: Positive
     chamber_outer_radius_mm: Positive
@@ -144,6 +178,12 @@ class Material(_Model):
         mu0 = self.initial_shear_modulus_mpa
         if not mu0 > 0:
             raise ValueError(f"law '{self.law}': initial shear modulus 2 (C10 + C01) = {mu0:.6g} MPa must be > 0")
+        if self.bulk_modulus_mpa < MIN_BULK_TO_SHEAR * mu0:
+            raise ValueError(
+                f"bulk_modulus_mpa = {self.bulk_modulus_mpa}: K / mu0 = {self.bulk_modulus_mpa / mu0:.3g} with the "
+                f"initial shear modulus mu0 = {mu0:.6g} MPa; a nearly incompressible rubber needs "
+                f"K >= {MIN_BULK_TO_SHEAR:g} mu0 = {MIN_BULK_TO_SHEAR * mu0:.6g} MPa (the robots: 500 mu0)"
+            )
         return self
 
     @model_serializer(mode="wrap")
@@ -214,19 +254,20 @@ class Robot(_Model):
 
     @model_validator(mode="after")
     def _geometry(self) -> "Robot":
-        check_geometry(self.geometry, self.min_wall_mm)
+        problems = geometry_problems(self.geometry, self.min_wall_mm)
         for k, c in enumerate(self.geometry.chambers or ()):
             if self.wrapping.wrap_pitch_mm + c.wrap_pitch_mm <= 0:
-                raise ValueError(
+                problems.append(
                     f"geometry.chambers.{k}.wrap_pitch_mm = {c.wrap_pitch_mm}: chamber {k}'s wrap pitch "
                     f"{self.wrapping.wrap_pitch_mm + c.wrap_pitch_mm:.3g} mm must be > 0"
                 )
         for key in ("chamber_gains", "chamber_offsets_kpa"):
             v = getattr(self, key)
             if v is not None and len(v) != self.geometry.n_chambers:
-                raise ValueError(
+                problems.append(
                     f"{key} = {list(v)}: need one value per chamber (geometry.n_chambers = {self.geometry.n_chambers})"
                 )
+        _refuse(problems)
         return self
 
     @model_serializer(mode="wrap")
@@ -239,45 +280,48 @@ class Robot(_Model):
         return d
 
 
-def check_geometry(g: Geometry, min_wall_mm: float) -> None:
-    """Raise ValueError naming the key and value when the cross-section cannot be built."""
+def geometry_problems(g: Geometry, min_wall_mm: float) -> list[str]:
+    """Why the cross-section cannot be built, one line per problem naming key and value
+    (empty: it can)."""
     ri, ro, rp, R = (
         g.chamber_inner_radius_mm,
         g.chamber_outer_radius_mm,
         g.pitch_radius_mm,
         g.outer_radius_mm,
     )
+    problems = []
     if ri >= ro:
-        raise ValueError(f"geometry.chamber_inner_radius_mm = {ri}: must be below chamber_outer_radius_mm = {ro}")
-    if ro - ri < min_wall_mm:
-        raise ValueError(
+        problems.append(f"geometry.chamber_inner_radius_mm = {ri}: must be below chamber_outer_radius_mm = {ro}")
+    elif ro - ri < min_wall_mm:
+        problems.append(
             f"geometry.chamber_outer_radius_mm = {ro}: chamber wall {ro - ri:.3g} mm thinner than "
             f"min_wall_mm = {min_wall_mm}"
         )
     skin = R - (rp + ro)
     if skin < min_wall_mm:
-        raise ValueError(
+        problems.append(
             f"geometry.outer_radius_mm = {R}: chamber crosses or nearly touches the outer wall "
             f"(skin {skin:.3g} mm, pitch_radius_mm + chamber_outer_radius_mm = {rp + ro}, min_wall_mm = {min_wall_mm})"
         )
     core = rp - ro
     if core < min_wall_mm:
-        raise ValueError(
+        problems.append(
             f"geometry.pitch_radius_mm = {rp}: chambers reach the axis "
             f"(core web {core:.3g} mm < min_wall_mm = {min_wall_mm})"
         )
     gap = 2 * rp * math.sin(math.pi / g.n_chambers) - 2 * ro
     if gap < min_wall_mm:
-        raise ValueError(
+        problems.append(
             f"geometry.pitch_radius_mm = {rp}: neighbouring chambers overlap or touch "
             f"(gap {gap:.3g} mm < min_wall_mm = {min_wall_mm})"
         )
     if g.tip_cap_mm >= g.length_mm:
-        raise ValueError(f"geometry.tip_cap_mm = {g.tip_cap_mm}: must be shorter than length_mm = {g.length_mm}")
+        problems.append(f"geometry.tip_cap_mm = {g.tip_cap_mm}: must be shorter than length_mm = {g.length_mm}")
     if g.tip_cap_mm < min_wall_mm:
-        raise ValueError(f"geometry.tip_cap_mm = {g.tip_cap_mm}: thinner than min_wall_mm = {min_wall_mm}")
-    if g.chambers is not None:
-        check_chambers(g, min_wall_mm)
+        problems.append(f"geometry.tip_cap_mm = {g.tip_cap_mm}: thinner than min_wall_mm = {min_wall_mm}")
+    if g.chambers is not None and not problems:
+        problems += chamber_problems(g, min_wall_mm)
+    return problems
 
 
 def chamber_layout(g: Geometry, k: int) -> tuple[float, float, float, float]:
@@ -289,33 +333,43 @@ def chamber_layout(g: Geometry, k: int) -> tuple[float, float, float, float]:
     return ri, ro, g.pitch_radius_mm + c.radial_mm, 2 * math.pi * k / g.n_chambers + math.radians(c.angle_deg)
 
 
-def check_chambers(g: Geometry, min_wall_mm: float) -> None:
+def chamber_problems(g: Geometry, min_wall_mm: float) -> list[str]:
     """Per-chamber rules of ``geometry.chambers``: one entry per chamber, and each deviated
-    chamber keeps the walls of :func:`check_geometry` and stays inside its own mesh sector
+    chamber keeps the walls of :func:`geometry_problems` and stays inside its own mesh sector
     (the radial lines half-way to its neighbours, where the sectors of softnav.mesh.build meet)."""
     n = g.n_chambers
     if g.chambers is None or len(g.chambers) != n:
-        raise ValueError(f"geometry.chambers: {len(g.chambers or ())} entries, need one per chamber ({n})")
+        return [f"geometry.chambers: {len(g.chambers or ())} entries, need one per chamber ({n})"]
     beta = math.pi / n
+    problems = []
     for k in range(n):
         ri, ro, rp, ang = chamber_layout(g, k)
         key = f"geometry.chambers.{k}"
         if ri <= 0:
-            raise ValueError(f"{key}.inner_radius_mm: chamber inner radius {ri:.3g} mm must be > 0")
+            problems.append(f"{key}.inner_radius_mm: chamber inner radius {ri:.3g} mm must be > 0")
         if ro - ri < min_wall_mm:
-            raise ValueError(f"{key}.wall_mm: chamber wall {ro - ri:.3g} mm thinner than min_wall_mm = {min_wall_mm}")
+            problems.append(f"{key}.wall_mm: chamber wall {ro - ri:.3g} mm thinner than min_wall_mm = {min_wall_mm}")
         if g.outer_radius_mm - (rp + ro) < min_wall_mm:
             skin = g.outer_radius_mm - rp - ro
-            raise ValueError(f"{key}.radial_mm: skin {skin:.3g} mm < min_wall_mm = {min_wall_mm}")
+            problems.append(f"{key}.radial_mm: skin {skin:.3g} mm < min_wall_mm = {min_wall_mm}")
         if rp - ro < min_wall_mm:
-            raise ValueError(f"{key}.radial_mm: core web {rp - ro:.3g} mm < min_wall_mm = {min_wall_mm}")
+            problems.append(f"{key}.radial_mm: core web {rp - ro:.3g} mm < min_wall_mm = {min_wall_mm}")
         off = abs(math.radians(g.chambers[k].angle_deg))
         margin = rp * math.sin(beta - off) - ro if off < beta else -math.inf
         if margin < min_wall_mm / 2:
-            raise ValueError(
+            problems.append(
                 f"{key}.angle_deg: chamber {k} leaves its sector (clearance {margin:.3g} mm to the sector "
                 f"boundary, need min_wall_mm / 2 = {min_wall_mm / 2})"
             )
+    return problems
+
+
+def sphere_rest_distance_mm(center_mm: tuple[float, float, float], g: Geometry) -> float:
+    """The largest distance (mm) from ``center_mm`` of a point of the robot at rest: the
+    cylinder of radius ``outer_radius_mm`` about the z axis from the base (z = 0) to the tip
+    (z = ``length_mm``). The farthest point is on a rim, on the side away from the centre."""
+    cx, cy, cz = center_mm
+    return math.hypot(math.hypot(cx, cy) + g.outer_radius_mm, max(abs(cz), abs(g.length_mm - cz)))
 
 
 class Solver(_Model):
@@ -337,10 +391,12 @@ class Solver(_Model):
 
     @model_validator(mode="after")
     def _solver(self) -> "Solver":
+        problems: list[str] = []
         if self.gravity_m_s2 > 0 and not any(self.gravity_direction):
-            raise ValueError("gravity_direction = [0, 0, 0]: needs a non-zero direction (or gravity_m_s2: 0)")
+            problems.append("gravity_direction = [0, 0, 0]: needs a non-zero direction (or gravity_m_s2: 0)")
         if self.increments > self.max_increments:
-            raise ValueError(f"increments = {self.increments}: above max_increments = {self.max_increments}")
+            problems.append(f"increments = {self.increments}: above max_increments = {self.max_increments}")
+        _refuse(problems)
         return self
 
 
@@ -353,13 +409,13 @@ class Sweep(_Model):
     360/N deg fill the other chambers; the sweep checks the mesh is symmetric, node by node,
     and refuses otherwise (set it false for a robot with unequal chambers)."""
 
-    chambers: tuple[int, ...] = (0, 1)
-    points_per_axis: Annotated[int, Field(ge=2)] = 31
+    chambers: tuple[StrictInt, ...] = (0, 1)
+    points_per_axis: Annotated[int, Strict(), Field(ge=2)] = 31
     upper_kpa: Positive | None = None
     spacing: Literal["uniform", "cosine"] = "uniform"
     levels_kpa: tuple[NonNeg, ...] | None = None
-    store_displacements: bool = False
-    symmetry_copies: bool = True
+    store_displacements: StrictBool = False
+    symmetry_copies: StrictBool = True
     #: a pressure added to every chamber at every grid point (kPa): the grid spans
     #: c 1 + [0, upper]^2 on the swept chambers; the simulated robot's truth sweep solves
     #: such layers (``plant.common_levels``) to cover states with every chamber pressurised
@@ -371,7 +427,7 @@ class Sweep(_Model):
     #: states come from the first-order common-mode rule, measured 1.98 mm RMS (pointing)
     #: off the ci pipeline's calibrated model at its open-loop commands, 0.58 mm with 5
     #: levels (docs/calibration.md, "The open-loop floor")
-    common_levels: Annotated[int, Field(ge=2)] | None = None
+    common_levels: Annotated[int, Strict(), Field(ge=2)] | None = None
 
     @model_serializer(mode="wrap")
     def _dump(self, handler):
@@ -392,7 +448,7 @@ class Cavity(_Model):
     shape: Literal["sphere", "mesh"] = "sphere"
     diameter_mm: Positive = 300.0
     center_mm: Vec3 = (0.0, 0.0, 100.0)
-    mesh_file: str | None = None
+    mesh_file: StrictStr | None = None
 
     @model_validator(mode="after")
     def _mesh(self) -> "Cavity":
@@ -423,8 +479,8 @@ class Controller(_Model):
     Rules: ``fov_half_angle_deg <= fov_max_deg < 90``; ``h_min`` above the chamber count."""
 
     fov_half_angle_deg: Positive = 10.0
-    fov_widen_factor: Annotated[float, Field(ge=1.0, allow_inf_nan=False)] = 1.5
-    fov_max_deg: Annotated[float, Field(gt=0, lt=90, allow_inf_nan=False)] = 30.0
+    fov_widen_factor: Annotated[float, Strict(), Field(ge=1.0, allow_inf_nan=False)] = 1.5
+    fov_max_deg: Annotated[float, Strict(), Field(gt=0, lt=90, allow_inf_nan=False)] = 30.0
     h_min: PosInt | None = None
     pressure_radius_kpa: Positive | None = None
     weighting: Weighting = "none"
@@ -445,7 +501,7 @@ class Controller(_Model):
     # reference feedforward: dy = dy_ref + gain * e (dy_ref: the reference's own motion over
     # the next step in the camera image) instead of the paper's dy = gain * (e + dy_ref),
     # which trails the path by v (1 - g) / g; measured in docs/controller.md
-    feedforward: bool = True
+    feedforward: StrictBool = True
 
     @model_serializer(mode="wrap")
     def _dump(self, handler):
@@ -478,25 +534,27 @@ class Trajectory(_Model):
     helix_start_deg: NonNeg = 5.0
     helix_end_deg: Positive = 35.0
     helix_turns: Positive = 3.0
-    csv_file: str | None = None
+    csv_file: StrictStr | None = None
     spacing_mm: Positive = 2.0
 
     @model_validator(mode="after")
     def _kind(self) -> "Trajectory":
+        problems: list[str] = []
         if not any(self.center_direction):
-            raise ValueError("center_direction = [0, 0, 0]: needs a non-zero direction")
+            problems.append("center_direction = [0, 0, 0]: needs a non-zero direction")
         if self.kind == "figure_eight" and self.size_deg is None and self.size_mm is None:
-            raise ValueError("kind = 'figure_eight' needs size_deg or size_mm")
+            problems.append("kind = 'figure_eight' needs size_deg or size_mm")
         if self.kind == "figure_eight" and self.size_deg is not None and self.size_deg >= 180:
-            raise ValueError(f"size_deg = {self.size_deg}: must be below 180")
+            problems.append(f"size_deg = {self.size_deg}: must be below 180")
         if self.helix_end_deg <= self.helix_start_deg:
-            raise ValueError(
+            problems.append(
                 f"helix_end_deg = {self.helix_end_deg}: must exceed helix_start_deg = {self.helix_start_deg}"
             )
         if self.helix_end_deg >= 90:
-            raise ValueError(f"helix_end_deg = {self.helix_end_deg}: must be below 90")
+            problems.append(f"helix_end_deg = {self.helix_end_deg}: must be below 90")
         if self.kind == "csv" and not self.csv_file:
-            raise ValueError("kind = 'csv' needs trajectory.csv_file")
+            problems.append("kind = 'csv' needs trajectory.csv_file")
+        _refuse(problems)
         return self
 
 
@@ -519,7 +577,7 @@ class RigDeviations(_Model):
     (drawn with ``seed``); line compliance: tubing walls ``tubing_compliance_mm3_per_kpa``
     and a trapped air bubble of ``trapped_air_mm3`` at atmospheric pressure (isothermal)."""
 
-    seed: int = 0
+    seed: StrictInt = 0
     chamber_radius_sd_mm: NonNeg = 0.1
     wall_sd_mm: NonNeg = 0.1
     chamber_position_sd_mm: NonNeg = 0.15
@@ -529,7 +587,7 @@ class RigDeviations(_Model):
     registration_rotation_deg: Vec3 = (0.3, 0.2, -0.4)
     registration_translation_mm: Vec3 = (0.6, -0.5, 0.4)
     coil_offset_mm: Finite = 2.0
-    sensor_gain_sd: Annotated[float, Field(ge=0, lt=0.2, allow_inf_nan=False)] = 0.015
+    sensor_gain_sd: Annotated[float, Strict(), Field(ge=0, lt=0.2, allow_inf_nan=False)] = 0.015
     sensor_offset_sd_kpa: NonNeg = 0.5
     tubing_compliance_mm3_per_kpa: NonNeg = 0.2
     trapped_air_mm3: NonNeg = 10.0
@@ -560,7 +618,7 @@ class Plant(_Model):
     warm-started from it (softnav.plant.rom_plant)."""
 
     shear_modulus_scale: Positive = 1.1
-    points_per_axis: Annotated[int, Field(ge=2)] | None = None
+    points_per_axis: Annotated[int, Strict(), Field(ge=2)] | None = None
     hysteresis_kpa: NonNeg = 0.5
     watchdog_s: Positive = 0.2
     trip_factor: Positive = 1.1
@@ -571,7 +629,7 @@ class Plant(_Model):
     tracker_timeout_s: Positive = 1.0
     position_noise_mm: NonNeg = 0.5
     axis_noise_deg: NonNeg = 0.3
-    seed: int = 0
+    seed: StrictInt = 0
     # the simulated robot in absolute terms (docs/probe.md): its own robot section (geometry,
     # per-chamber deviations, material law and constants, wrapping), independent of the
     # controller's ``robot:`` (which calibration changes); None: the old plant, ``robot:``
@@ -585,7 +643,7 @@ class Plant(_Model):
     #: robot: up to 4.5 mm and 8 deg off a direct FEM solve at random pressures); L solves
     #: every sector at the L - 1 common pressures u_max j / (L - 1), j < L - 1, too, and the
     #: plant interpolates between them (cubic Hermite with the FEM sensitivities)
-    common_levels: Annotated[int, Field(ge=2)] | None = None
+    common_levels: Annotated[int, Strict(), Field(ge=2)] | None = None
     model: PlantModel = "table"
     # 0.05 kPa: the pump's sensor noise (sensor_noise_kpa); a pose error of ~0.1 mm at the
     # paper robot's largest sensitivity (~2 mm/kPa)
@@ -607,13 +665,15 @@ class Plant(_Model):
 
     @model_validator(mode="after")
     def _absolute(self) -> "Plant":
+        problems: list[str] = []
         if self.deviations is not None and self.robot is None:
-            raise ValueError("deviations: the rig's deviations need the absolute simulated robot plant.robot")
+            problems.append("deviations: the rig's deviations need the absolute simulated robot plant.robot")
         if self.robot is not None and "shear_modulus_scale" in self.model_fields_set:
-            raise ValueError(
+            problems.append(
                 f"shear_modulus_scale = {self.shear_modulus_scale}: a factor on the model's robot; "
                 "with plant.robot the simulated robot is given in absolute terms (drop one)"
             )
+        _refuse(problems)
         return self
 
 
@@ -624,20 +684,20 @@ class Track(_Model):
 
     rate_hz: Positive = 20.0
     max_steps: PosInt | None = None
-    retries: Annotated[int, Field(ge=0)] = 3
+    retries: Annotated[int, Strict(), Field(ge=0)] = 3
     timeout_s: Positive = 0.04
-    realtime: bool = True
+    realtime: StrictBool = True
     # tracker-pose filter (softnav.control.pose_filter): model-predicted pose from the measured
     # chamber pressures through the table's sensitivities, corrected by pose_filter_gain of the
     # innovation per reading (1: no filtering); measured in docs/track.md
     pose_filter: Literal["none", "complementary"] = "complementary"
-    pose_filter_gain: Annotated[float, Field(gt=0, le=1, allow_inf_nan=False)] = 0.7
+    pose_filter_gain: Annotated[float, Strict(), Field(gt=0, le=1, allow_inf_nan=False)] = 0.7
     # approach phase: a path starting farther than approach_tolerance_mm from the first
     # pointing is reached by a lead-in at the path's own speed, then approach_settle_steps
     # steps on its first point; those steps are logged as status "approach", kept out of the
     # statistics
     approach_tolerance_mm: NonNeg = 2.0
-    approach_settle_steps: Annotated[int, Field(ge=0)] = 5
+    approach_settle_steps: Annotated[int, Strict(), Field(ge=0)] = 5
     # host-side pose checks (safe stop): no new tracker timestamp for stale_periods periods;
     # a tip moving faster than max_tip_speed_mm_s (plus jump_margin_mm of sensor noise) or an
     # axis turning faster than max_axis_rate_deg_s (plus jump_margin_deg) between readings
@@ -669,10 +729,10 @@ class Probe(_Model):
     6x the simulated robot's 0.5 kPa band, so the dip always crosses it."""
 
     design: Literal["sobol", "lhs"] = "sobol"
-    points: Annotated[int, Field(ge=2, le=4096)] = 64
-    seed: int = 0
-    return_every: Annotated[int, Field(ge=0)] = 4
-    return_fraction: Annotated[float, Field(ge=0, lt=1, allow_inf_nan=False)] = 0.5
+    points: Annotated[int, Strict(), Field(ge=2, le=4096)] = 64
+    seed: StrictInt = 0
+    return_every: Annotated[int, Strict(), Field(ge=0)] = 4
+    return_fraction: Annotated[float, Strict(), Field(ge=0, lt=1, allow_inf_nan=False)] = 0.5
     hysteresis_dip_kpa: NonNeg = 3.0
     sample_hz: Positive = 50.0
     settle_window_s: Positive = 0.3
@@ -680,20 +740,22 @@ class Probe(_Model):
     settle_tolerance_kpa: Positive = 0.5
     min_hold_s: NonNeg = 0.3
     hold_max_s: Positive = 3.0
-    realtime: bool = True
+    realtime: StrictBool = True
 
     @model_validator(mode="after")
     def _holds(self) -> "Probe":
+        problems: list[str] = []
         if self.hold_max_s < self.min_hold_s + 2 * self.settle_window_s:
-            raise ValueError(
+            problems.append(
                 f"hold_max_s = {self.hold_max_s}: must leave two settle windows after min_hold_s "
                 f"(>= {self.min_hold_s + 2 * self.settle_window_s:.3g} s)"
             )
         if self.settle_window_s * self.sample_hz < 3:
-            raise ValueError(
+            problems.append(
                 f"settle_window_s = {self.settle_window_s}: fewer than 3 readings per window "
                 f"at sample_hz = {self.sample_hz}"
             )
+        _refuse(problems)
         return self
 
 
@@ -703,14 +765,14 @@ class View(_Model):
     checker cell on the cavity, the pointing trail, the frame size and the outside view."""
 
     fps: Positive | None = None
-    camera_half_angle_deg: Annotated[float, Field(gt=0, lt=80, allow_inf_nan=False)] = 35.0
-    camera_pixels: Annotated[int, Field(ge=8, le=1024)] = 160
+    camera_half_angle_deg: Annotated[float, Strict(), Field(gt=0, lt=80, allow_inf_nan=False)] = 35.0
+    camera_pixels: Annotated[int, Strict(), Field(ge=8, le=1024)] = 160
     grid_mm: Positive = 10.0
     trail_s: NonNeg = 2.0
-    width_px: Annotated[int, Field(ge=320, le=3840)] = 1280
-    height_px: Annotated[int, Field(ge=240, le=2160)] = 720
+    width_px: Annotated[int, Strict(), Field(ge=320, le=3840)] = 1280
+    height_px: Annotated[int, Strict(), Field(ge=240, le=2160)] = 720
     azimuth_deg: Finite = -60.0
-    elevation_deg: Annotated[float, Field(ge=-89, le=89, allow_inf_nan=False)] = 15.0
+    elevation_deg: Annotated[float, Strict(), Field(ge=-89, le=89, allow_inf_nan=False)] = 15.0
 
 
 class Teleop(_Model):
@@ -721,8 +783,8 @@ class Teleop(_Model):
 
     speed_mm_s: Positive = 20.0
     deadman_s: Positive = 1.0
-    deadman_button: Annotated[int, Field(ge=0)] = 0
-    stick_deadzone: Annotated[float, Field(ge=0, lt=1, allow_inf_nan=False)] = 0.08
+    deadman_button: Annotated[int, Strict(), Field(ge=0)] = 0
+    stick_deadzone: Annotated[float, Strict(), Field(ge=0, lt=1, allow_inf_nan=False)] = 0.08
     max_duration_s: Positive = 600.0
     window_hz: Positive = 10.0
 
@@ -753,21 +815,21 @@ class Calibrate(_Model):
     left out of the fit and used for validation; ``max_evaluations`` bounds the model
     evaluations of the fit; ``min_points`` is the fewest fit points per free parameter."""
 
-    material: bool = True
-    bulk_modulus: bool = False
+    material: StrictBool = True
+    bulk_modulus: StrictBool = False
     # off: the wrap is ~1e6 x stiffer than the silicone, so tip poses barely see E_f (on
     # the ci robot its fitted std was 20 x its value; docs/calibration.md)
-    fibre_modulus: bool = False
+    fibre_modulus: StrictBool = False
     gains: Literal["none", "relative", "absolute"] = "relative"
     # off: a zero error of a chamber's sensor; observable, but it trades off against the
     # registration tilt and the gain contrasts (docs/calibration.md)
-    pressure_offsets: bool = False
+    pressure_offsets: StrictBool = False
     # per-chamber geometry (robot.geometry.chambers), any of "inner_radius" (core pin),
     # "wall" (thickness), "radial" (centre radius), "angle" (centre angle, N - 1 contrasts);
     # sensitivities by the semi-analytic shape derivative (softnav.calibrate.forward)
     geometry: tuple[Literal["inner_radius", "wall", "radial", "angle"], ...] = ()
-    registration: bool = True
-    coil_offset: bool = True
+    registration: StrictBool = True
+    coil_offset: StrictBool = True
     registration_rotation_deg: Vec3 = (0.0, 0.0, 0.0)
     registration_translation_mm: Vec3 = (0.0, 0.0, 0.0)
     coil_offset_mm: Finite = 0.0
@@ -776,16 +838,16 @@ class Calibrate(_Model):
     # fit's residual variance
     position_sigma_mm: Positive = 0.5
     axis_sigma_deg: Positive = 0.3
-    holdout_fraction: Annotated[float, Field(ge=0, lt=0.9, allow_inf_nan=False)] = 0.25
-    seed: int = 0
+    holdout_fraction: Annotated[float, Strict(), Field(ge=0, lt=0.9, allow_inf_nan=False)] = 0.25
+    seed: StrictInt = 0
     max_evaluations: PosInt = 40
-    min_points: Annotated[float, Field(ge=1, allow_inf_nan=False)] = 1.0
-    settled_only: bool = True
+    min_points: Annotated[float, Strict(), Field(ge=1, allow_inf_nan=False)] = 1.0
+    settled_only: StrictBool = True
     #: the body's play band (softnav.calibrate.hysteresis, docs/calibration.md "The open-loop
     #: floor"): fitted after the model to the probe's sequence of held points, written to
     #: calibrated.yaml as ``hysteresis_kpa`` (the full band), which the open-loop feedforward
     #: inverts (softnav.control.openloop.InversePlay); 0: no inversion
-    hysteresis: bool = True
+    hysteresis: StrictBool = True
     hysteresis_kpa: NonNeg = 0.0
 
     @model_serializer(mode="wrap")
@@ -819,11 +881,11 @@ class Rom(_Model):
     pressures (``seed``)."""
 
     basis_size: PosInt = 48
-    ecsw_tolerance: Annotated[float, Field(gt=0, lt=1, allow_inf_nan=False)] = 1e-3
-    interior_levels: Annotated[int, Field(ge=0, le=8)] = 3
-    training_states: Annotated[int, Field(ge=2)] = 150
-    validation_points: Annotated[int, Field(ge=0)] = 6
-    seed: int = 0
+    ecsw_tolerance: Annotated[float, Strict(), Field(gt=0, lt=1, allow_inf_nan=False)] = 1e-3
+    interior_levels: Annotated[int, Strict(), Field(ge=0, le=8)] = 3
+    training_states: Annotated[int, Strict(), Field(ge=2)] = 150
+    validation_points: Annotated[int, Strict(), Field(ge=0)] = 6
+    seed: StrictInt = 0
     #: ``local``: local affine bases on a lattice of full FEM states (softnav.rom.local):
     #: measured on the paper robot 0.181 mm / 0.136 deg at 20 held-out random pressures;
     #: ``global``: the one POD basis (27 mm there). Local became the default when it met
@@ -832,13 +894,13 @@ class Rom(_Model):
     #: the local lattice's levels per chamber as fractions of u_max, from 0 to 1, graded
     #: towards 0 where the rings switch between slack and taut (measured: the uniform-ish
     #: 8 levels 0, .1, .25, ... gave 0.31 mm at 1.1 kPa; these 9 give 0.17 mm)
-    lattice_levels: list[float] = [0.0, 0.04, 0.1, 0.2, 0.35, 0.5, 0.65, 0.8, 1.0]
+    lattice_levels: list[Finite] = [0.0, 0.04, 0.1, 0.2, 0.35, 0.5, 0.65, 0.8, 1.0]
     #: the local model's ECSW of the rubber cells per lattice box (softnav.rom.box_ecsw),
     #: relative tolerance in the energy norm; null: every cell (the trusses and faces are
     #: always complete). Measured on the paper robot (prototype, 20 held-out points):
     #: 5e-4 keeps 276-350 of 1152 cells, tip error max 0.177 mm, a warm step 15.8 ms (every
     #: cell: 0.171 mm, 74 ms); 1e-3 keeps 224-301, 0.318 mm, 14.2 ms
-    local_ecsw_tolerance: Annotated[float, Field(gt=0, lt=1, allow_inf_nan=False)] | None = 5e-4
+    local_ecsw_tolerance: Annotated[float, Strict(), Field(gt=0, lt=1, allow_inf_nan=False)] | None = 5e-4
 
     @model_validator(mode="after")
     def _check_levels(self):
@@ -861,7 +923,7 @@ class Rom(_Model):
 
 
 class Config(_Model):
-    name: str
+    name: StrictStr
     robot: Robot
     solver: Solver = Solver()
     sweep: Sweep = Sweep()
@@ -890,99 +952,132 @@ class Config(_Model):
         return d
 
     @model_validator(mode="after")
-    def _plant_robot(self) -> "Config":
+    def _cross_field(self) -> "Config":
+        # every rule between sections, all reported at once
+        _refuse(
+            self._plant_robot()
+            + self._sweep_within_limits()
+            + self._cross_sections()
+            + self._reduced_models()
+            + self._cavity_holds_robot()
+        )
+        return self
+
+    def _plant_robot(self) -> list[str]:
+        problems: list[str] = []
         pr, n = self.plant.robot, self.robot.geometry.n_chambers
         if pr is None:
-            return self
+            return []
         if pr.geometry.n_chambers != n:
-            raise ValueError(f"plant.robot.geometry.n_chambers = {pr.geometry.n_chambers}: the model has {n} chambers")
+            problems.append(f"plant.robot.geometry.n_chambers = {pr.geometry.n_chambers}: the model has {n} chambers")
         if pr.u_max_kpa < self.robot.u_max_kpa:
-            raise ValueError(
+            problems.append(
                 f"plant.robot.u_max_kpa = {pr.u_max_kpa}: below robot.u_max_kpa = {self.robot.u_max_kpa} "
                 "(the truth sweep must cover the commanded workspace)"
             )
-        return self
+        return problems
 
-    @model_validator(mode="after")
-    def _sweep_within_limits(self) -> "Config":
+    def _sweep_within_limits(self) -> list[str]:
+        problems: list[str] = []
         umax, s = self.robot.u_max_kpa, self.sweep
         if s.upper_kpa is not None and s.upper_kpa > umax:
-            raise ValueError(f"sweep.upper_kpa = {s.upper_kpa}: above robot.u_max_kpa = {umax}")
-        top = (umax if s.upper_kpa is None else s.upper_kpa) if s.levels_kpa is None else max(s.levels_kpa)
+            problems.append(f"sweep.upper_kpa = {s.upper_kpa}: above robot.u_max_kpa = {umax}")
+        top = (umax if s.upper_kpa is None else s.upper_kpa) if s.levels_kpa is None else max(s.levels_kpa, default=0.0)
         if s.common_kpa and s.common_kpa + top > umax * (1 + 1e-12):
-            raise ValueError(
+            problems.append(
                 f"sweep.common_kpa = {s.common_kpa}: with the grid's top {top} kPa above robot.u_max_kpa = {umax}"
             )
-        if s.levels_kpa is not None and max(s.levels_kpa) > umax:
-            raise ValueError(f"sweep.levels_kpa: {max(s.levels_kpa)} kPa is above robot.u_max_kpa = {umax}")
+        if s.levels_kpa is not None and max(s.levels_kpa, default=0.0) > umax:
+            problems.append(f"sweep.levels_kpa: {max(s.levels_kpa)} kPa is above robot.u_max_kpa = {umax}")
         if s.common_levels is not None and (s.levels_kpa is not None or s.upper_kpa is not None or s.common_kpa):
-            raise ValueError(
+            problems.append(
                 f"sweep.common_levels = {s.common_levels}: needs a uniform grid from 0 to u_max "
                 "(no sweep.levels_kpa, upper_kpa or common_kpa)"
             )
         n = self.robot.geometry.n_chambers
         if len(s.chambers) != 2 or len(set(s.chambers)) != 2 or not all(0 <= c < n for c in s.chambers):
-            raise ValueError(f"sweep.chambers = {list(s.chambers)}: need two different chambers in 0..{n - 1}")
+            problems.append(f"sweep.chambers = {list(s.chambers)}: need two different chambers in 0..{n - 1}")
         if s.levels_kpa is not None and (len(s.levels_kpa) < 2 or list(s.levels_kpa) != sorted(set(s.levels_kpa))):
-            raise ValueError(f"sweep.levels_kpa = {list(s.levels_kpa)}: need two or more increasing values")
+            problems.append(f"sweep.levels_kpa = {list(s.levels_kpa)}: need two or more increasing values")
         for key in ("chamber_gains", "chamber_offsets_kpa"):
             v = getattr(self.robot, key)
             if v is not None and len(set(v)) > 1 and s.symmetry_copies:
-                raise ValueError(
+                problems.append(
                     f"robot.{key} = {list(v)}: unequal values break the N-fold symmetry; "
                     "set sweep.symmetry_copies: false"
                 )
-        return self
+        return problems
 
-    @model_validator(mode="after")
-    def _cross_sections(self) -> "Config":
+    def _cross_sections(self) -> list[str]:
+        problems: list[str] = []
         n, umax = self.robot.geometry.n_chambers, self.robot.u_max_kpa
         c, tr, pl = self.controller, self.track, self.plant
         if c.h_min is not None and c.h_min <= n:
-            raise ValueError(f"controller.h_min = {c.h_min}: must exceed the number of chambers ({n})")
+            problems.append(f"controller.h_min = {c.h_min}: must exceed the number of chambers ({n})")
         budget = tr.timeout_s * (1 + tr.retries)
         if budget >= pl.watchdog_s:
-            raise ValueError(
+            problems.append(
                 f"track.timeout_s = {tr.timeout_s}: timeout_s * (1 + retries) = {budget:.3g} s must stay below "
                 f"plant.watchdog_s = {pl.watchdog_s} (a retried setpoint must arrive before the watchdog vents)"
             )
         if c.online_budget_s is not None and c.online_budget_s >= 1.0 / tr.rate_hz:
-            raise ValueError(
+            problems.append(
                 f"controller.online_budget_s = {c.online_budget_s}: must stay below one control period "
                 f"(1 / track.rate_hz = {1.0 / tr.rate_hz:.3g} s)"
             )
         if pl.hysteresis_kpa >= umax:
-            raise ValueError(f"plant.hysteresis_kpa = {pl.hysteresis_kpa}: must be below robot.u_max_kpa = {umax}")
+            problems.append(f"plant.hysteresis_kpa = {pl.hysteresis_kpa}: must be below robot.u_max_kpa = {umax}")
         if pl.tracker_timeout_s <= 2.0 / tr.rate_hz:
-            raise ValueError(
+            problems.append(
                 f"plant.tracker_timeout_s = {pl.tracker_timeout_s}: must exceed two control periods "
                 f"(2 / track.rate_hz = {2.0 / tr.rate_hz:.3g} s): the loop reads one pose per period"
             )
         if pl.pv_tolerance_kpa <= 6.0 * pl.sensor_noise_kpa:
-            raise ValueError(
+            problems.append(
                 f"plant.pv_tolerance_kpa = {pl.pv_tolerance_kpa}: must exceed 6 x plant.sensor_noise_kpa "
                 f"= {6.0 * pl.sensor_noise_kpa:.3g} (the P-V check must not trip on sensor noise)"
             )
         if c.du_max_kpa is not None and c.du_max_kpa > umax:
-            raise ValueError(f"controller.du_max_kpa = {c.du_max_kpa}: above robot.u_max_kpa = {umax}")
-        return self
+            problems.append(f"controller.du_max_kpa = {c.du_max_kpa}: above robot.u_max_kpa = {umax}")
+        return problems
 
-    @model_validator(mode="after")
-    def _reduced_models(self) -> "Config":
+    def _reduced_models(self) -> list[str]:
+        problems: list[str] = []
         # a reduced model is built from its sweep's displacement snapshots (softnav rom); the
         # truth sweep takes its sweep section from this one (plant_config)
         if not self.sweep.store_displacements:
             if self.controller.jacobian == "online":
-                raise ValueError(
+                problems.append(
                     "controller.jacobian = 'online': needs the reduced model of the controller's sweep, "
                     "built from its displacements; set sweep.store_displacements: true"
                 )
             if self.plant.model == "rom":
-                raise ValueError(
+                problems.append(
                     "plant.model = 'rom': needs the reduced model of the truth sweep, built from its "
                     "displacements; set sweep.store_displacements: true"
                 )
-        return self
+        return problems
+
+    def _cavity_holds_robot(self) -> list[str]:
+        # the robot at rest (straight, base at the origin, axis +z) inside the sphere with
+        # REST_CLEARANCE_MM around it; a mesh cavity is checked where its file is read
+        # (softnav.geometry.cavity.rest_clearance_problem)
+        cav = self.cavity
+        if cav.shape != "sphere":
+            return []
+        robots = [("robot", self.robot)] + ([("plant.robot", self.plant.robot)] if self.plant.robot else [])
+        problems = []
+        for key, robot in robots:
+            far = sphere_rest_distance_mm(cav.center_mm, robot.geometry)
+            if far + REST_CLEARANCE_MM > 0.5 * cav.diameter_mm:
+                g = robot.geometry
+                problems.append(
+                    f"cavity.diameter_mm = {cav.diameter_mm}: too small to hold {key} at rest with "
+                    f"{REST_CLEARANCE_MM:g} mm clearance (base at z = 0, length_mm = {g.length_mm}, outer_radius_mm = "
+                    f"{g.outer_radius_mm}, cavity.center_mm = {list(cav.center_mm)}): needs >= "
+                    f"{2 * (far + REST_CLEARANCE_MM):.4g}"
+                )
+        return problems
 
     def referenced_files(self) -> dict[str, str]:
         """``{dotted key: file name}`` of the files this config refers to (as written)."""
@@ -994,16 +1089,45 @@ class Config(_Model):
         return files
 
 
-def _format_error(path: Path, err: ValidationError) -> str:
-    e = err.errors()[0]
+_TYPE_ERRORS = {"float_type", "int_type", "bool_type", "string_type", "int_from_float"}
+_KINDS = {bool: "a boolean", int: "an integer", float: "a number", str: "a string"}
+_KEYED = re.compile(r"^[A-Za-z_][\w.]*(?= = |: )")
+
+
+def _items(e) -> list[str]:
+    """One ``key = value: message`` item per problem of one pydantic error."""
     loc = ".".join(str(p) for p in e["loc"])
     msg = e["msg"].removeprefix("Value error, ")
     val = e.get("input")
+    if e["type"] in _TYPE_ERRORS and type(val) in _KINDS:
+        msg += f", not {_KINDS[type(val)]}"  # strict: no conversion between strings, numbers and booleans
+    if e["type"] == "value_error" and isinstance(val, dict):
+        # a model's own rules: each problem names its key relative to the model at ``loc``
+        return [_keyed(loc, problem) for problem in msg.split(PROBLEM_SEP)]
     if not loc:
-        return f"{path}: {msg}"
-    if isinstance(val, (dict, list)) or val is None:
-        return f"{path}: {loc}: {msg}"
-    return f"{path}: {loc} = {val!r}: {msg}"
+        return [msg]
+    if isinstance(val, (dict, list, tuple)) or val is None:
+        return [f"{loc}: {msg}"]
+    return [f"{loc} = {val!r}: {msg}"]
+
+
+def _keyed(loc: str, problem: str) -> str:
+    if not loc or problem.startswith(loc + "."):
+        return problem
+    return f"{loc}.{problem}" if _KEYED.match(problem) else f"{loc}: {problem}"
+
+
+def format_errors(path: str | Path, err: ValidationError) -> str:
+    """Every problem of a validation error on one line: ``FILE: ITEM`` for one,
+    ``FILE: N errors: ITEM; ITEM; ...`` for more, each ITEM ``key = value: message``."""
+    return join_items(path, [item for e in err.errors() for item in _items(e)])
+
+
+def join_items(path: str | Path, items: list[str]) -> str:
+    """``FILE: ITEM`` for one item, ``FILE: N errors: ITEM; ITEM; ...`` for more."""
+    if len(items) == 1:
+        return f"{path}: {items[0]}"
+    return f"{path}: {len(items)} errors: " + "; ".join(items)
 
 
 class _UniqueKeyLoader(yaml.SafeLoader):
@@ -1027,9 +1151,16 @@ def read_yaml(path: str | Path) -> dict:
     """Parse a YAML mapping, refusing duplicate keys; errors name the file."""
     path = Path(path)
     try:
-        text = path.read_text()
+        raw = path.read_bytes()
     except OSError as exc:
         raise ConfigError(f"{path}: cannot read ({exc.strerror})") from None
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = raw[: exc.start].count(b"\n") + 1
+        raise ConfigError(
+            f"{path}: line {line}: not UTF-8 text (byte 0x{raw[exc.start]:02x}); save the file as UTF-8"
+        ) from None
     try:
         data = yaml.load(text, Loader=_UniqueKeyLoader)
     except ConfigError as exc:
@@ -1051,7 +1182,7 @@ def load_config(path: str | Path) -> Config:
     try:
         cfg = Config.model_validate(data)
     except ValidationError as err:
-        raise ConfigError(_format_error(path, err)) from None
+        raise ConfigError(format_errors(path, err)) from None
     for key, name in cfg.referenced_files().items():
         ref = resolve_file(name, path.parent)
         if not ref.is_file():
@@ -1117,7 +1248,7 @@ def overlay_config(base: Config, overlay: Mapping, source: Path | str = "overlay
     try:
         return Config.model_validate(data)
     except ValidationError as err:
-        raise ConfigError(_format_error(Path(source), err)) from None
+        raise ConfigError(format_errors(Path(source), err)) from None
 
 
 def read_overlay(path: Path) -> dict:

@@ -53,6 +53,14 @@ def _load(config: Path):
     return load_config(config)
 
 
+def _out(path: Path, stage=None, folder: bool = False, option: str = "-o") -> Path:
+    """An output path checked against what exists (a folder where a file goes, or the
+    reverse) before any work starts; a stage's output is a folder when its name has no suffix."""
+    from softnav.io.files import check_output
+
+    return check_output(path, folder=folder if stage is None else not Path(stage.output).suffix, option=option)
+
+
 def _ctx(config: Path, **kw):
     from softnav.stages.base import RunContext
 
@@ -86,7 +94,8 @@ def mesh(
     """Build the all-hexahedral mesh of the N-chamber actuator plus the wrapping trusses."""
     from softnav.stages import MESH
 
-    typer.echo(MESH.run(_load(config), {}, output, _ctx(config)).line())
+    cfg = _load(config)
+    typer.echo(MESH.run(cfg, {}, _out(output, MESH), _ctx(config)).line())
 
 
 @app.command()
@@ -110,6 +119,8 @@ def solve(
         p = [float(v) for v in pressure.split(",")]
     except ValueError:
         raise InputError(f"--pressure {pressure!r}: expected comma-separated numbers in kPa") from None
+    if vtu is not None:
+        _out(vtu, option="--vtu")
     if rom is not None:
         _solve_rom(cfg, rom, p, as_json, vtu, full_residual)
         return
@@ -146,7 +157,7 @@ def sweep(
     if scheduler is not None and not scheduler.startswith(("tcp://", "tls://", "inproc://", "ucx://")):
         _fail(f"--scheduler {scheduler!r}: expected an address like tcp://HOST:PORT")
     ctx = _ctx(config, workers=workers, scheduler=scheduler, resume=resume, progress=None)
-    summary = SWEEP.run(cfg, {}, output, ctx)
+    summary = SWEEP.run(cfg, {}, _out(output, SWEEP), ctx)
     typer.echo(summary.line())
     if summary.failed:
         raise typer.Exit(1)
@@ -162,7 +173,8 @@ def lookup(
     """Targeting points: each sample's tip axis intersected with the cavity surface."""
     from softnav.stages import LOOKUP
 
-    typer.echo(LOOKUP.run(_load(config), {"sweep": sweep_file}, output, _ctx(config)).line())
+    cfg = _load(config)
+    typer.echo(LOOKUP.run(cfg, {"sweep": sweep_file}, _out(output, LOOKUP), _ctx(config)).line())
 
 
 @app.command()
@@ -176,7 +188,9 @@ def calibrate(
     """Fit the FEM model and the tracker registration to probe data (docs/calibration.md)."""
     from softnav.stages import CALIBRATE
 
-    typer.echo(CALIBRATE.run(_load(config), {"probe": probe}, output, _ctx(config, progress=progress)).line())
+    cfg = _load(config)
+    out = _out(output, CALIBRATE)
+    typer.echo(CALIBRATE.run(cfg, {"probe": probe}, out, _ctx(config, progress=progress)).line())
 
 
 @app.command()
@@ -227,7 +241,7 @@ def track(
         config, port=port, trajectory=trajectory, progress=progress, reset_fault=reset_fault, open_loop=open_loop
     )
     try:
-        summary = TRACK.run(cfg, inputs, output, ctx)
+        summary = TRACK.run(cfg, inputs, _out(output, TRACK), ctx)
     except TrackAborted as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(exc.exit_code) from None
@@ -261,7 +275,7 @@ def probe(
     cfg = _load(config)
     inputs = {"truth": truth} if truth is not None else {}
     try:
-        summary = PROBE.run(cfg, inputs, output, _ctx(config, port=port, progress=progress))
+        summary = PROBE.run(cfg, inputs, _out(output, PROBE), _ctx(config, port=port, progress=progress))
     except ProbeAborted as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(exc.exit_code) from None
@@ -313,7 +327,8 @@ def report(
     inputs = {"sweep": sweep_file, "track": track_file}
     extra = {"open_loop": open_loop, "nominal": nominal, "calibrate": calibration}
     inputs |= {k: v for k, v in extra.items() if v is not None}
-    typer.echo(REPORT.run(_load(config), inputs, output, _ctx(config)).line())
+    cfg = _load(config)
+    typer.echo(REPORT.run(cfg, inputs, _out(output, REPORT), _ctx(config)).line())
 
 
 @app.command()
@@ -420,7 +435,10 @@ def view(
         _fail(f"--fps {fps}: must be > 0")
     inputs = {"track": track_file} | ({"sweep": sweep_file} if sweep_file is not None else {})
     ctx = _ctx(config, progress=progress and sys.stderr.isatty())
-    typer.echo(VIEW.run(_load(config), inputs, output, ctx, time_s=time_s, pvd=pvd, fps=fps).line())
+    cfg = _load(config)
+    output = None if output is None else _out(output, VIEW)
+    pvd = None if pvd is None else _out(pvd, folder=True, option="--pvd")
+    typer.echo(VIEW.run(cfg, inputs, output, ctx, time_s=time_s, pvd=pvd, fps=fps).line())
 
 
 @app.command()
@@ -442,7 +460,8 @@ def teleop(
     inputs = {"lookup": lookup_file} | ({"truth": truth} if truth is not None else {})
     ctx = _ctx(config, port=port, progress=progress)
     try:
-        summary = TELEOP.run(_load(config), inputs, output, ctx, source=source, window=window)
+        cfg = _load(config)
+        summary = TELEOP.run(cfg, inputs, _out(output, TELEOP), ctx, source=source, window=window)
     except TeleopAborted as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(1) from None
@@ -478,4 +497,5 @@ def rom_command(
     + ECSW) or local (bases on a lattice of full FEM states, ECSW per box; docs/rom.md)."""
     from softnav.stages import ROM
 
-    typer.echo(ROM.run(_load(config), {"sweep": sweep_file}, output, _ctx(config, progress=None)).line())
+    cfg = _load(config)
+    typer.echo(ROM.run(cfg, {"sweep": sweep_file}, _out(output, ROM), _ctx(config, progress=None)).line())

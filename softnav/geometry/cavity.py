@@ -479,6 +479,32 @@ class MeshCavity:
 
 
 # ----------------------------------------------------------------------------------------------
+# the robot at rest inside S
+
+
+def rest_points(length_mm: float, radius_mm: float, n_around: int = 48) -> np.ndarray:
+    """(n, 3) float: points of the robot at rest, the cylinder of ``radius_mm`` about the z
+    axis from the base (z = 0) to the tip (z = ``length_mm``): rings on its side every
+    ``radius_mm / 4`` or closer along z, and the two end faces (rim, half radius, centre)."""
+    phi = np.linspace(0.0, 2.0 * np.pi, n_around, endpoint=False)
+    ring = np.stack([np.cos(phi), np.sin(phi)], axis=1)
+    zs = np.linspace(0.0, length_mm, max(2, int(np.ceil(4.0 * length_mm / radius_mm)) + 1))
+    side = [np.column_stack([radius_mm * ring, np.full(n_around, z)]) for z in zs]
+    faces = [np.column_stack([0.5 * radius_mm * ring, np.full(n_around, z)]) for z in (0.0, length_mm)]
+    axis = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, length_mm]])
+    return np.concatenate(side + faces + [axis])
+
+
+def rest_clearance_mm(cavity: Cavity, length_mm: float, radius_mm: float) -> float:
+    """The robot at rest's least distance (mm) from S over :func:`rest_points` (sampled: the
+    true least distance of a curved S between samples may be smaller by the sag of S over a
+    sample spacing); negative when a point lies outside the cavity (minus its distance)."""
+    p = rest_points(length_mm, radius_mm)
+    d = np.linalg.norm(cavity.closest_point(p) - p, axis=1)
+    return float(np.min(np.where(np.asarray(cavity.contains(p), dtype=bool), d, -d)))
+
+
+# ----------------------------------------------------------------------------------------------
 # construction from the config section
 
 

@@ -28,9 +28,9 @@ import re
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, Strict, StrictStr, ValidationError, field_validator
 
-from softnav.config import Config, absolutise_files, read_yaml
+from softnav.config import PROBLEM_SEP, Config, absolutise_files, format_errors, join_items, read_yaml
 from softnav.errors import ConfigError
 from softnav.stages import PIPELINE_STAGES as STAGE_ORDER  # the one list of stages
 
@@ -41,7 +41,7 @@ def _known_stage(name: str) -> str:
     return name
 
 
-StageName = Annotated[str, AfterValidator(_known_stage)]
+StageName = Annotated[StrictStr, AfterValidator(_known_stage)]
 
 
 class _File(BaseModel):
@@ -57,42 +57,32 @@ class _File(BaseModel):
 
 
 class PipelineFile(_File):
-    name: str
-    config: str
+    name: StrictStr
+    config: StrictStr
     stages: Annotated[tuple[StageName, ...], Field(min_length=1)] = STAGE_ORDER
-    results: str | None = None
-    workers: Annotated[int, Field(gt=0)] | None = None
+    results: StrictStr | None = None
+    workers: Annotated[int, Strict(), Field(gt=0)] | None = None
 
 
 class StudyFile(_File):
-    name: str
-    base: str
+    name: StrictStr
+    base: StrictStr
     vary: Annotated[dict[str, Annotated[list[Any], Field(min_length=1)]], Field(min_length=1)]
     fixed: dict[str, Any] = {}
     mode: Literal["grid", "list"] = "grid"
     stages: Annotated[tuple[StageName, ...], Field(min_length=1)] = ("sweep", "lookup", "track", "report")
-    results: str | None = None
-    cache: str = "results/cache"
+    results: StrictStr | None = None
+    cache: StrictStr = "results/cache"
     #: list mode: one name per variant for its folder and table row (instead of the values,
     #: which may be whole sections)
-    labels: tuple[str, ...] | None = None
-
-
-def _format(path: Path, err: ValidationError) -> str:
-    e = err.errors()[0]
-    loc = ".".join(str(p) for p in e["loc"])
-    msg = e["msg"].removeprefix("Value error, ")
-    val = e.get("input")
-    if isinstance(val, (dict, list, tuple)) or val is None:
-        return f"{path}: {loc}: {msg}"
-    return f"{path}: {loc} = {val!r}: {msg}"
+    labels: tuple[StrictStr, ...] | None = None
 
 
 def _load(model, path: Path):
     try:
         return model.model_validate(read_yaml(path))
     except ValidationError as err:
-        raise ConfigError(_format(path, err)) from None
+        raise ConfigError(format_errors(path, err)) from None
 
 
 def _existing(path: Path, key: str, value: str) -> Path:
@@ -165,14 +155,15 @@ def make_variant(base: dict, overrides: dict, name: str, study_path: Path, fixed
     try:
         return Config.model_validate(data)
     except ValidationError as err:
-        e = err.errors()[0]
-        loc = ".".join(str(p) for p in e["loc"])
-        key = next((k for k in overrides if loc == k or loc.startswith(k + ".") or k.startswith(loc)), loc)
-        msg = e["msg"].removeprefix("Value error, ")
-        where = "fixed" if fixed and key in fixed else "vary"
-        raise ConfigError(
-            f"{study_path}: {where}.{key} = {overrides.get(key, e.get('input'))!r}: {msg} (at {loc})"
-        ) from None
+        items = []
+        for e in err.errors():
+            loc = ".".join(str(p) for p in e["loc"])
+            key = next((k for k in overrides if loc == k or loc.startswith(k + ".") or k.startswith(loc)), loc)
+            where = "fixed" if fixed and key in fixed else "vary"
+            value = overrides.get(key, e.get("input"))
+            for msg in e["msg"].removeprefix("Value error, ").split(PROBLEM_SEP):
+                items.append(f"{where}.{key} = {value!r}: {msg} (at {loc})")
+        raise ConfigError(join_items(study_path, items)) from None
 
 
 def study_variants(study: StudyFile, base_path: Path, study_path: Path) -> list[tuple[str, dict, Config]]:

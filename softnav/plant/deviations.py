@@ -100,7 +100,7 @@ def truth_robot(cfg: Config) -> Robot:
     the chamber and the seed)."""
     from pydantic import ValidationError
 
-    from softnav.config import Robot
+    from softnav.config import Robot, format_errors
     from softnav.errors import ConfigError
 
     robot, dev = cfg.plant.robot, cfg.plant.deviations
@@ -113,8 +113,7 @@ def truth_robot(cfg: Config) -> Robot:
     try:
         return Robot.model_validate(data)
     except ValidationError as err:
-        e = err.errors()[0]
-        msg = e["msg"].removeprefix("Value error, ")
+        msg = format_errors("plant.robot", err)
         raise ConfigError(f"plant.deviations (seed {dev.seed}): the drawn chambers are not buildable: {msg}") from None
 
 

@@ -14,9 +14,31 @@ from softnav.config import Config
 from softnav.errors import InputError
 from softnav.stages.base import RunContext, Stage, Summary, config_files, need
 
-__all__ = ["LookupStage", "LookupSummary"]
+__all__ = ["LookupStage", "LookupSummary", "check_holds_robot"]
 
 log = logging.getLogger(__name__)
+
+
+def check_holds_robot(cfg: Config, cavity) -> None:
+    """Refuse a mesh cavity (``cavity.mesh_file``) that does not hold the robot at rest (and
+    the simulated robot, ``plant.robot``) with ``REST_CLEARANCE_MM`` around it; a sphere is
+    checked exactly when the config loads (softnav.config ``Config._cavity_holds_robot``)."""
+    from softnav.config import REST_CLEARANCE_MM
+    from softnav.geometry.cavity import rest_clearance_mm
+
+    if cfg.cavity.shape != "mesh":
+        return
+    for key, robot in (("robot", cfg.robot), ("plant.robot", cfg.plant.robot)):
+        if robot is None:
+            continue
+        g = robot.geometry
+        gap = rest_clearance_mm(cavity, g.length_mm, g.outer_radius_mm)
+        if gap < REST_CLEARANCE_MM:
+            raise InputError(
+                f"cavity.mesh_file = {cfg.cavity.mesh_file!r}: does not hold {key} at rest with "
+                f"{REST_CLEARANCE_MM:g} mm clearance (base at z = 0, length_mm = {g.length_mm}, outer_radius_mm = "
+                f"{g.outer_radius_mm}: {'clearance' if gap >= 0 else 'outside by'} {abs(gap):.3g} mm)"
+            )
 
 
 @dataclass(frozen=True)
@@ -57,6 +79,7 @@ class LookupStage(Stage):
         sweep_path = need(inputs, "sweep", self.name)
         sweep = schema.read_sweep(sweep_path)
         cavity = cavity_from_config(cfg.cavity, ctx.base_dir)
+        check_holds_robot(cfg, cavity)
         for key in ("config_sha256", "mesh_sha256", "u_max_kpa", "n_chambers"):
             if key not in sweep.attrs:
                 raise InputError(f"{sweep_path}: sweep file lacks attribute {key!r}")

@@ -204,10 +204,12 @@ class TrackStage(Stage):
         from softnav.hashing import file_hash
         from softnav.lookup.targets import load_table
         from softnav.plant.server import frozen_heap
+        from softnav.stages.lookup import check_holds_robot
 
         output = Path(output)
         lookup_path = need(inputs, "lookup", self.name)
         cavity = cavity_from_config(cfg.cavity, ctx.base_dir)
+        check_holds_robot(cfg, cavity)
         table = load_table(lookup_path, cavity)
         ref = reference_path(cfg, cavity, ctx.trajectory, ctx.base_dir)
         n_steps = len(ref) - 1 if cfg.track.max_steps is None else min(len(ref) - 1, cfg.track.max_steps)

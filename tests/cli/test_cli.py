@@ -107,6 +107,159 @@ def test_every_command_refuses_a_bad_config_the_same_way(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["cfg.yaml"]
 
 
+def _refused(tmp_path, args, *texts):
+    """Run a command that must refuse its input: exit 2, one line naming ``texts``, and the
+    folder exactly as it was (nothing written, nothing removed)."""
+    before = {p: p.read_bytes() if p.is_file() else None for p in tmp_path.rglob("*")}
+    code, lines = _cli(*args)
+    assert code == 2 and len(lines) == 1 and lines[0].startswith("error: "), (args, lines)
+    for text in texts:
+        assert text in lines[0], (text, lines[0])
+    assert {p: p.read_bytes() if p.is_file() else None for p in tmp_path.rglob("*")} == before
+    return lines[0]
+
+
+# strict types: a string, a boolean or a float where the model takes another kind is
+# refused, never converted (lax pydantic read "8" as 8, "no" as False and `true` as 1)
+STRICT_VALUES = [
+    ("robot.divisions.axial_layers", "8", "robot.divisions.axial_layers = '8': Input should be a valid integer"),
+    ("robot.divisions.axial_layers", True, "robot.divisions.axial_layers = True: Input should be a valid integer"),
+    ("robot.divisions.cap_layers", 2.0, "robot.divisions.cap_layers = 2.0: Input should be a valid integer"),
+    ("sweep.store_displacements", "no", "sweep.store_displacements = 'no': Input should be a valid boolean"),
+    ("sweep.symmetry_copies", 1, "sweep.symmetry_copies = 1: Input should be a valid boolean"),
+    ("robot.u_max_kpa", "55", "robot.u_max_kpa = '55': Input should be a valid number"),
+    ("controller.gain", True, "controller.gain = True: Input should be a valid number"),
+    ("solver.gravity_direction", [0, 0, "-1"], "solver.gravity_direction.2 = '-1'"),
+    ("plant.seed", "3", "plant.seed = '3': Input should be a valid integer"),
+    ("cavity.mesh_file", 7, "cavity.mesh_file = 7: Input should be a valid string"),
+    ("name", 12, "name = 12: Input should be a valid string"),
+]
+
+
+@pytest.mark.parametrize("key, value, text", STRICT_VALUES, ids=[f"{k}={v!r}" for k, v, _ in STRICT_VALUES])
+def test_values_of_the_wrong_kind_are_refused_not_converted(tmp_path, key, value, text):
+    cfg = _config(tmp_path, _set(key, value))
+    _refused(tmp_path, ["mesh", cfg, "-o", tmp_path / "mesh"], str(cfg), text)
+
+
+def test_integers_stay_accepted_for_float_keys(tmp_path):
+    """YAML ``55`` for a float key is the same config as ``55.0``."""
+    from softnav.config import load_config
+
+    ints = _config(
+        tmp_path,
+        lambda d: d["robot"].update(u_max_kpa=55, material={"shear_modulus_mpa": 0.038, "bulk_modulus_mpa": 19}),
+    )
+    cfg = load_config(ints)
+    assert cfg.robot == load_config(CI).robot and type(cfg.robot.u_max_kpa) is float
+
+
+# physical rules across keys. Sphere: the ci robot at rest is the cylinder r = 11 mm,
+# 0 <= z <= 60 mm; about the default centre (0, 0, 100) its farthest point is the base rim,
+# sqrt(11^2 + 100^2) = 100.603 mm away, so with 1 mm clearance the sphere needs a diameter
+# of at least 2 x 101.603 = 203.21 mm
+CROSS_FIELD = [
+    (_set("robot.material.bulk_modulus_mpa", 0.7), "robot.material.bulk_modulus_mpa = 0.7: K / mu0 = 18.4"),
+    (_set("robot.material.bulk_modulus_mpa", 0.03), "needs K >= 20 mu0 = 0.76 MPa"),
+    (_set("cavity.diameter_mm", 203.1), "cavity.diameter_mm = 203.1: too small to hold robot at rest"),
+    (
+        lambda d: d.update(cavity={"center_mm": [0.0, 0.0, 200.0], "diameter_mm": 400.0}),
+        "cavity.diameter_mm = 400.0: too small to hold robot at rest",
+    ),
+    (_set("cavity.center_mm", [140.0, 0.0, 30.0]), "cavity.center_mm = [140.0, 0.0, 30.0]"),
+]
+
+
+@pytest.mark.parametrize("edit, text", CROSS_FIELD, ids=[t for _, t in CROSS_FIELD])
+def test_physical_rules_across_keys(tmp_path, edit, text):
+    cfg = _config(tmp_path, edit)
+    _refused(tmp_path, ["mesh", cfg, "-o", tmp_path / "mesh"], str(cfg), text)
+
+
+def test_physical_rules_accept_their_boundary():
+    """Just inside both limits: K / mu = 20.3 and a diameter of 203.3 mm (see CROSS_FIELD)."""
+    from softnav.config import Config
+
+    data = yaml.safe_load(CI.read_text())
+    data["robot"]["material"]["bulk_modulus_mpa"] = 0.77
+    data["cavity"] = {"diameter_mm": 203.3}
+    cfg = Config.model_validate(data)
+    assert (cfg.robot.material.bulk_modulus_mpa, cfg.cavity.diameter_mm) == (0.77, 203.3)
+
+
+def test_the_simulated_robot_must_fit_the_cavity_too(tmp_path):
+    data = yaml.safe_load((ROOT / "configs" / "ci_fabricated.yaml").read_text())
+    data["plant"]["robot"]["geometry"]["length_mm"] = 210.0  # tip rim 110.5 mm from the centre
+    data["cavity"] = {"diameter_mm": 203.3}  # holds the model's 60 mm robot
+    cfg = tmp_path / "fab.yaml"
+    cfg.write_text(yaml.safe_dump(data))
+    line = _refused(tmp_path, ["mesh", cfg, "-o", tmp_path / "mesh"], "too small to hold plant.robot at rest")
+    assert "hold robot " not in line
+
+
+def test_every_error_of_a_config_in_one_line(tmp_path):
+    def edit(d):
+        d["robot"]["divisions"]["axial_layers"] = "8"
+        d["sweep"]["store_displacements"] = "no"
+        d["controller"]["weighting"] = "gausian"
+        d["track"]["rate_hz"] = -20.0
+
+    cfg = _config(tmp_path, edit)
+    line = _refused(tmp_path, ["mesh", cfg, "-o", tmp_path / "mesh"], f"{cfg}: 4 errors: ")
+    for key in (
+        "robot.divisions.axial_layers = '8'",
+        "sweep.store_displacements = 'no'",
+        "controller.weighting = 'gausian'",
+        "track.rate_hz = -20.0",
+    ):
+        assert key in line
+    # the rules across sections, once every value is valid: all of them too
+    cfg = _config(
+        tmp_path,
+        lambda d: (
+            d["controller"].update(h_min=3),
+            d["track"].update(timeout_s=0.2),
+            d.update(cavity={"diameter_mm": 150.0}),
+        ),
+        name="cross.yaml",
+    )
+    line = _refused(tmp_path, ["mesh", cfg, "-o", tmp_path / "mesh"], f"{cfg}: 3 errors: ")
+    assert "controller.h_min = 3" in line and "track.timeout_s = 0.2" in line and "cavity.diameter_mm = 150.0" in line
+
+
+def test_a_config_that_is_not_utf8_or_unreadable_is_one_line(tmp_path):
+    latin1 = tmp_path / "latin1.yaml"
+    latin1.write_bytes(CI.read_bytes().replace(b"# Small", "# Caf\u00e9 small".encode("latin-1"), 1))
+    _refused(tmp_path, ["mesh", latin1, "-o", tmp_path / "mesh"], str(latin1), "line 1: not UTF-8 text (byte 0xe9)")
+    folder = tmp_path / "folder.yaml"
+    folder.mkdir()
+    _refused(tmp_path, ["mesh", folder, "-o", tmp_path / "mesh"], str(folder), "cannot read")
+    pipeline = tmp_path / "p.yaml"
+    pipeline.write_bytes(b"name: p\nconfig: \xff.yaml\n")
+    _refused(tmp_path, ["run", pipeline], str(pipeline), "not UTF-8")
+
+
+def test_pipeline_and_study_files_are_strict_too(tmp_path):
+    pipeline = tmp_path / "p.yaml"
+    pipeline.write_text(f"name: p\nconfig: {CI}\nworkers: '2'\n")
+    _refused(tmp_path, ["run", pipeline], str(pipeline), "workers = '2': Input should be a valid integer")
+
+
+def test_outputs_that_collide_with_existing_files_or_folders(tmp_path):
+    cfg = _config(tmp_path)
+    (tmp_path / "taken").write_text("a result of another run\n")
+    (tmp_path / "folder.h5").mkdir()
+    (tmp_path / "folder.h5" / "kept.txt").write_text("kept\n")
+    taken, folder = tmp_path / "taken", tmp_path / "folder.h5"
+    _refused(tmp_path, ["mesh", cfg, "-o", taken], f"-o {taken}: is an existing file; this output is a folder")
+    _refused(tmp_path, ["report", cfg, "--sweep", folder, "--track", folder, "-o", taken], "-o", "existing file")
+    _refused(tmp_path, ["sweep", cfg, "-o", folder], f"-o {folder}: is an existing folder; this output is a file")
+    _refused(
+        tmp_path, ["lookup", cfg, "--sweep", folder, "-o", taken / "lookup.h5"], f"{taken} is a file, not a folder"
+    )
+    _refused(tmp_path, ["solve", cfg, "--pressure", "1,0,0", "--vtu", folder], "--vtu", "existing folder")
+
+
 def test_help_and_version():
     from softnav import __version__
 

@@ -230,8 +230,8 @@ def _load(tmp_path, data):
 @pytest.mark.parametrize(
     "edit, words",
     [
-        (lambda d: d["plant"].update(shear_modulus_scale=1.2), "plant: shear_modulus_scale = 1.2"),
-        (lambda d: d["plant"].pop("robot"), "plant: deviations"),
+        (lambda d: d["plant"].update(shear_modulus_scale=1.2), "plant.shear_modulus_scale = 1.2"),
+        (lambda d: d["plant"].pop("robot"), "plant.deviations: "),
         (lambda d: d["plant"]["robot"].update(u_max_kpa=40.0), "plant.robot.u_max_kpa = 40.0: below"),
         (lambda d: d["plant"]["deviations"].update(sensor_gain_sd=-0.1), "plant.deviations.sensor_gain_sd"),
         (lambda d: d["plant"]["deviations"].update(mount_tilt_deg=[0, 0]), "plant.deviations.mount_tilt_deg"),
@@ -245,7 +245,7 @@ def _load(tmp_path, data):
             "geometry.chambers.0.wall_mm",
         ),
         (lambda d: d["probe"].update(points=1), "probe.points = 1"),
-        (lambda d: d["probe"].update(hold_max_s=0.5), "probe: hold_max_s = 0.5"),
+        (lambda d: d["probe"].update(hold_max_s=0.5), "probe.hold_max_s = 0.5"),
     ],
 )
 def test_bad_values_are_one_line_errors_naming_the_key(tmp_path, edit, words):

@@ -263,3 +263,34 @@ def test_a_calibrated_registration_casts_the_model_in_the_tracker_frame(tmp_path
     np.testing.assert_allclose(
         s["target_point_mm"][hit], s["tip_position_mm"][hit] + t[:, None] * s["tip_axis"][hit], atol=1e-9
     )
+
+
+def test_a_mesh_cavity_must_hold_the_robot_at_rest(tmp_path, sweep_file):
+    """The robot of write_config at rest (r = 11 mm, 0 <= z <= 120 mm) has its farthest point
+    from (0, 0, 100) on the base rim, sqrt(11^2 + 100^2) = 100.6 mm away: an icosphere of
+    radius 101 (its facets a little inside) leaves no room, one of 103 about 2 mm, above the
+    1 mm clearance."""
+    path, _ = sweep_file
+    out = tmp_path / "out" / "lookup.h5"
+    for radius, code in ((101.0, 2), (103.0, 0)):
+        mesh = trimesh.creation.icosphere(subdivisions=3, radius=radius)
+        mesh.apply_translation(CENTER)
+        mesh.export(tmp_path / f"c{radius:g}.stl")
+        cfg = write_config(tmp_path / f"c{radius:g}.yaml", f"{{shape: mesh, mesh_file: c{radius:g}.stl}}")
+        res = CliRunner().invoke(app, ["lookup", str(cfg), "--sweep", str(path), "-o", str(out)])
+        assert res.exit_code == code, res.output
+        if code == 2:
+            line = res.output.strip()
+            assert "\n" not in line and "cavity.mesh_file = 'c101.stl': does not hold robot at rest" in line
+            assert not out.parent.exists()
+
+
+def test_rest_clearance_of_a_sphere_is_its_closed_form():
+    """Sampled clearance on a Sphere against r - |farthest rim point - c| (the rim points
+    facing away from the centre are samples, so the two agree to rounding)."""
+    from softnav.geometry.cavity import rest_clearance_mm
+
+    inside = rest_clearance_mm(Sphere(np.array([0.0, 0.0, 100.0]), 150.0), 60.0, 11.0)
+    assert inside == pytest.approx(150.0 - np.hypot(11.0, 100.0), abs=1e-9)  # base rim, 49.397 mm
+    outside = rest_clearance_mm(Sphere(np.array([0.0, 0.0, 30.0]), 20.0), 60.0, 11.0)
+    assert outside == pytest.approx(20.0 - np.hypot(11.0, 30.0), abs=1e-9)  # both rims 11.95 mm out
