@@ -150,9 +150,10 @@ class Material(_Model):
     modulus mu0 = 2 (C10 + C01) (``initial_shear_modulus_mpa``; Yeoh 2 C10) must be > 0.
     ``bulk_modulus_mpa`` is K of the volumetric part for every law, in MPa; K / mu0 sets
     the compressibility (500, nu = 0.499, for the robots: keep K = 500 mu0 when switching
-    law). Stability, not enforced beyond mu0 > 0: Mooney-Rivlin is stable for all
-    deformations if C10 >= 0 and C01 >= 0; Yeoh as long as dpsi/dI1_bar = C10 + 2 C20 x +
-    3 C30 x^2 > 0, i.e. everywhere if C20, C30 >= 0 (or C30 > 0 and C20^2 < 3 C10 C30),
+    law) and must be at least ``MIN_BULK_TO_SHEAR`` (20) mu0. Stability, not enforced
+    beyond mu0 > 0: Mooney-Rivlin is stable for all deformations if C10 >= 0 and
+    C01 >= 0; Yeoh as long as dpsi/dI1_bar = C10 + 2 C20 x + 3 C30 x^2 > 0, i.e.
+    everywhere if C20, C30 >= 0 (or C30 > 0 and C20^2 < 3 C10 C30),
     otherwise up to the first root x* (``yeoh_stable_limit``)."""
 
     law: MaterialLaw = "neo_hooke"
@@ -443,7 +444,10 @@ class Sweep(_Model):
 class Cavity(_Model):
     """The cavity surface S in the robot base frame (mm): a sphere (the paper: 30 cm
     diameter) or a closed triangle mesh file (STL/OBJ/PLY, relative paths are relative
-    to the config file)."""
+    to the config file). It must hold the robot at rest (the cylinder of
+    ``outer_radius_mm`` from z = 0 to ``length_mm``) with ``REST_CLEARANCE_MM`` around it:
+    a sphere is checked by :class:`Config`, a mesh where its file is read
+    (softnav.stages.lookup.check_holds_robot)."""
 
     shape: Literal["sphere", "mesh"] = "sphere"
     diameter_mm: Positive = 300.0
@@ -1061,7 +1065,7 @@ class Config(_Model):
     def _cavity_holds_robot(self) -> list[str]:
         # the robot at rest (straight, base at the origin, axis +z) inside the sphere with
         # REST_CLEARANCE_MM around it; a mesh cavity is checked where its file is read
-        # (softnav.geometry.cavity.rest_clearance_problem)
+        # (softnav.stages.lookup.check_holds_robot)
         cav = self.cavity
         if cav.shape != "sphere":
             return []
