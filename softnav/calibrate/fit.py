@@ -424,7 +424,6 @@ def hysteresis_band(cfg: Config, fwd: Forward, data: ProbeSet, P: np.ndarray, af
     D[6 + n + np.arange(n), np.arange(n)] = 1.0  # the offsets b_k in the physical vector
     every = np.arange(len(data.pressure_kpa))
     sens = fwd.evaluate(P, D, every)
-    assert sens.dpos is not None and sens.daxis is not None
     dpos_dp, dax_dp = -sens.dpos, -sens.daxis
     sp, sa = cfg.calibrate.position_sigma_mm, cfg.calibrate.axis_sigma_deg * DEG
     ok = after.converged & sens.converged

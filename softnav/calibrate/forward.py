@@ -45,6 +45,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from typing import overload
 
 import numpy as np
 
@@ -59,7 +60,7 @@ from softnav.mesh.build import build_mesh
 
 log = logging.getLogger(__name__)
 
-__all__ = ["Forward", "Prediction"]
+__all__ = ["Forward", "Prediction", "SensitivePrediction"]
 
 #: step of the Kabsch fit's central difference (in the scaled coordinate x)
 POSE_STEP = 1e-3
@@ -68,17 +69,23 @@ POSE_STEP = 1e-3
 @dataclass
 class Prediction:
     """Tracker-frame predictions of M points: ``position_mm`` (M, 3), ``axis`` (M, 3),
-    the robot-frame tip centre ``centre_mm`` and ``axis_base`` (M, 3), ``converged`` (M,),
-    and (with sensitivities) ``dpos`` (M, 3, P) and ``daxis`` (M, 3, P) w.r.t. P."""
+    the robot-frame tip centre ``centre_mm`` and ``axis_base`` (M, 3), ``converged`` (M,)."""
 
     position_mm: np.ndarray
     axis: np.ndarray
     centre_mm: np.ndarray
     axis_base: np.ndarray
     converged: np.ndarray
-    dpos: np.ndarray | None = None
-    daxis: np.ndarray | None = None
     backbone_mm: np.ndarray | None = None  # (M, L, 3) robot frame, the deformed centre line
+
+
+@dataclass(kw_only=True)
+class SensitivePrediction(Prediction):
+    """A :class:`Prediction` with its derivatives ``dpos`` (M, 3, nx) and ``daxis``
+    (M, 3, nx) w.r.t. x (what :meth:`Forward.evaluate` returns when given ``dPdx``)."""
+
+    dpos: np.ndarray
+    daxis: np.ndarray
 
 
 def backbone(model: Model) -> np.ndarray:
@@ -309,11 +316,22 @@ class Forward:
         return dc, da
 
     # ------------------------------------------------------------------ all points
+    @overload
     def evaluate(
-        self, P: np.ndarray, dPdx: np.ndarray | None = None, points=None, with_shapes=False, progress=None
+        self, P: np.ndarray, dPdx: None = None, points=None, with_shapes: bool = False, progress=None
+    ) -> Prediction: ...
+
+    @overload
+    def evaluate(
+        self, P: np.ndarray, dPdx: np.ndarray, points=None, with_shapes: bool = False, progress=None
+    ) -> SensitivePrediction: ...
+
+    def evaluate(
+        self, P: np.ndarray, dPdx: np.ndarray | None = None, points=None, with_shapes: bool = False, progress=None
     ) -> Prediction:
         """Solve the points ``points`` (default all) at the physical vector P; with
-        ``dPdx`` (len(P), nx) also the derivatives of the predictions w.r.t. x."""
+        ``dPdx`` (len(P), nx) also the derivatives of the predictions w.r.t. x (a
+        :class:`SensitivePrediction`)."""
         n = self.model.mesh.n_chambers
         gs, nfem = geometry_start(n), fem_size(n)
         self._set_geometry(np.asarray(P[gs:nfem], float).reshape(n, 4))
@@ -341,12 +359,14 @@ class Forward:
             if dPdx is not None and len(which):
                 dc[row], da[row] = self._sensitivity(int(i), which, dPdx[:nfem], shape_models)
         pos, ax = predict_registered(c, a, P[nfem:])
-        pred = Prediction(pos, ax, c, a, ok)
+        if dPdx is None:
+            pred = Prediction(pos, ax, c, a, ok)
+        else:
+            dpos, daxis = self._chain_registration(P[nfem:], c, a, dc, da, dPdx[nfem:])
+            pred = SensitivePrediction(pos, ax, c, a, ok, dpos=dpos, daxis=daxis)
         if with_shapes and shapes:
             L = max(len(b) for b in shapes if b is not None)
             pred.backbone_mm = np.stack([b if b is not None else np.full((L, 3), np.nan) for b in shapes])
-        if dPdx is not None:
-            pred.dpos, pred.daxis = self._chain_registration(P[nfem:], c, a, dc, da, dPdx[nfem:])
         return pred
 
     @staticmethod
