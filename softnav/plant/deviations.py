@@ -212,7 +212,7 @@ class RigPlant:
     dev: RigDeviations
 
     def __post_init__(self) -> None:
-        self.n_chambers = int(self.body.n_chambers)  # type: ignore[attr-defined]
+        self.n_chambers = int(self.body.n_chambers)
         self._R = rotation(self.dev.mount_tilt_deg)
         self._t = np.asarray(self.dev.mount_offset_mm, dtype=float)
         upper = float(getattr(self.body, "upper_kpa", 100.0))

@@ -443,7 +443,7 @@ class Message:
             return NotImplemented
         return all(_eq(getattr(self, k), getattr(other, k)) for k in self.__dataclass_fields__)
 
-    __hash__ = None  # type: ignore[assignment]
+    __hash__ = None  # type: ignore[assignment]  # unhashable by design; typeshed types object.__hash__ as a method
 
 
 @dataclass(frozen=True, eq=False)

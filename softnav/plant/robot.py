@@ -28,6 +28,9 @@ __all__ = ["RobotPlant", "LinearPlant", "constant_curvature_tip", "check_vector"
 class RobotPlant(Protocol):
     """The physics a simulated device needs from a robot model."""
 
+    #: the chambers n of the pressure vectors
+    n_chambers: int
+
     def volume_from_pressure(self, p: np.ndarray) -> np.ndarray:
         """Displaced volume (n,) mm^3 that holds chamber pressures ``p`` (n,) kPa."""
         ...

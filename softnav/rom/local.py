@@ -46,7 +46,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from softnav.rom.model import ReducedModel, ReducedNewton, RomResult, RomSample
-from softnav.rom.sampled import QuadraticFaces
+from softnav.rom.sampled import FaceFamily, QuadraticFaces
 
 #: cells whose models are kept built by a solver. A cell's model costs 46-111 ms to build
 #: and ~9 MB with its ECSW sample (paper robot); the paper's figure-eight visits 26 boxes
@@ -304,7 +304,7 @@ class LocalRom:
             full = self.sample
             sample = RomSample(ids, w, full.trusses, full.truss_w, full.faces, full.face_w)
         rm = ReducedModel(self.model, B, sample, offset=u0)
-        rm.faces = [QuadraticFaces(f) for f in rm.faces]  # type: ignore[misc]
+        rm.faces = [QuadraticFaces(f) if isinstance(f, FaceFamily) else f for f in rm.faces]
         out = (rm, u0, B)
         self._cells[lo] = out
         if len(self._cells) > self.cache:

@@ -21,7 +21,7 @@ import numba as nb
 import numpy as np
 
 from softnav.fem.solve import TipPose
-from softnav.rom.sampled import FaceFamily, SolidFamily, TrussFamily, node_dofs
+from softnav.rom.sampled import FaceFamily, QuadraticFaces, SolidFamily, TrussFamily, node_dofs
 
 
 @dataclass
@@ -101,7 +101,8 @@ class ReducedModel:
         self.sample = sample
         self.solid = SolidFamily(model, sample.hexes, basis, sample.hex_w, u0)
         self.truss = TrussFamily(model, sample.trusses, basis, sample.truss_w, u0)
-        self.faces = [
+        # each chamber's sampled faces, or their exact polynomial (softnav.rom.local)
+        self.faces: list[FaceFamily | QuadraticFaces] = [
             FaceFamily(model, k, sample.faces[k], basis, sample.face_w[k], u0) for k in range(self.n_chambers)
         ]
         self.g_r = basis.T @ model.f_gravity

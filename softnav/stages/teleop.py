@@ -126,11 +126,12 @@ class TeleopStage(Stage):
                     truth = inputs.get("truth")
                     plant, truth_sha = truth_plant(cfg, Path(truth) if truth else None, output.parent, ctx)
                     robot = stack.enter_context(simulated_robot(cfg, plant))
+                    url = robot.path
                 else:  # real time: no full collection of the loaded heap in the run
                     from softnav.plant.server import frozen_heap
 
                     stack.enter_context(frozen_heap())
-                url = ctx.port if ctx.port is not None else robot.path  # type: ignore[union-attr]
+                    url = ctx.port
                 attrs = {
                     "config_sha256": self.config_sha256(cfg),
                     "lookup_sha256": file_hash(lookup_path),

@@ -256,12 +256,13 @@ class TrackStage(Stage):
                 # everything is loaded: no full collection of that heap inside the run (and
                 # none while the simulated device ticks)
                 stack.enter_context(frozen_heap())
-            if ctx.port is None:
+            url = ctx.port
+            if url is None:
                 if cfg.track.realtime:
                     robot = stack.enter_context(simulated_robot(cfg, plant))
                 else:  # the same firmware and clients on a fake clock (softnav.plant.direct)
                     robot, fake = fake_clock_robot(cfg, plant)
-            url = ctx.port if ctx.port is not None else robot.path  # type: ignore[union-attr]
+                url = robot.path
             link_name = ctx.port if ctx.port is not None else f"simulated {'pty ' if fake is None else ''}{url}"
             attrs = {
                 "config_sha256": self.config_sha256(cfg),
@@ -273,8 +274,9 @@ class TrackStage(Stage):
             }
             if cfg.controller.jacobian == "online":
                 attrs["rom_sha256"] = file_hash(inputs["rom"]) if "rom" in inputs else ""
-            if getattr(plant, "source_sha256", None):
-                attrs["truth_rom_sha256"] = plant.source_sha256  # type: ignore[union-attr]
+            truth_rom_sha = getattr(plant, "source_sha256", None)
+            if truth_rom_sha:
+                attrs["truth_rom_sha256"] = truth_rom_sha
             extra = run_statistics(parts, plant, robot)
             summary = _run_on_link(cfg, controller, cavity, ref, n_steps, url, robot, ctx, output, attrs, fake, extra)
         summary = replace(summary, unreachable_points=unreachable)

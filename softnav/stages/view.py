@@ -153,18 +153,20 @@ class ViewStage(Stage):
                 os.replace(tmp, output)
             finally:
                 tmp.unlink(missing_ok=True)
-        pvd_path = None
+        pvd_path: Path | None = None
         if pvd is not None:
             from softnav.view.pvd import write_pvd
             from softnav.view.render import _Bar
 
             bar = _Bar(bool(ctx.progress), renderer.n_frames, "ParaView series")
             try:
-                pvd_path = write_pvd(Path(pvd), data.steps, cavity, body, renderer.frames, bar)["series"]
+                pvd_path = Path(write_pvd(Path(pvd), data.steps, cavity, body, renderer.frames, bar)["series"])
             finally:
                 bar.close()
+        written = output if output is not None else pvd_path
+        assert written is not None  # the first check wants -o or --pvd
         return ViewSummary(
-            output=Path(output) if output is not None else Path(pvd_path),  # type: ignore[arg-type]
+            output=written,
             frames=frames,
             seconds=time.monotonic() - t_start,
             body_source=body.source,
