@@ -109,7 +109,7 @@ def doc_block() -> str:
     rows = [BEGIN, "", "| name | frame | bytes: header / payload / CRC |", "|---|---|---|"]
     for name, description, frame in vectors():
         rows.append(f"| `{name}` | {description} | `{spaced(P.encode_frame(frame))}` |")
-    return "\n".join(rows + ["", END])
+    return "\n".join([*rows, "", END])
 
 
 def _doc_with_block(text: str) -> str:

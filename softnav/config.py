@@ -8,6 +8,7 @@ the edge (:func:`load_config`) and model objects are passed down, never dicts.
 from __future__ import annotations
 
 import copy
+import itertools
 import math
 import re
 from collections.abc import Mapping
@@ -344,7 +345,7 @@ def chamber_problems(g: Geometry, min_wall_mm: float) -> list[str]:
     beta = math.pi / n
     problems = []
     for k in range(n):
-        ri, ro, rp, ang = chamber_layout(g, k)
+        ri, ro, rp, _ang = chamber_layout(g, k)
         key = f"geometry.chambers.{k}"
         if ri <= 0:
             problems.append(f"{key}.inner_radius_mm: chamber inner radius {ri:.3g} mm must be > 0")
@@ -909,7 +910,7 @@ class Rom(_Model):
     @model_validator(mode="after")
     def _check_levels(self):
         lv = self.lattice_levels
-        if len(lv) < 2 or lv[0] != 0.0 or lv[-1] != 1.0 or any(b <= a for a, b in zip(lv, lv[1:])):
+        if len(lv) < 2 or lv[0] != 0.0 or lv[-1] != 1.0 or any(b <= a for a, b in itertools.pairwise(lv)):
             raise ValueError(
                 f"rom.lattice_levels = {lv}: needs increasing fractions of u_max from 0.0 to 1.0 (at least two)"
             )

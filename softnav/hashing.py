@@ -22,7 +22,7 @@ from typing import Any
 
 from pydantic import BaseModel
 
-__all__ = ["content_hash", "file_hash", "sections_hash", "section_hashes", "STAMP_SUFFIX"]
+__all__ = ["STAMP_SUFFIX", "content_hash", "file_hash", "section_hashes", "sections_hash"]
 
 #: pipeline stamps beside an output (left out of a folder's hash)
 STAMP_SUFFIX = ".stamp.json"

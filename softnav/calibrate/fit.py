@@ -39,7 +39,7 @@ log = logging.getLogger(__name__)
 #: (0.078 mm three times running), each costing a full set of solves
 FTOL = 1e-6
 
-__all__ = ["ProbeSet", "probe_set", "split", "Calibration", "calibrate", "rms_mm"]
+__all__ = ["Calibration", "ProbeSet", "calibrate", "probe_set", "rms_mm", "split"]
 
 
 #: probe phases of the hysteresis pairs (softnav.control.probe.dip_and_rise)
@@ -104,7 +104,7 @@ def probe_set(cfg: Config, data, path="probe.h5") -> ProbeSet:
         raise InputError(f"{path}: pressure_kpa outside [0, u_max_kpa = {umax}] (a probe of another robot?)")
     rows = np.flatnonzero(fit_ok)
     truth = None
-    if "truth" in a and a["truth"]:
+    if a.get("truth"):
         try:
             truth = json.loads(str(a["truth"]))
         except ValueError:
@@ -178,7 +178,7 @@ def rig_truth(text: str, path="probe.h5") -> dict | None:
 def split(m: int, fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
     """(fit, held-out) indices of m points: round(fraction m) held out, drawn with ``seed``."""
     perm = np.random.default_rng(seed).permutation(m)
-    k = int(round(fraction * m))
+    k = round(fraction * m)
     return np.sort(perm[k:]), np.sort(perm[:k])
 
 
@@ -431,10 +431,7 @@ def hysteresis_band(cfg: Config, fwd: Forward, data: ProbeSet, P: np.ndarray, af
     r0 = np.hstack([(after.position_mm[idx] - data.position_mm[idx]) / sp, (after.axis[idx] - data.axis[idx]) / sa])
     J = np.concatenate([dpos_dp[idx] / sp, dax_dp[idx] / sa], axis=1)
     pairs = hysteresis_pairs(data, ok, dpos_dp, dax_dp, sp, sa)
-    if pairs is not None:
-        band = fit_band_pairs(*pairs)
-    else:
-        band = fit_band(data.sequence_kpa, r0, J, data.rows[idx])
+    band = fit_band_pairs(*pairs) if pairs is not None else fit_band(data.sequence_kpa, r0, J, data.rows[idx])
     held = np.asarray(hold_idx)[ok[hold_idx]]
     held_rms: dict[str, float | None] = {"without": None, "with_band": None}
     held_rms["pairs"] = 0 if pairs is None else len(pairs[0])

@@ -53,7 +53,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["play_offsets", "BandFit", "fit_band", "fit_band_pairs"]
+__all__ = ["BandFit", "fit_band", "fit_band_pairs", "play_offsets"]
 
 #: Gauss-Newton steps of the band fit (piecewise linear: 2-3 suffice)
 MAX_STEPS = 8

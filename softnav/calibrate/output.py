@@ -9,7 +9,7 @@ from softnav.calibrate.forward import predict_registered
 from softnav.calibrate.params import DEG
 from softnav.config import Config, config_overlay, overlay_config
 
-__all__ = ["calibration_json", "calibrated_overlay"]
+__all__ = ["calibrated_overlay", "calibration_json"]
 
 
 def _f(v):
@@ -74,7 +74,7 @@ def calibration_json(res: Calibration, data: ProbeSet, probe_path: str = "") -> 
     corr = res.corr()
     return {
         "probe": str(probe_path),
-        "points": {"usable": int(len(data.pressure_kpa)), "fit": len(res.fit_idx), "held_out": len(res.hold_idx)},
+        "points": {"usable": len(data.pressure_kpa), "fit": len(res.fit_idx), "held_out": len(res.hold_idx)},
         "fit_rows": data.rows[res.fit_idx].tolist(),
         "held_out_rows": data.rows[res.hold_idx].tolist(),
         "free": L.x_names,

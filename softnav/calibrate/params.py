@@ -119,7 +119,7 @@ def FEM_NAMES(n: int) -> tuple[str, ...]:
     gains = tuple(f"gain_{k + 1}" for k in range(n))
     offsets = tuple(f"offset_{k + 1}_kpa" for k in range(n))
     geom = tuple(f"chamber_{k + 1}_{key}" for k in range(n) for key in GEOM_KEYS)
-    return LAW_KEYS + ("bulk_modulus_mpa", "fibre_modulus_mpa") + gains + offsets + geom
+    return (*LAW_KEYS, "bulk_modulus_mpa", "fibre_modulus_mpa", *gains, *offsets, *geom)
 
 
 def contrast_basis(n: int) -> np.ndarray:
@@ -143,7 +143,7 @@ class Layout:
     blocks: list  # (name, kind, P indices, extra)
 
     @classmethod
-    def from_config(cls, cfg: Config) -> "Layout":
+    def from_config(cls, cfg: Config) -> "Layout":  # noqa: PLR0912 - one branch per calibrate switch
         m, c, n = cfg.robot.material, cfg.calibrate, cfg.robot.geometry.n_chambers
         if m.law == "neo_hooke":
             consts = [0.5 * float(m.shear_modulus_mpa or 0.0), 0.0, 0.0, 0.0]
@@ -263,7 +263,7 @@ class Layout:
         return np.flatnonzero(np.any(D[: self.n_fem] != 0, axis=1))
 
     # ------------------------------------------------------------------ reporting
-    def quantities(self) -> tuple[list[str], np.ndarray]:
+    def quantities(self) -> tuple[list[str], np.ndarray]:  # noqa: PLR0912 - one branch per parameter group
         """Reported parameters as a linear map of P: (names, A) with q = A P."""
         names, rows = [], []
         N = len(self.P0)
@@ -321,9 +321,9 @@ class Layout:
             upd["shear_modulus_mpa"] = 2.0 * float(P[0])
         else:
             for j, key in enumerate(LAW_KEYS):
-                if getattr(m, key) is not None or P[j] != 0.0:
-                    if j in _LAW_FREE[m.law] or getattr(m, key) is not None:
-                        upd[key] = float(P[j])
+                # a coefficient the config sets, or a free one the fit moved off zero
+                if getattr(m, key) is not None or (P[j] != 0.0 and j in _LAW_FREE[m.law]):
+                    upd[key] = float(P[j])
         robot_upd: dict = {
             "material": m.model_copy(update=upd),
             "wrapping": cfg.robot.wrapping.model_copy(update={"fibre_modulus_mpa": float(P[5])}),

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["skew", "rotation", "right_jacobian", "d_rotate", "fit_rigid"]
+__all__ = ["d_rotate", "fit_rigid", "right_jacobian", "rotation", "skew"]
 
 
 def skew(v: np.ndarray) -> np.ndarray:

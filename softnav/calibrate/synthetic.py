@@ -24,7 +24,7 @@ from softnav.calibrate import rigid
 from softnav.calibrate.params import DEG
 from softnav.config import Config
 
-__all__ = ["Truth", "truth_config", "design", "synthesize"]
+__all__ = ["Truth", "design", "synthesize", "truth_config"]
 
 
 @dataclass(frozen=True)

@@ -45,14 +45,14 @@ from softnav.io import schema
 log = logging.getLogger(__name__)
 
 __all__ = [
-    "TrackLog",
-    "ClosedLoop",
-    "PoseFault",
-    "PoseChecks",
-    "POSE_FAULTS",
     "APPROACH",
-    "run_steps",
+    "POSE_FAULTS",
+    "ClosedLoop",
+    "PoseChecks",
+    "PoseFault",
+    "TrackLog",
     "device_events",
+    "run_steps",
     "summarise",
     "tracking_mask",
     "unreachable_points",

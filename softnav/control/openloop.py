@@ -37,7 +37,7 @@ import numpy as np
 
 from softnav.lookup.table import SampleTable
 
-__all__ = ["ModelPose", "InversePlay"]
+__all__ = ["InversePlay", "ModelPose"]
 
 
 class ModelPose:

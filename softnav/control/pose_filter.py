@@ -26,7 +26,7 @@ import numpy as np
 from softnav.control.jacobian import interpolate_sensitivities
 from softnav.lookup.table import SampleTable
 
-__all__ = ["PoseFilter", "FilteredPose"]
+__all__ = ["FilteredPose", "PoseFilter"]
 
 
 @dataclass(frozen=True)

@@ -46,7 +46,7 @@ from softnav.io import schema
 
 log = logging.getLogger(__name__)
 
-__all__ = ["probe_design", "probe_sequence", "ProbeLog", "ProbeRun", "run_probe", "ABORTED"]
+__all__ = ["ABORTED", "ProbeLog", "ProbeRun", "probe_design", "probe_sequence", "run_probe"]
 
 #: run status of a probe that stopped early (Ctrl-C, a device fault, a refused reading)
 ABORTED = "aborted"

@@ -14,7 +14,7 @@ import numpy as np
 
 from softnav.errors import SafetyError
 
-__all__ = ["safe_command", "check_command"]
+__all__ = ["check_command", "safe_command"]
 
 log = logging.getLogger(__name__)
 

@@ -38,7 +38,7 @@ from softnav.control.loop import ClosedLoop, TrackLog
 from softnav.errors import InputError
 from softnav.geometry.frames import tip_frame
 
-__all__ = ["InputLost", "Deflection", "ScriptedInput", "read_script", "TeleopLoop", "run_teleop", "DEADMAN"]
+__all__ = ["DEADMAN", "Deflection", "InputLost", "ScriptedInput", "TeleopLoop", "read_script", "run_teleop"]
 
 #: status of a step held by the dead-man rule
 DEADMAN = "deadman"

@@ -30,7 +30,7 @@ def assemble_trusses(u, X, lines, EA, pos, r, data, tangent, eps=SLACK_STRAIN):
 
 
 @nb.njit(cache=True)
-def _assemble_trusses(u, X, lines, EA, pos, r, data, tangent, eps):
+def _assemble_trusses(u, X, lines, EA, pos, r, data, tangent, eps):  # noqa: PLR0912 - a numba kernel: one fused loop, unrolled by hand
     n = np.empty(3)
     kee = np.empty((3, 3))
     for t in range(lines.shape[0]):
@@ -81,7 +81,7 @@ def _assemble_trusses(u, X, lines, EA, pos, r, data, tangent, eps):
 
 
 @nb.njit(cache=True)
-def assemble_pressure(u, X, faces, scale, pos, f_out, data):
+def assemble_pressure(u, X, faces, scale, pos, f_out, data):  # noqa: PLR0912 - a numba kernel: one fused loop, unrolled by hand
     """Follower pressure on bilinear quads (normals out of the solid), t = -p n da.
 
     f_out (ndof,) += the load per unit pressure, f_a = -sum_q N_a (x_xi x x_eta); if

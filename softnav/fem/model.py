@@ -168,10 +168,8 @@ class Model(LoadedModel):
         made at the current u: the Newton loop evaluates, solves, then advances)."""
         du = np.asarray(du).reshape(-1, 3)
         du_cells = du[self.conn].reshape(len(self.conn), 24)
-        if self._eas is not None:  # the enhanced parameters follow their linearised equation
-            dv = self._eas.advance(du_cells)
-        else:
-            dv = np.einsum("hk,hk->h", self._g, du_cells)
+        # with EAS, the enhanced parameters follow their linearised equation
+        dv = self._eas.advance(du_cells) if self._eas is not None else np.einsum("hk,hk->h", self._g, du_cells)
         self.u += du
         self.p_geo[:] = self.bulk * ((self._v + dv) / self.Vcell - 1.0)
 

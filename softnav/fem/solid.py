@@ -412,7 +412,7 @@ def _cell_point(f, Jq, dNq, hq, fq):
 
 
 @_nb.njit(cache=True, fastmath=False)
-def _law_point(law, c, f, Jq, dNq, dVq, pbar, pgeo, hq, fq, B, bq, d1, d2, re, Ke, tangent):
+def _law_point(law, c, f, Jq, dNq, dVq, pbar, pgeo, hq, fq, B, bq, d1, d2, re, Ke, tangent):  # noqa: PLR0912, PLR0915 - a numba kernel: one fused loop, unrolled by hand
     """One Gauss point of a general isochoric law (module docstring): adds its nodal forces
     to re (8, 3) and, with ``tangent``, its stiffness to the upper block triangle (b >= a)
     of Ke (24, 24); fills hq, fq (as :func:`_cell_point`); B (3, 3), bq, d1, d2 (8, 3) are
@@ -554,7 +554,7 @@ def assemble_residual_tangent(conn, dNdX, dV, u, mu, bulk, p_geo, pos, r, data, 
 
 
 @_nb.njit(cache=True, fastmath=False)
-def _assemble(conn, dNdX, dV, u, law, c, bulk, p_geo, pos, r, data, v_out, g_out, tangent):
+def _assemble(conn, dNdX, dV, u, law, c, bulk, p_geo, pos, r, data, v_out, g_out, tangent):  # noqa: PLR0912, PLR0915 - a numba kernel: one fused loop, unrolled by hand
     """The element loop of both assemblies (``tangent``: also the cell tangents); ``law``,
     ``c``: the isochoric law id and its parameters (C10, C01, C20, C30). The Neo-Hooke
     branch is the original loop (mu = 2 C10 exactly); other laws go through

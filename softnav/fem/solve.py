@@ -105,7 +105,7 @@ class Newton:
         self.factorised_near_solution = False
         for it in range(s.max_newton):
             t0 = time.perf_counter()
-            r, K, loads = m.residual(p_mpa, gscale)
+            r, K, _loads = m.residual(p_mpa, gscale)
             t1 = time.perf_counter()
             self.timing["assembly_s"] += t1 - t0
             self.counts["assemblies"] += 1

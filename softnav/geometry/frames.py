@@ -222,7 +222,7 @@ def pcc_sweep(pressure_kpa: np.ndarray, step_kpa: float = 1e-4, **model) -> tupl
     """
     u = np.asarray(pressure_kpa, dtype=float)
     position, axis = pcc_pose_from_pressure(u, **model)
-    dpos, daxis = np.empty(u.shape[:1] + (3, u.shape[1])), np.empty(u.shape[:1] + (3, u.shape[1]))
+    dpos, daxis = np.empty((*u.shape[:1], 3, u.shape[1])), np.empty((*u.shape[:1], 3, u.shape[1]))
     for k in range(u.shape[1]):
         e = np.zeros(u.shape[1])
         e[k] = step_kpa

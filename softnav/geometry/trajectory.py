@@ -15,6 +15,7 @@ default the world origin) and projected onto S along rays from that origin
 
 from __future__ import annotations
 
+import itertools
 import logging
 from pathlib import Path
 
@@ -302,7 +303,7 @@ def polyline_on_surface(
     # Densify first (pieces of spacing / 20), so that the projected polyline follows S
     # between the given vertices instead of cutting chords through it.
     dense = [pts[:1]]
-    for a, b in zip(pts[:-1], pts[1:]):
+    for a, b in itertools.pairwise(pts):
         n = max(1, int(np.ceil(20.0 * np.linalg.norm(b - a) / spacing_mm)))
         dense.append(a + np.outer(np.arange(1, n + 1) / n, b - a))
     on_s = project_from_origin(np.vstack(dense), cavity, origin)

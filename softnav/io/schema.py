@@ -290,7 +290,7 @@ def write_sweep(path: str | Path, data: SweepData) -> None:
                 "displacement_mm",
                 shape=shape,
                 dtype="f4",
-                chunks=(1,) + shape[1:],
+                chunks=(1, *shape[1:]),
                 compression="gzip",
                 compression_opts=4,
                 shuffle=True,
@@ -370,7 +370,7 @@ class LookupData:
 
 
 def _expected_shape(trailing: tuple, m: int, n: int) -> tuple:
-    return (m,) + tuple(n if d == "N" else d for d in trailing)
+    return (m, *(n if d == "N" else d for d in trailing))
 
 
 def _check_lookup_shapes(samples: dict, where: str) -> None:
@@ -385,7 +385,7 @@ def write_lookup(path: str | Path, data: LookupData) -> None:
     """Write lookup.h5 atomically (temporary sibling + rename); ``data.attrs`` must hold
     ``config_sha256`` and every name of LOOKUP_ATTRS."""
     path = Path(path)
-    missing = [k for k in ("config_sha256",) + LOOKUP_ATTRS if k not in data.attrs]
+    missing = [k for k in ("config_sha256", *LOOKUP_ATTRS) if k not in data.attrs]
     if missing:
         raise ValueError(f"write_lookup: missing attributes {missing}")
     _check_lookup_shapes(data.samples, str(path))
@@ -504,7 +504,7 @@ TRACK_RUN_ATTR_PREFIXES = ("fem_async_", "online_", "plant_rom_", "device_")
 def write_track(path: str | Path, data: TrackData) -> None:
     """Write track.h5 atomically (temporary sibling + rename)."""
     path = Path(path)
-    missing = [k for k in ("config_sha256",) + TRACK_ATTRS if k not in data.attrs]
+    missing = [k for k in ("config_sha256", *TRACK_ATTRS) if k not in data.attrs]
     if missing:
         raise ValueError(f"write_track: missing attributes {missing}")
     attrs = dict(data.attrs)
@@ -563,7 +563,7 @@ def write_teleop(path: str | Path, data: TeleopData) -> None:
     """Write teleop.h5 atomically: the track layout of ``data.track`` plus /teleop."""
     path = Path(path)
     tr = data.track
-    missing = [k for k in ("config_sha256",) + TRACK_ATTRS if k not in tr.attrs]
+    missing = [k for k in ("config_sha256", *TRACK_ATTRS) if k not in tr.attrs]
     if missing:
         raise ValueError(f"write_teleop: missing attributes {missing}")
     for name, (_, trailing) in TELEOP_FIELDS.items():
@@ -677,7 +677,7 @@ def _check_columns(cols: dict, spec: dict, n_chambers: int, where: str) -> None:
 def write_probe(path: str | Path, data: ProbeData) -> None:
     """Write probe.h5 atomically (temporary sibling + rename)."""
     path = Path(path)
-    missing = [k for k in ("config_sha256",) + PROBE_ATTRS if k not in data.attrs]
+    missing = [k for k in ("config_sha256", *PROBE_ATTRS) if k not in data.attrs]
     if missing:
         raise ValueError(f"write_probe: missing attributes {missing}")
     n = int(data.attrs["n_chambers"])
@@ -766,7 +766,7 @@ class RomData:
 
 def write_rom(path: str | Path, data: RomData) -> None:
     """Write rom.h5 atomically (temporary sibling + rename)."""
-    missing = [k for k in ("config_sha256",) + ROM_ATTRS if k not in data.attrs]
+    missing = [k for k in ("config_sha256", *ROM_ATTRS) if k not in data.attrs]
     missing += [k for k in ROM_FIELDS if k not in data.arrays]
     if missing:
         raise ValueError(f"write_rom: missing {missing}")
@@ -799,7 +799,7 @@ def read_rom(path: str | Path) -> RomData:
             weights = [g["face_weights"][f"chamber_{k}"][()] for k in range(n)]
             attrs = _root_attrs(f)
             for k in ROM_ATTRS:
-                attrs[k]  # noqa: B018 (presence check)
+                attrs[k]
         except (OSError, KeyError) as exc:
             raise InputError(f"{path}: damaged or incomplete rom file ({exc})") from None
     return RomData(arrays=arrays, faces=faces, face_weights=weights, attrs=attrs)

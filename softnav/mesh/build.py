@@ -139,7 +139,7 @@ class _Section:
         self._index: dict[tuple[int, int], int] = {}
 
     def _id(self, p) -> int:
-        key = (int(round(p[0] / self._tol)), int(round(p[1] / self._tol)))
+        key = (round(float(p[0]) / self._tol), round(float(p[1]) / self._tol))
         for dx in (0, -1, 1):
             for dy in (0, -1, 1):
                 k = (key[0] + dx, key[1] + dy)
@@ -201,7 +201,7 @@ def _sector(robot: Robot, k: int = 0):
         raise ValueError(f"geometry.pitch_radius_mm = {rp_nominal}: no room for the web between chamber and axis")
     M2, M1 = rho_m * e, rho_m * np.array([e[0], -e[1]])
     nr, q8 = d.web_layers, ns // 8
-    circ = lambda a0, a1, n: _arc(c, ro, a0, a1, n)  # noqa: E731
+    circ = lambda a0, a1, n: _arc(c, ro, a0, a1, n)
     h = math.pi / 2
     # outer block: ring -90..90 deg  <->  outer arc A -> B
     blocks = [
@@ -227,12 +227,12 @@ def _sector(robot: Robot, k: int = 0):
     )
     sec.add_grid(sq, PART_PLUG, plug=True)
     sq_edge = [sq[:, 0], sq[-1, :], sq[::-1, -1], sq[0, ::-1]]  # CCW perimeter, from corner 0
-    for k in range(4):
-        a0 = -0.75 * math.pi + k * h
+    for side in range(4):
+        a0 = -0.75 * math.pi + side * h
         arc = _arc(c, ri, a0, a0 + h, m)
-        left = _line(sq_edge[k][0], arc[0], d.core_layers)
-        right = _line(sq_edge[k][-1], arc[-1], d.core_layers)
-        sec.add_grid(coons(sq_edge[k], arc, left, right), PART_PLUG, plug=True)
+        left = _line(sq_edge[side][0], arc[0], d.core_layers)
+        right = _line(sq_edge[side][-1], arc[-1], d.core_layers)
+        sec.add_grid(coons(sq_edge[side], arc, left, right), PART_PLUG, plug=True)
     pts = np.array(sec.points)
     quads = np.array(sec.quads)
     # orient quads counter-clockwise
@@ -250,10 +250,8 @@ def _rot2(angle):
 def _section(robot: Robot):
     """Full cross-section: sector rotated N times and merged."""
     N = robot.geometry.n_chambers
-    if robot.geometry.chambers is None:  # every sector the same: one sector, rotated copies
-        sectors = [_sector(robot)] * N
-    else:
-        sectors = [_sector(robot, k) for k in range(N)]
+    # every sector the same (no per-chamber deviations): one sector, rotated copies
+    sectors = [_sector(robot)] * N if robot.geometry.chambers is None else [_sector(robot, k) for k in range(N)]
     pts0, quads0, part0, plug0, inner0, outer0 = sectors[0]
     n0 = len(pts0)
     if any(len(s[0]) != n0 or not np.array_equal(s[1], quads0) for s in sectors):
@@ -295,7 +293,7 @@ def build_mesh(robot: Robot) -> Mesh:
     z = np.concatenate([np.linspace(0, zc, na + 1), np.linspace(zc, g.length_mm, nc + 1)[1:]])
     n2 = len(pts2)
     points = np.column_stack([np.tile(pts2, (len(z), 1)), np.repeat(z, n2)])
-    node = lambda ids, layer: ids + layer * n2  # noqa: E731
+    node = lambda ids, layer: ids + layer * n2
     hex_list, hpart, hsec, hlayer = [], [], [], []
     for j in range(na + nc):
         sel = np.ones(len(quads), bool) if j >= na else ~plug
@@ -317,7 +315,7 @@ def build_mesh(robot: Robot) -> Mesh:
             lat.append(np.c_[node(a, j), node(a, j + 1), node(b, j + 1), node(b, j)])
         plugk = plug_q[sector[plug] == k]
         cap = node(plugk, na)[:, ::-1]  # bottom of the plug, normal -z (into the chamber)
-        faces.append(np.vstack(lat + [cap]))
+        faces.append(np.vstack([*lat, cap]))
     wraps = [
         w.model_copy(update={"wrap_pitch_mm": w.wrap_pitch_mm + g.chamber(k).wrap_pitch_mm})
         for k in range(g.n_chambers)
@@ -393,7 +391,7 @@ def _compact(points, hexes, trusses, faces, base, tip):
     used[hexes.ravel()] = True
     used[trusses.ravel()] = True
     new = np.cumsum(used) - 1
-    keep = lambda ids: new[ids[used[ids]]]  # noqa: E731
+    keep = lambda ids: new[ids[used[ids]]]
     return (
         points[used],
         new[hexes],
@@ -457,14 +455,14 @@ def summary(mesh: Mesh, robot: Robot) -> dict:
     vol = float(hex_volumes(mesh.points, mesh.hexes).sum())
     exact = exact_volume(robot)
     return {
-        "nodes": int(len(mesh.points)),
-        "hexahedra": int(len(mesh.hexes)),
-        "trusses": int(len(mesh.trusses)),
+        "nodes": len(mesh.points),
+        "hexahedra": len(mesh.hexes),
+        "trusses": len(mesh.trusses),
         # the wrap: closed rings of chamber_segments chords on every node ring of each
         # chamber above the clamped base (paper: 408 = 3 chambers x 17 rings x 8 chords)
         "truss_rings": int(mesh.info.get("truss_rings_per_chamber", 0) * mesh.n_chambers),
         "truss_chords_per_ring": int(mesh.info.get("truss_chords_per_ring", 0)),
-        "pressure_faces_per_chamber": [int(len(f)) for f in mesh.pressure_faces],
+        "pressure_faces_per_chamber": [len(f) for f in mesh.pressure_faces],
         "min_scaled_jacobian": float(sj.min()),
         "volume_mm3": vol,
         "exact_volume_mm3": exact,

@@ -30,13 +30,13 @@ log = logging.getLogger(__name__)
 __all__ = [
     "RunOptions",
     "StageResult",
+    "cache_lock",
+    "check_against",
+    "load_pipeline_config",
+    "pipeline_status",
+    "read_reference",
     "run_pipeline",
     "run_stages",
-    "cache_lock",
-    "load_pipeline_config",
-    "read_reference",
-    "check_against",
-    "pipeline_status",
 ]
 
 
@@ -244,7 +244,7 @@ def _overlaid(base: Config, path: Path) -> Config:
     return overlay_config(base, read_overlay(path))
 
 
-def pipeline_status(
+def pipeline_status(  # noqa: PLR0912 - one branch per reason a stage would run
     cfg: Config, stages, results: str | Path, registry: Mapping[str, Stage] | None = None
 ) -> list[tuple[str, str, str]]:
     """``(stage, state, why)`` for each stage a run of ``stages`` would go through, in

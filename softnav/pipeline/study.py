@@ -220,7 +220,7 @@ def table_csv(rows: list[dict]) -> str:
 
 def table_markdown(rows: list[dict], title: str) -> str:
     cols = list(rows[0])
-    fmt = lambda v: "" if v is None else (f"{v:.3f}" if isinstance(v, float) else str(v))  # noqa: E731
+    fmt = lambda v: "" if v is None else (f"{v:.3f}" if isinstance(v, float) else str(v))
     lines = [f"# Study {title}", "", "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
     lines += ["| " + " | ".join(fmt(r[c]) for c in cols) + " |" for r in rows]
     return "\n".join(lines) + "\n"

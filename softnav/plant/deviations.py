@@ -42,18 +42,18 @@ if TYPE_CHECKING:
     from softnav.config import Config, RigDeviations, Robot
 
 __all__ = [
-    "fabricated_chambers",
-    "truth_robot",
-    "truth_config",
-    "sector_configs",
-    "rotation",
     "RigPlant",
     "SensorFrame",
-    "sensor_frame",
-    "sensor_calibration",
-    "rig_plant",
+    "fabricated_chambers",
     "line_volume",
+    "rig_plant",
+    "rotation",
+    "sector_configs",
+    "sensor_calibration",
+    "sensor_frame",
+    "truth_config",
     "truth_record",
+    "truth_robot",
 ]
 
 #: seed offsets of the independent draws of one ``plant.deviations.seed``
@@ -176,7 +176,7 @@ def common_layers(cfg: Config, levels: int) -> list[dict]:
         c = umax * j / (levels - 1)
         upper = umax - c
         # at least 3 x 3 points: the plant's sector interpolant needs 6
-        pts = max(3, int(math.floor((n - 1) * upper / umax + 0.5)) + 1)
+        pts = max(3, math.floor((n - 1) * upper / umax + 0.5) + 1)
         out.append({"common_kpa": c, "upper_kpa": upper, "points_per_axis": pts})
     return out
 

@@ -17,7 +17,7 @@ from collections.abc import Iterable
 from . import protocol as P
 from .framing import Device
 
-__all__ = ["FakeClock", "DirectLink"]
+__all__ = ["DirectLink", "FakeClock"]
 
 
 class FakeClock:

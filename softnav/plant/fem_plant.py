@@ -55,7 +55,7 @@ import numpy as np
 
 from .robot import check_vector
 
-__all__ = ["FemPlant", "PoseMap", "plant_config", "split_common_mode", "PV_TABLE_POINTS"]
+__all__ = ["PV_TABLE_POINTS", "FemPlant", "PoseMap", "plant_config", "split_common_mode"]
 
 log = logging.getLogger(__name__)
 

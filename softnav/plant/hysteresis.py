@@ -19,7 +19,7 @@ import threading
 
 import numpy as np
 
-__all__ = ["play", "PlayHysteresis"]
+__all__ = ["PlayHysteresis", "play"]
 
 
 def play(q: np.ndarray, p: np.ndarray, half_band: float) -> np.ndarray:

@@ -26,7 +26,7 @@ from .tracker import TrackerParams
 if TYPE_CHECKING:
     from softnav.config import Config
 
-__all__ = ["PumpLimits", "pump_params", "pump_limits", "tracker_params", "hysteresis"]
+__all__ = ["PumpLimits", "hysteresis", "pump_limits", "pump_params", "tracker_params"]
 
 
 @dataclass(frozen=True)

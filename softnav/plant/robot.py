@@ -21,7 +21,7 @@ import numpy as np
 
 from .protocol import MAX_CHAMBERS
 
-__all__ = ["RobotPlant", "LinearPlant", "constant_curvature_tip", "check_vector"]
+__all__ = ["LinearPlant", "RobotPlant", "check_vector", "constant_curvature_tip"]
 
 
 @runtime_checkable

@@ -20,7 +20,7 @@ from .framing import Clock, FramedDevice, draw_boot_id
 from .hysteresis import PlayHysteresis
 from .robot import RobotPlant
 
-__all__ = ["TrackerParams", "TrackerDevice", "noisy_pose"]
+__all__ = ["TrackerDevice", "TrackerParams", "noisy_pose"]
 
 
 @dataclass(frozen=True)

@@ -71,7 +71,7 @@ def pressure_grid(pressure_kpa: np.ndarray, values: np.ndarray, chambers=(0, 1),
     pa, pb = np.round(p[keep, a], decimals), np.round(p[keep, b], decimals)
     x, ix = np.unique(pa, return_inverse=True)
     y, iy = np.unique(pb, return_inverse=True)
-    grid = np.full((len(y), len(x)) + v.shape[1:], np.nan)
+    grid = np.full((len(y), len(x), *v.shape[1:]), np.nan)
     grid[iy, ix] = v[keep]
     return x, y, grid
 

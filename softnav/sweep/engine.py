@@ -139,13 +139,13 @@ def run_sweep(
         old_c, old_m = stamp.config_sha256, stamp.attrs.get("mesh_sha256")
         if on_mismatch == "refuse" or (old_c == chash and old_m == mhash):
             _refuse_mismatch(output, old_c, old_m, chash, mhash)
-            return {"output": str(output), "up_to_date": True, "n_points": int(len(P))}
+            return {"output": str(output), "up_to_date": True, "n_points": len(P)}
     journal = Journal(output)
     manifest = {
         "config_sha256": chash,
         "mesh_sha256": mhash,
         "levels_kpa": levels.tolist(),
-        "n_points": int(len(P)),
+        "n_points": len(P),
         "softnav_version": __version__,
     }
     _open_journal(journal, manifest, resume, on_mismatch)
@@ -375,7 +375,7 @@ def assemble(output: Path, journal: Journal, P: np.ndarray, cfg: Config, attrs: 
         k: (np.dtype(dt), tuple(N if s == "N" else int(s) for s in shape))
         for k, (dt, shape) in schema.SWEEP_FIELDS.items()
     }
-    samples = {k: np.full((M,) + shape, np.nan if dt.kind == "f" else 0, dtype=dt) for k, (dt, shape) in spec.items()}
+    samples = {k: np.full((M, *shape), np.nan if dt.kind == "f" else 0, dtype=dt) for k, (dt, shape) in spec.items()}
     n_nodes = None
     for m in range(len(P)):
         if m in mirror:

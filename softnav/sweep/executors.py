@@ -49,10 +49,8 @@ def lower_priority(increment: int = BACKGROUND_NICENESS) -> None:
     """Lower this process's CPU priority by ``increment`` (a background solver of a
     real-time run: on 2 cores, the loop, the device's 2 ms tick and two solver processes
     compete, and the tick must win); a no-op where the OS has no nice()."""
-    try:
+    with contextlib.suppress(AttributeError, OSError):  # not POSIX: no nice()
         os.nice(increment)
-    except (AttributeError, OSError):  # pragma: no cover - not POSIX
-        pass
 
 
 def start_solver_process(target, args: tuple, name: str, what: str, timeout_s: float, error=RuntimeError):
@@ -95,10 +93,8 @@ def newest_request(conn):
 def stop_solver_process(proc, conn) -> None:
     """Ask a solver process to stop (None on its connection), join it (terminate after 5 s)
     and close the connection; a process already gone is fine."""
-    try:
+    with contextlib.suppress(OSError, ValueError):  # the process and its pipe already gone
         conn.send(None)
-    except (OSError, ValueError):
-        pass
     proc.join(timeout=5.0)
     if proc.is_alive():
         proc.terminate()

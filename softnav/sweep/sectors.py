@@ -21,7 +21,7 @@ from softnav.config import Config
 from softnav.hashing import content_hash
 from softnav.io import schema
 
-__all__ = ["run_sector_sweeps", "merge_sweeps", "sector_path"]
+__all__ = ["merge_sweeps", "run_sector_sweeps", "sector_path"]
 
 log = logging.getLogger(__name__)
 
@@ -67,7 +67,7 @@ def merge_sweeps(parts: list[Path], output: Path, config_sha256: str) -> int:
                 keep.append((d_i, m))
     samples = {
         name: np.array([datas[d_i].samples[name][m] for d_i, m in keep]).reshape(
-            (len(keep),) + datas[0].samples[name].shape[1:]
+            (len(keep), *datas[0].samples[name].shape[1:])
         )
         for name in schema.SWEEP_FIELDS
     }

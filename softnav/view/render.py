@@ -46,7 +46,7 @@ def frame_steps(time_s: np.ndarray, fps: float | None) -> np.ndarray:
     t = np.asarray(time_s, float)
     if fps is None or t.size == 0:
         return np.arange(t.size)
-    n = int(math.floor((t[-1] - t[0]) * fps + 1e-9)) + 1
+    n = math.floor((t[-1] - t[0]) * fps + 1e-9) + 1
     ti = t[0] + np.arange(n) / fps
     return np.clip(np.searchsorted(t, ti + 1e-9, side="right") - 1, 0, t.size - 1)
 
@@ -201,7 +201,7 @@ class Renderer:
         ax.plot(xy[:, 0], xy[:, 1], "-", color="#1f5fbf", lw=1.2, zorder=2, label="target path")
         base, _ = v.project(np.zeros((1, 3)))
         ax.plot(base[:, 0], base[:, 1], "s", color="k", ms=4, zorder=2)
-        allp = np.vstack(pts + [np.array([[0, 0, 70.0]])])
+        allp = np.vstack([*pts, np.array([[0, 0, 70.0]])])
         xy, _ = v.project(allp)
         lo, hi = xy.min(axis=0), xy.max(axis=0)
         mid, half = 0.5 * (lo + hi), 0.5 * float(np.max(hi - lo)) * 1.15 + 10.0
@@ -251,16 +251,11 @@ class Renderer:
         k = int(np.clip(np.searchsorted(self.t, time_s + 1e-9, side="right") - 1, 0, self.t.size - 1))
         return int(np.clip(np.searchsorted(self.frames, k, side="right") - 1, 0, self.n_frames - 1))
 
-    def _update(self, k: int) -> None:
-        s, e = self.s, self.extent
-        pos, axis = np.asarray(s["tip_position_mm"][k], float), np.asarray(s["tip_axis"][k], float)
-        shot = Shot.from_pose(pos, axis)
-        target, pointing = np.asarray(s["target_mm"], float), np.asarray(s["pointing_mm"], float)
-        t0 = self.t[k] - self.cfg.trail_s
-        trail = slice(int(np.searchsorted(self.t, t0)), k + 1)
-        fov = float(s["fov_deg"][k]) if "fov_deg" in s else float("nan")
+    def _update_camera(self, shot, target, pointing, trail, k: int, fov: float) -> None:
+        """The camera panel of step ``k`` and its field of view in the outside view (blank
+        where the tip pose gave no camera shot)."""
         if shot is not None:
-            self.im.set_data(cast_image(self.cavity, shot, e, self.cfg.camera_pixels, self.cfg.grid_mm))
+            self.im.set_data(cast_image(self.cavity, shot, self.extent, self.cfg.camera_pixels, self.cfg.grid_mm))
             path = shot.project(target)
             self.cam_path.set_data(path[:, 0], path[:, 1])
             tr = shot.project(pointing[trail])
@@ -284,6 +279,16 @@ class Renderer:
             self.im.set_data(np.zeros((2, 2, 3)))
             for ln in (self.cam_path, self.cam_trail, self.cam_target, self.cam_point, self.cam_fov, self.out_fov):
                 ln.set_data([], [])
+
+    def _update(self, k: int) -> None:
+        s = self.s
+        pos, axis = np.asarray(s["tip_position_mm"][k], float), np.asarray(s["tip_axis"][k], float)
+        shot = Shot.from_pose(pos, axis)
+        target, pointing = np.asarray(s["target_mm"], float), np.asarray(s["pointing_mm"], float)
+        t0 = self.t[k] - self.cfg.trail_s
+        trail = slice(int(np.searchsorted(self.t, t0)), k + 1)
+        fov = float(s["fov_deg"][k]) if "fov_deg" in s else float("nan")
+        self._update_camera(shot, target, pointing, trail, k, fov)
         u = np.asarray(s["pressure_kpa"][k], float)
         pts = self.body.deformed(u, pos, axis)
         polys, bright, _ = shade_quads(pts, self.body.quads, self.view)
@@ -345,7 +350,7 @@ def write_video(renderer: Renderer, path: Path, fps: float, progress: bool = Fal
             for i in range(renderer.n_frames):
                 frames.append(Image.fromarray(renderer.render(i)).convert("P", palette=Image.Palette.ADAPTIVE))
                 bar.advance()
-            frames[0].save(path, save_all=True, append_images=frames[1:], duration=int(round(1000 / fps)), loop=0)
+            frames[0].save(path, save_all=True, append_images=frames[1:], duration=round(1000 / fps), loop=0)
         else:
             import imageio_ffmpeg
 

@@ -209,9 +209,8 @@ class SweepBody:
             sectors: list = []
             if self.per_sector:
                 sectors = list(np.flatnonzero(zero[row]))
-            else:  # the solved sector's rows only (chamber c_zero at 0)
-                if self.c_zero is None or zero[row, self.c_zero]:
-                    sectors = [None]
+            elif self.c_zero is None or zero[row, self.c_zero]:  # the solved sector's rows only (c_zero at 0)
+                sectors = [None]
             for z in sectors:
                 a, b = self._sector_axes(z)
                 i = int(np.argmin(np.abs(self.levels - p[row, a])))

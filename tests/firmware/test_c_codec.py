@@ -7,6 +7,7 @@ harness of the C parser runs for a bounded 10 s when clang supports -fsanitize=f
 
 from __future__ import annotations
 
+import contextlib
 import shutil
 import struct
 import subprocess
@@ -66,10 +67,8 @@ class Harness:
             out.append(reply)
 
     def close(self) -> None:
-        try:
+        with contextlib.suppress(AssertionError):
             self.cmd("Q")
-        except AssertionError:
-            pass
         self.proc.wait(10)
 
 

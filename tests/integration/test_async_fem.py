@@ -17,7 +17,7 @@ from softnav.stages import TRACK
 from softnav.stages.base import RunContext
 
 try:
-    from .test_track import _cfg, files  # noqa: F401  (the module fixture)
+    from .test_track import _cfg, files
 except ImportError:  # tests/ laid out without packages
     from test_track import _cfg, files  # type: ignore[no-redef]  # noqa: F401
 
@@ -28,9 +28,9 @@ def _wait(provider, u, not_before=None, timeout_s=120.0):
     t0 = time.perf_counter()
     while time.perf_counter() - t0 < timeout_s:
         got = provider(u)
-        if got is not None and provider._latest is not None and np.allclose(provider._latest[0], u):
-            if not_before is None or got[0] is not not_before:
-                return got
+        fresh = got is not None and provider._latest is not None and np.allclose(provider._latest[0], u)
+        if fresh and (not_before is None or got[0] is not not_before):
+            return got
         time.sleep(0.01)
     raise AssertionError(f"no FEM result at {u} within {timeout_s} s")
 
@@ -50,7 +50,7 @@ def test_async_sensitivities_equal_a_direct_solve(ci_config):
 
 
 @pytest.mark.slow
-def test_closed_loop_with_the_async_fem_jacobian(files, ci_config):  # noqa: F811
+def test_closed_loop_with_the_async_fem_jacobian(files, ci_config):
     cfg = _cfg(ci_config, 150, jacobian="fem_async")
     out = files / "fem_async.h5"
     info = TRACK.run(cfg, {"lookup": files / "lookup.h5", "truth": files / "truth.h5"}, out, RunContext())

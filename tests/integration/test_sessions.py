@@ -14,6 +14,7 @@ completes with its pressures inside what its own commands and the pump dynamics 
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import subprocess
@@ -103,7 +104,7 @@ def test_second_host_refused_and_never_disturbs_the_first():
     steps, rate_hz = 150, 50.0
     commands = []
     with serve_pty([pump, tracker], tick_s=TICK_S) as (path, server), open_link(path) as link:
-        with pytest.raises(DeviceBusyError, match="busy: port .* locked"):  # a second softnav host: refused at open
+        with pytest.raises(DeviceBusyError, match=r"busy: port .* locked"):  # a second softnav host: refused at open
             open_link(path)
         host1 = PumpClient(link, retries=3, timeout_s=0.04, u_max_kpa=U_MAX)
         track1 = TrackerClient(link, retries=3, timeout_s=0.04)
@@ -324,7 +325,7 @@ def test_two_track_processes_on_one_device(track_files, ci_config, tmp_path):
         second = _softnav(
             "track", cfg_file, "--lookup", lookup, "--port", path, "-o", tmp_path / "two.h5", "--no-progress"
         )
-        out2, err2 = second.communicate(timeout=120)
+        _out2, err2 = second.communicate(timeout=120)
         second_done = time.monotonic()
         still_running = first.poll() is None
         out1, err1 = first.communicate(timeout=180)
@@ -382,10 +383,9 @@ def test_track_past_the_port_lock_meets_the_session(track_files, ci_config, tmp_
 
         def keep_alive():
             while not stop.is_set():
-                try:
+                # a LinkError: the other host read our reply off the shared line: resend
+                with contextlib.suppress(LinkError):
                     holder.heartbeat()
-                except LinkError:  # the other host read our reply off the shared line: resend
-                    pass
                 time.sleep(0.04)
 
         alive = threading.Thread(target=keep_alive, daemon=True)

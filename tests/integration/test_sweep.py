@@ -301,7 +301,7 @@ def test_unreachable_scheduler_is_one_clear_error():
     from softnav.sweep.executors import DaskExecutor
 
     t0 = time.time()
-    with pytest.raises(InputError, match="tcp://127.0.0.1:9: cannot reach the Dask scheduler"):
+    with pytest.raises(InputError, match=r"tcp://127\.0\.0\.1:9: cannot reach the Dask scheduler"):
         DaskExecutor("tcp://127.0.0.1:9", timeout_s=2.0)
     assert time.time() - t0 < 30
 

@@ -144,7 +144,7 @@ def test_cli_teleop_runs_and_refuses_bad_input(files, ci_config, tmp_path):
     base = ["teleop", str(cfg_file), "--lookup", str(files / "lookup.h5"), "--truth", str(files / "truth.h5")]
     short = tmp_path / "short.csv"
     short.write_text("0,0.5,0\n0.2,0,0\n")
-    res = _cli(base + ["--input", str(short), "--no-window", "-o", str(tmp_path / "t.h5")])
+    res = _cli([*base, "--input", str(short), "--no-window", "-o", str(tmp_path / "t.h5")])
     assert res.exit_code == 0, res.output
     assert "teleop (script): completed (" in res.output
     steps = schema.read_teleop(tmp_path / "t.h5").track.steps  # 10 steps on time; fewer if late
@@ -157,14 +157,14 @@ def test_cli_teleop_runs_and_refuses_bad_input(files, ci_config, tmp_path):
         ("0,a,0\n1,0,0\n", "line 1: not numbers"),
     ):
         bad.write_text(text)
-        res = _cli(base + ["--input", str(bad), "--no-window", "-o", str(tmp_path / "b.h5")])
+        res = _cli([*base, "--input", str(bad), "--no-window", "-o", str(tmp_path / "b.h5")])
         assert res.exit_code == 2 and message in res.output and res.output.count("\n") == 1, (text, res.output)
-    res = _cli(base + ["--input", "joystick", "--no-window", "-o", str(tmp_path / "b.h5")])
+    res = _cli([*base, "--input", "joystick", "--no-window", "-o", str(tmp_path / "b.h5")])
     assert res.exit_code == 2 and "expected gamepad, keyboard or a CSV file" in res.output
-    res = _cli(base + ["--input", "keyboard", "--no-window", "-o", str(tmp_path / "b.h5")])
+    res = _cli([*base, "--input", "keyboard", "--no-window", "-o", str(tmp_path / "b.h5")])
     assert res.exit_code == 2 and "needs a display" in res.output
     # no gamepad here: pygame missing or no device, one line either way
-    res = _cli(base + ["--input", "gamepad", "--no-window", "-o", str(tmp_path / "b.h5")])
+    res = _cli([*base, "--input", "gamepad", "--no-window", "-o", str(tmp_path / "b.h5")])
     assert res.exit_code == 2 and res.output.count("\n") == 1
     assert "needs pygame" in res.output or "no gamepad" in res.output
     assert not (tmp_path / "b.h5").exists()

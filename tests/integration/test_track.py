@@ -125,7 +125,7 @@ def test_log_has_every_dataset(files, ci_config):
     t, n = data.n_steps, cfg.robot.geometry.n_chambers
     assert t == 20
     for name, (_, trailing) in schema.TRACK_FIELDS.items():
-        assert data.steps[name].shape == (t,) + tuple(n if d == "N" else d for d in trailing), name
+        assert data.steps[name].shape == (t, *(n if d == "N" else d for d in trailing)), name
     gaps = np.diff(data.steps["time_s"])  # real time: never faster, late steps shift the rest
     assert gaps.min() > 0.5 / RATE_HZ - 1e-3 and np.median(gaps) == pytest.approx(1 / RATE_HZ, abs=2e-3)
     # diagnostics present on every solved step (cond may be inf: a rank-2 fit when every
@@ -167,7 +167,7 @@ def test_watchdog_trips_when_the_loop_freezes(files, ci_config, captured, monkey
         TRACK.run(cfg, {"lookup": files / "lookup.h5", "truth": files / "truth.h5"}, out, RunContext())
     assert exc.value.summary.status == "fault"
     pump = captured[0].pump
-    alarm = [e for e in pump.events() if e.kind == "alarm"][0]
+    alarm = next(e for e in pump.events() if e.kind == "alarm")
     last_setpoint = [e for e in pump.events() if e.kind == "setpoint" and e.t < alarm.t][-1]
     latency = alarm.t - last_setpoint.t
     logging.getLogger(__name__).info("frozen loop: pump vented %.4f s after the last setpoint", latency)
@@ -431,7 +431,7 @@ def _aborted(files, cfg, name):
     [
         ("bad_pose", lambda r, last: type(r)(np.full(3, np.nan), r.axis, r.t_s)),
         # 30 mm in one 20 ms period: the limit is 400 mm/s * 0.02 s + 5 mm = 13 mm
-        ("pose_jump", lambda r, last: type(r)(r.position_mm + [30.0, 0.0, 0.0], r.axis, r.t_s)),
+        ("pose_jump", lambda r, last: type(r)(r.position_mm + np.array([30.0, 0.0, 0.0]), r.axis, r.t_s)),
     ],
 )
 def test_refused_tracker_reading_stops_safe(files, ci_config, captured, monkeypatch, status, fault):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import math
 from dataclasses import replace
 
@@ -118,10 +119,8 @@ def test_frame_round_trip(frame):
 
 @given(st.integers(0, 255), st.binary(max_size=300))
 def test_decode_message_raises_only_protocol_error(msg_id, payload):
-    try:
+    with contextlib.suppress(P.ProtocolError):
         P.decode_message(msg_id, payload)
-    except P.ProtocolError:
-        pass
 
 
 def reference_parse(stream: bytes, max_payload: int) -> list[P.Frame]:
@@ -152,7 +151,7 @@ def reference_parse(stream: bytes, max_payload: int) -> list[P.Frame]:
 def feed_in_pieces(stream: bytes, cuts: list[int], max_payload: int) -> list[P.Frame]:
     parser = P.FrameParser(max_payload)
     out, last = [], 0
-    for cut in sorted(set(c % (len(stream) + 1) for c in cuts)) + [len(stream)]:
+    for cut in [*sorted(set(c % (len(stream) + 1) for c in cuts)), len(stream)]:
         out += parser.feed(stream[last:cut])
         last = cut
     return out + parser.flush()
@@ -235,10 +234,8 @@ def test_frames_outside_the_session_never_change_the_pump(strays):
         if reply is not None:
             assert reply.session == session
             message = reply.message()
-            assert (
-                isinstance(message, P.Error)
-                and message.code in (P.ErrorCode.NO_SESSION, P.ErrorCode.BUSY)
-                or (frame.msg_id == P.MsgId.HELLO and isinstance(message, P.Error))
+            assert (isinstance(message, P.Error) and message.code in (P.ErrorCode.NO_SESSION, P.ErrorCode.BUSY)) or (
+                frame.msg_id == P.MsgId.HELLO and isinstance(message, P.Error)
             )
     after = pump.snapshot()
     assert pump.session == owner and after.armed and after.fault == P.FaultCode.NONE

@@ -157,7 +157,7 @@ def test_a_new_version_reruns_every_stage_and_status_names_it(tmp_path, scripted
     stamp = read_stamp(tmp_path / "res" / "sweep.h5")
     assert stamp["versions"] == {"softnav": cache_mod.__version__, "schema": str(cache_mod.SCHEMA_VERSION)}
     monkeypatch.setitem(cache_mod.VERSIONS, "softnav", "99.0.0")
-    code, lines = _cli("run", pipe, "--status")
+    _code, lines = _cli("run", pipe, "--status")
     rows = {ln.split()[0]: ln for ln in lines[:-1]}
     assert f"softnav version {cache_mod.__version__} -> 99.0.0" in rows["mesh"]
     assert all("would run" in rows[s] for s in ("mesh", "truth", "sweep"))

@@ -141,7 +141,7 @@ def _fake_probe(path, n_chambers=3, m=30, u_max=55.0):
 
     def col(spec, rows):
         dtype, trailing = spec
-        shape = (rows,) + tuple(n_chambers if d == "N" else d for d in trailing)
+        shape = (rows, *(n_chambers if d == "N" else d for d in trailing))
         if dtype == "str":
             return np.array(["design"] * rows, dtype=object)
         return rng.uniform(0, u_max, shape).astype(dtype)

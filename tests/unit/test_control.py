@@ -78,7 +78,7 @@ def test_controller_fits_a_synthetic_linear_table(sphere):
     axes = np.tile([0.0, 0.0, 1.0], (len(u), 1))
     table = SampleTable(u, np.zeros((len(u), 3)), axes, targets, np.ones(len(u), bool))
     ctrl = Controller(table, sphere, ControllerParams(u_max_kpa=U_MAX, fov_half_angle_deg=20.0, fov_max_deg=20.0))
-    res = ctrl.step(u0, np.zeros(3), [0.0, 0.0, 1.0], CENTER + [5.0, 0.0, RADIUS])
+    res = ctrl.step(u0, np.zeros(3), [0.0, 0.0, 1.0], CENTER + np.array([5.0, 0.0, RADIUS]))
     assert res.status == "ok" and res.n_neighbours == 40
     np.testing.assert_allclose(res.jacobian, A_TRUE, rtol=0, atol=1e-9)
 
@@ -237,7 +237,7 @@ def test_camera_frame_continuous_through_straight_pose():
     axis_step = np.linalg.norm(np.diff(axis, axis=0), axis=1)
     assert (rot_step <= 2.0 * axis_step + 1e-12).all()
     np.testing.assert_allclose(rot[400], np.eye(3), atol=1e-12)
-    landmark = CENTER + [30.0, 20.0, RADIUS - 10.0]
+    landmark = CENTER + np.array([30.0, 20.0, RADIUS - 10.0])
     image = np.array([c.project(landmark)[0][0] for c in cams])
     step = np.linalg.norm(np.diff(image, axis=0), axis=1)
     ratio = step[1:] / step[:-1]
@@ -263,7 +263,7 @@ def test_fov_widens_and_reports_when_impossible(pcc_table):
     assert not fail.ok and fail.alpha_deg == 12.0
     assert "need h_min=10000" in fail.reason and "12 deg" in fail.reason
     ctrl = Controller(pcc_table, Sphere(CENTER, RADIUS), ControllerParams(u_max_kpa=U_MAX, h_min=10_000))
-    res = ctrl.step(u, p, n, CENTER + [0, 0, RADIUS])
+    res = ctrl.step(u, p, n, CENTER + np.array([0, 0, RADIUS]))
     assert res.status == "fov_failed" and "h_min" in res.reason
     np.testing.assert_array_equal(res.u_command, u)
 
@@ -326,7 +326,7 @@ def test_analytic_from_interpolated_sensitivities_matches_the_fit(sphere, pcc_ta
         jd = finite_difference_jacobian(sphere, u)  # interpolation error O(grid step 1.8 kPa)
         assert np.linalg.norm(ja - jd) / np.linalg.norm(jd) < 0.01
     assert max(errors) < 0.03
-    dpos, daxis = interpolate_sensitivities(pcc_table, pcc_table.pressure_kpa[7])
+    dpos, _daxis = interpolate_sensitivities(pcc_table, pcc_table.pressure_kpa[7])
     np.testing.assert_array_equal(dpos, pcc_table.dpos_du[7])  # at a node: the stored value
 
 
@@ -379,7 +379,7 @@ def test_controller_params_from_config(ci_config):
     # ... and the parameter builder still refuses one that bypassed validation
     unchecked = ControllerCfg.model_construct(**dict(ci_config.controller.model_dump(), weighting="cubic"))
     bad = ci_config.model_copy(update={"controller": unchecked})
-    with pytest.raises(ConfigError, match="controller.weighting"):
+    with pytest.raises(ConfigError, match=r"controller\.weighting"):
         controller_params(bad)
 
 
@@ -428,7 +428,7 @@ def test_pose_filter_follows_modelled_motion_and_reduces_noise(pcc_table):
     us = np.linspace([0.0, 0.0, 0.0], [30.0, 10.0, 0.0], 200)  # 0.16 kPa per reading
     for u in us:
         est = flt.step(u, *pose(u))
-    p_true, n_true = pose(us[-1])
+    p_true, _n_true = pose(us[-1])
     step = np.linalg.norm(pose(us[-1])[0] - pose(us[-2])[0])
     lag_lowpass = step * (1 - gain) / gain  # what a plain low-pass would trail by
     assert np.linalg.norm(est.position_mm - p_true) < 0.05 * lag_lowpass

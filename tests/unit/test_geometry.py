@@ -65,16 +65,16 @@ def test_sphere_hits_lie_on_surface_in_front(sphere):
 
 
 def test_sphere_from_outside_and_misses(sphere):
-    outside = CENTER + [0.0, 0.0, 200.0]
+    outside = CENTER + np.array([0.0, 0.0, 200.0])
     pts, hit = sphere.first_hit([outside, outside, outside], [[0, 0, -1.0], [0, 0, 1.0], [1.0, 0, 0]])
-    np.testing.assert_allclose(pts[0], CENTER + [0, 0, RADIUS], atol=1e-9)  # near side first
+    np.testing.assert_allclose(pts[0], CENTER + np.array([0, 0, RADIUS]), atol=1e-9)  # near side first
     assert hit.tolist() == [True, False, False]
     assert np.isnan(pts[1:]).all()
     assert not sphere.contains(outside)[0]
 
 
 def test_sphere_origin_on_surface_takes_far_side(sphere):
-    top = CENTER + [0, 0, RADIUS]
+    top = CENTER + np.array([0, 0, RADIUS])
     pts, hit = sphere.first_hit(top, [0, 0, -1.0])
     assert hit[0]
     np.testing.assert_allclose(pts[0], CENTER - [0, 0, RADIUS], atol=1e-9)
@@ -84,7 +84,7 @@ def test_sphere_closest_point_and_normal(sphere):
     pts = np.array([[10.0, 20.0, 30.0], [0.0, 0.0, 400.0], CENTER])
     cp = sphere.closest_point(pts)
     assert np.abs(np.linalg.norm(cp - CENTER, axis=1) - RADIUS).max() < 1e-9
-    np.testing.assert_allclose(cp[1], CENTER + [0, 0, RADIUS])
+    np.testing.assert_allclose(cp[1], CENTER + np.array([0, 0, RADIUS]))
     np.testing.assert_allclose(sphere.normal_at(pts)[0], (pts[0] - CENTER) / np.linalg.norm(pts[0] - CENTER))
 
 
@@ -129,7 +129,7 @@ def test_mesh_hits_lie_on_their_triangles(ico):
 def test_mesh_first_hit_is_the_nearest_of_all_hits(ico):
     """From outside, a ray through the cavity crosses it twice: the near crossing is reported."""
     cavity, gap = ico
-    origin = CENTER + [0.0, 0.0, -400.0]
+    origin = CENTER + np.array([0.0, 0.0, -400.0])
     pts, hit = cavity.first_hit(origin, [0.01, 0.02, 1.0])
     assert hit[0]
     assert pts[0, 2] < CENTER[2]
@@ -336,7 +336,7 @@ def test_build_targets_and_table(sphere):
         table.pressure_kpa[0, 0] = 1.0  # read-only
     center, radius = table.target_bounds
     assert (np.linalg.norm(table.valid_targets - center, axis=1) <= radius + 1e-9).all()
-    coarse, coverage = table.coarse_targets
+    _coarse, _coverage = table.coarse_targets
     d_true = np.linalg.norm(table.valid_targets - [0.0, 0.0, 50.0], axis=1).min()
     assert table.target_distance_lower_bound(np.array([0.0, 0.0, 50.0])) <= d_true
 
@@ -374,7 +374,7 @@ def test_table_validation(sphere):
 
 def test_reachable_mask(sphere):
     table = small_table(sphere)
-    far = CENTER + [0.0, 0.0, -RADIUS]
+    far = CENTER + np.array([0.0, 0.0, -RADIUS])
     mask = reachable_mask(np.vstack([table.valid_targets[:3], far]), table, tol_mm=1.0)
     assert mask.tolist() == [True, True, True, False]
     assert reachable_mask(far, table.valid_targets, tol_mm=1e4).tolist() == [True]

@@ -177,7 +177,7 @@ def test_read_lookup_rejects_wrong_kind_and_damage(tmp_path, sweep_file, ci_conf
     LOOKUP.run(ci_config, {"sweep": path}, out, RunContext())
     with h5py.File(out, "a") as f:
         del f["lookup/hit"]
-    with pytest.raises(InputError, match="lookup.h5.*incomplete"):
+    with pytest.raises(InputError, match=r"lookup\.h5.*incomplete"):
         schema.read_lookup(out)
 
 

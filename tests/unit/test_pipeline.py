@@ -170,7 +170,7 @@ def test_tampered_output_reruns_and_failed_run_keeps_old_result_unstamped(tmp_pa
 
 def test_stage_subset_needs_existing_upstream(tmp_path):
     fake = FakeStages()
-    with pytest.raises(SoftnavError, match="needs .*sweep.h5"):
+    with pytest.raises(SoftnavError, match=r"needs .*sweep\.h5"):
         _run(_write_pipeline(tmp_path, stages=["lookup"]), fake)
     _run(_write_pipeline(tmp_path, stages=["sweep"]), fake)
     fake.calls.clear()
@@ -234,7 +234,7 @@ def test_study_on_spawned_processes(tmp_path):
     from softnav.pipeline import study as study_mod
 
     path = _write_study(tmp_path, {"controller.gain": [0.2, 0.4]})
-    rows, out = study_mod.run_study(path, workers=2, registry=f"{__name__}:SPAWN_REGISTRY", echo=lambda s: None)
+    rows, _out = study_mod.run_study(path, workers=2, registry=f"{__name__}:SPAWN_REGISTRY", echo=lambda s: None)
     assert [r["status"] for r in rows] == ["ok", "ok"]
     assert [r["error_mean_mm"] for r in rows] == pytest.approx([2.0, 4.0])
     for stage, n in (("sweep", 1), ("lookup", 1), ("truth", 1), ("track", 2)):
@@ -328,7 +328,7 @@ def test_shipped_pipelines_and_studies_load():
     from softnav.pipeline.model import load_pipeline
 
     for name in ("ci", "paper"):
-        p, cfg, res = load_pipeline(ROOT / "pipelines" / f"{name}.yaml")
+        _p, cfg, res = load_pipeline(ROOT / "pipelines" / f"{name}.yaml")
         assert cfg.is_file() and res == Path("results") / name
     for f in (ROOT / "configs" / "studies").glob("*.yaml"):
         study, base, _ = load_study(f)

@@ -502,7 +502,7 @@ def test_non_finite_sensor_trips():
 
 def _pressurise(pump, clock, u, seconds, seq0=10, dt=0.002):
     _request(pump, seq0, P.SetPressure(u))
-    for i in range(int(round(seconds / dt))):
+    for i in range(round(seconds / dt)):
         clock.t += dt
         pump.tick(dt)
         if i % 25 == 0:
@@ -779,7 +779,7 @@ def test_client_rejects_wrong_device_kind():
         return TrackerDevice(LinearPlant(), lambda: np.zeros(3), _tracker_params(), address=P.PUMP_ADDRESS)
 
     client = PumpClient(ScriptedLink(_device_responder(tracker_at_pump_address())))
-    with pytest.raises(Exception, match="TRACKER|expected PUMP"):
+    with pytest.raises(Exception, match=r"TRACKER|expected PUMP"):
         client.hello()
     tracker_client = TrackerClient(ScriptedLink(_device_responder(tracker_at_pump_address())), address=P.PUMP_ADDRESS)
     assert tracker_client.hello().kind == P.DeviceKind.TRACKER

@@ -76,7 +76,7 @@ def test_pressure_grid_and_boundary_faces():
     assert list(x) == [0, 10] and list(y) == [0, 10]
     assert g.tolist() == [[0.0, 1.0], [2.0, 3.0]]  # sample 4 pressurises chamber 3: left out
     # two hexes sharing one face: 12 - 2 boundary faces
-    idx = lambda i, j, k: i + 3 * j + 6 * k  # noqa: E731
+    idx = lambda i, j, k: i + 3 * j + 6 * k
     hexes = np.array(
         [
             [
@@ -109,7 +109,7 @@ def _synthetic_sweep(path, cfg, mesh, levels=5):
     p[:, 0], p[:, 1] = a.ravel(), b.ravel()
     samples = {}
     for name, (dtype, trailing) in SWEEP_FIELDS.items():
-        shape = (M,) + tuple(n if d == "N" else d for d in trailing)
+        shape = (M, *(n if d == "N" else d for d in trailing))
         samples[name] = np.zeros(shape, dtype=dtype)
     samples["pressure_kpa"] = p
     samples["bending_deg"] = np.hypot(p[:, 0], p[:, 1]) * 0.8
@@ -258,7 +258,7 @@ def test_report_cli(report_dir, tmp_path):
 
     from softnav.cli import app
 
-    d, st = report_dir
+    d, _st = report_dir
     cfg = Path(__file__).resolve().parents[2] / "configs" / "ci.yaml"
     res = CliRunner().invoke(
         app,

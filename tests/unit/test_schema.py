@@ -35,7 +35,7 @@ def _lookup(m: int = 5, n: int = 3) -> schema.LookupData:
     rng = np.random.default_rng(1)
     samples = {}
     for name, (dtype, trailing) in schema.LOOKUP_FIELDS.items():
-        shape = (m,) + tuple(n if d == "N" else d for d in trailing)
+        shape = (m, *(n if d == "N" else d for d in trailing))
         samples[name] = rng.uniform(0, 1, shape) > 0.5 if dtype == "bool" else rng.normal(size=shape)
     attrs = {
         "config_sha256": "c" * 64,
@@ -54,7 +54,7 @@ def _track(t: int = 4, n: int = 3) -> schema.TrackData:
     rng = np.random.default_rng(2)
     steps = {}
     for name, (dtype, trailing) in schema.TRACK_FIELDS.items():
-        shape = (t,) + tuple(n if d == "N" else d for d in trailing)
+        shape = (t, *(n if d == "N" else d for d in trailing))
         if dtype == "str":
             steps[name] = np.array([f"{name}-{k}" for k in range(t)], dtype=object)
         else:
@@ -223,9 +223,9 @@ def test_readers_refuse_foreign_and_missing_files(tmp_path):
         schema.read_track(foreign)
     text = tmp_path / "text.h5"
     text.write_text("not hdf5")
-    with pytest.raises(InputError, match="text.h5: not a readable HDF5 file"):
+    with pytest.raises(InputError, match=r"text\.h5: not a readable HDF5 file"):
         schema.read_sweep(text)
-    with pytest.raises(InputError, match="nope.h5: no such file"):
+    with pytest.raises(InputError, match=r"nope\.h5: no such file"):
         schema.read_mesh(tmp_path / "nope.h5")
 
 

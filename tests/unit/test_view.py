@@ -129,7 +129,7 @@ def test_sweep_body_of_a_sweep_without_symmetry_copies_and_in_the_tracker_frame(
         B[:, (z + 1) % 3], B[:, (z + 2) % 3] = a.ravel(), b.ravel()
         blocks.append(B)
     layer = np.column_stack([a.ravel(), b.ravel(), np.zeros(a.size)]) + 10.0  # a common-mode layer
-    P = np.concatenate(blocks + [layer])
+    P = np.concatenate([*blocks, layer])
     samples = {"pressure_kpa": P, "rotation_steps": np.zeros(len(P), int)}
     disp = np.einsum("mc,cnk->mnk", P, g)
     disp[-len(layer) :] = 1e3  # a layer row drawn from would show at once

@@ -20,7 +20,7 @@ def block_mesh(nx, ny, nz, lx, ly, lz, distort=0.0, seed=0):
                 cells.append(c + [idx[a, b, k + 1] for a, b in ((i, j), (i + 1, j), (i + 1, j + 1), (i, j + 1))])
     if distort:
         rng = np.random.default_rng(seed)
-        inner = np.all((P > 1e-9) & (P < np.array([lx, ly, lz]) - 1e-9), axis=1)
+        inner = np.all((P > 1e-9) & (np.array([lx, ly, lz]) - 1e-9 > P), axis=1)
         h = np.array([lx / nx, ly / ny, lz / nz])
         P[inner] += distort * h * rng.uniform(-1, 1, size=(inner.sum(), 3))
     return P, np.array(cells, np.int64)

@@ -70,7 +70,7 @@ def _compiled(X, u, law, bulk, p_geo=None):
 def test_kernel_is_gradient_and_hessian_of_its_energy(name):
     law = solid.law_from_config(_material(name))
     X, u = _hex_state()
-    r, K, E, _ = _compiled(X, u, law, BULK)
+    r, K, _E, _ = _compiled(X, u, law, BULK)
     rng = np.random.default_rng(1)
     d = rng.normal(size=u.shape) * 1e-6
     rp, _, Ep, _ = _compiled(X, u + d, law, BULK)
@@ -95,7 +95,7 @@ def test_law_functions_reduce_to_neo_hooke_and_rest_state_is_stress_free():
     Neo-Hooke branch of the compiled loop is the original one, bit for bit); at rest and in
     a rigid rotation every law is stress free."""
     X, u = _hex_state(seed=2)
-    r0, K0, E0, _ = _compiled(X, u, 0.038, BULK)  # a float: the Neo-Hooke shear modulus
+    r0, K0, _E0, _ = _compiled(X, u, 0.038, BULK)  # a float: the Neo-Hooke shear modulus
     for law in (solid.neo_hooke_law(0.038), solid.make_law("mooney_rivlin", 0.019, 0.0), solid.make_law("yeoh", 0.019)):
         r, K, E, _ = _compiled(X, u, law, BULK)
         assert np.abs(r - r0).max() < 1e-13 * np.abs(r0).max()
@@ -128,7 +128,7 @@ def test_kernel_equals_felupe_law_of_the_same_name(name):
     body = fem.SolidBodyNearlyIncompressible(felupe_law(m), field, bulk=m.bulk_modulus_mpa)
     r_ref = np.asarray(body.assemble.vector(field).toarray()).ravel()
     K_ref = body.assemble.matrix().toarray()
-    r, K, _, v = _compiled(X, u, solid.law_from_config(m), m.bulk_modulus_mpa)
+    r, K, _, _v = _compiled(X, u, solid.law_from_config(m), m.bulk_modulus_mpa)
     assert np.abs(r - r_ref).max() < 1e-10 * np.abs(r_ref).max()
     assert np.abs(K - K_ref).max() < 1e-10 * np.abs(K_ref).max()
 

@@ -121,7 +121,7 @@ def test_robot_tangent_is_symmetric_and_consistent(mesh, ci_config):
     assert m.symmetric  # chamber walls end on the clamped base
     m.set_displacement(_state(mesh, scale=0.01))
     pm = np.array([0.03, 0.01, 0.0])
-    r0, K, _ = m.residual(pm, 1.0)
+    _r0, K, _ = m.residual(pm, 1.0)
     A = K[m.active][:, m.active]
     assert abs(A - A.T).max() < 1e-10 * abs(A).max()
     rng = np.random.default_rng(4)
