@@ -102,10 +102,12 @@ def spaced(data: bytes) -> str:
 
 
 def vectors_text() -> str:
+    """The vector file: one ``name hex-frame`` line per test vector."""
     return "".join(f"{name} {P.encode_frame(frame).hex()}\n" for name, _, frame in vectors())
 
 
 def doc_block() -> str:
+    """The markdown table of the vectors, between the BEGIN and END markers of the protocol doc."""
     rows = [BEGIN, "", "| name | frame | bytes: header / payload / CRC |", "|---|---|---|"]
     for name, description, frame in vectors():
         rows.append(f"| `{name}` | {description} | `{spaced(P.encode_frame(frame))}` |")
@@ -121,6 +123,7 @@ def _doc_with_block(text: str) -> str:
 
 
 def main(argv: list[str]) -> int:
+    """Rewrite the vector file and the doc's table; with ``--check``, exit 1 if either is out of date."""
     doc = DOC.read_text()
     want_doc, want_vec = _doc_with_block(doc), vectors_text()
     if "--check" in argv:

@@ -235,6 +235,8 @@ class Wrapping(_Model):
 
 
 class Robot(_Model):
+    """The robot: geometry, mesh divisions, material, wrapping and pressure limit (kPa)."""
+
     geometry: Geometry
     divisions: Divisions = Divisions()
     material: Material
@@ -928,6 +930,8 @@ class Rom(_Model):
 
 
 class Config(_Model):
+    """A whole softnav config file: the robot and every stage's section."""
+
     name: StrictStr
     robot: Robot
     solver: Solver = Solver()

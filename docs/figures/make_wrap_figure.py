@@ -38,6 +38,7 @@ def hex_edges(hexes: np.ndarray) -> np.ndarray:
 
 
 def main(config: Path, output: Path) -> None:
+    """Draw the wrap figure of the robot in ``config`` to ``output`` (PNG)."""
     cfg = load_config(config)
     robot = cfg.robot
     mesh = build_mesh(robot)

@@ -218,6 +218,7 @@ class Calibration:
     band: tuple[BandFit, dict] | None = None
 
     def corr(self) -> np.ndarray:
+        """(q, q) correlation matrix of the reported parameters (from ``cov_q``)."""
         s = np.sqrt(np.clip(np.diag(self.cov_q), 1e-300, None))
         return self.cov_q / np.outer(s, s)
 

@@ -144,6 +144,7 @@ class Layout:
 
     @classmethod
     def from_config(cls, cfg: Config) -> "Layout":  # noqa: PLR0912 - one branch per calibrate switch
+        """The layout of ``cfg``: the start vector P0 from the config and one block per free parameter."""
         m, c, n = cfg.robot.material, cfg.calibrate, cfg.robot.geometry.n_chambers
         if m.law == "neo_hooke":
             consts = [0.5 * float(m.shear_modulus_mpa or 0.0), 0.0, 0.0, 0.0]
@@ -200,14 +201,17 @@ class Layout:
     # ------------------------------------------------------------------ the map
     @property
     def x_names(self) -> list[str]:
+        """Names of the free parameters, in the order of x."""
         return [b[0] for b in self.blocks]
 
     @property
     def size(self) -> int:
+        """Number of free parameters (the length of x)."""
         return len(self.blocks)
 
     @property
     def n_fem(self) -> int:
+        """Length of the FEM part of P (material, gains, offsets, geometry)."""
         return fem_size(self.n)
 
     @property

@@ -90,6 +90,7 @@ class AsyncFemSensitivities:
         self._t0 = time.perf_counter()
 
     def __call__(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """Post ``u`` (N,) kPa to the FEM process; the newest finished sensitivities, or None."""
         self._collect()
         if not self._busy:  # one request in flight: the process always solves the newest state
             self._conn.send(np.asarray(u, float).tolist())
@@ -126,6 +127,7 @@ class AsyncFemSensitivities:
         }
 
     def close(self) -> None:
+        """Stop the FEM process."""
         proc, self._proc = self._proc, None
         if proc is not None:
             stop_solver_process(proc, self._conn)

@@ -201,6 +201,7 @@ class OsqpWorkspace:
     _problems: dict = field(default_factory=dict)
 
     def solve(self, key: tuple, P, q, A, l, u, settings: dict) -> tuple[np.ndarray | None, str]:
+        """Solve the QP of form ``key``, set up on first use and updated in place after."""
         problem = self._problems.get(key)
         if problem is None:
             self._problems[key] = _OsqpProblem(P, q, A, l, u, settings)

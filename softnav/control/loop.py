@@ -100,6 +100,7 @@ class PoseChecks:
 
     @classmethod
     def from_config(cls, cfg: Config) -> "PoseChecks":
+        """The checks of the ``track`` section (period, staleness, speed and rate limits)."""
         tr = cfg.track
         return cls(
             1.0 / tr.rate_hz,
@@ -156,6 +157,7 @@ class TrackLog:
     host_events: list = field(default_factory=list)
 
     def add(self, **row) -> None:
+        """Append one row of every TRACK_FIELDS column."""
         for name in schema.TRACK_FIELDS:
             self.rows[name].append(row[name])
 
@@ -178,9 +180,11 @@ class TrackLog:
         )
 
     def event(self, t: float, kind: str, detail: str = "") -> None:
+        """Record a host event at ``t`` (s since the start)."""
         self.host_events.append((t, "host", kind, detail))
 
     def steps(self) -> dict:
+        """The rows as TRACK_FIELDS arrays, (steps, ...) each."""
         out = {}
         for name, (dtype, trailing) in schema.TRACK_FIELDS.items():
             shape = (len(self.rows[name]), *(self.n if d == "N" else int(d) for d in trailing))
@@ -189,6 +193,8 @@ class TrackLog:
 
 
 def device_events(log_: TrackLog, robot, t0: float) -> dict:
+    """The event table of a run: the host's events and the devices' (simulated robot), times in s
+    since ``t0``, sorted by time."""
     rows = list(log_.host_events)
     if robot is not None:
         for name, device in (("pump", robot.pump), ("tracker", robot.tracker)):
@@ -274,6 +280,7 @@ class ClosedLoop:
         self._first: tuple | None = None  # the reading plan() made, used by step 0
 
     def start(self) -> None:
+        """Greet both devices, clear a latched fault if asked, arm the pump and start the clock."""
         self.pump.hello()
         if self.reset_fault is not None:
             self.pump.reset_fault(self.reset_fault)
@@ -349,6 +356,7 @@ class ClosedLoop:
         return self.registration.reading(pose)
 
     def step(self, k: int) -> None:
+        """Control step ``k``: read the pose, run the controller towards the next target, send and log."""
         t = self._schedule(k)
         if self._first is not None and k == 0:
             (pose, state), self._first = self._first, None
@@ -415,6 +423,7 @@ class ClosedLoop:
         return self._pointing(*self.robot.tracker.true_pose())
 
     def vent(self) -> None:
+        """Vent the pump at the end of a run (a failed vent is logged; the device watchdog vents)."""
         from softnav.plant.clients import DeviceError
 
         try:
@@ -507,6 +516,9 @@ def tracking_mask(status) -> np.ndarray:
 
 
 def summarise(data, status: str, message: str, output: Path, seconds: float) -> dict:
+    """The run's summary: status, message, step counts, RMS and maximum of the measured and the
+    true pointing error (mm) over the tracking steps, overruns, the output path and wall time (s)."""
+
     def stats(err):
         err = err[np.isfinite(err)]
         if not err.size:

@@ -55,6 +55,7 @@ class OnlineRomSensitivities:
             raise ValueError(f"the reduced model does not converge at rest (0 kPa): {rest.message}")
 
     def __call__(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """Sensitivities at ``u`` (N,) kPa from a reduced solve, or None if it does not converge."""
         u = np.asarray(u, float)
         if u.shape != (self.rom.n_chambers,):
             raise ValueError(f"u must have shape ({self.rom.n_chambers},), got {u.shape}")
@@ -170,6 +171,8 @@ class BudgetedRomSensitivities:
         self._lost_at: int | None = None  # the step at which the solver process was found gone
 
     def __call__(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """Post ``u`` (N,) kPa and wait up to ``budget_s`` for its solve; the newest finished
+        sensitivities, or None before the first one or once the process is gone."""
         u = np.asarray(u, float)
         t0 = time.perf_counter()
         deadline = t0 + self.budget_s
@@ -247,6 +250,7 @@ class BudgetedRomSensitivities:
         }
 
     def close(self) -> None:
+        """Stop the solver process."""
         from softnav.sweep.executors import stop_solver_process
 
         proc, self._proc = getattr(self, "_proc", None), None

@@ -66,6 +66,7 @@ class ModelPose:
         )
 
     def __call__(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(tip position mm, unit tip axis) of the model at ``u`` (N,) kPa."""
         return self.map.tip_pose(np.asarray(u, dtype=float))
 
 

@@ -63,6 +63,7 @@ class PoseFilter:
         self._u: np.ndarray | None = None
 
     def reset(self) -> None:
+        """Forget the estimate: the next reading starts it afresh."""
         self._p = self._n = self._u = None
 
     def predict(self, u_measured: np.ndarray) -> None:

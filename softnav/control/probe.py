@@ -105,10 +105,12 @@ class ProbeLog:
     stream: dict = field(default_factory=lambda: {k: [] for k in schema.PROBE_STREAM_FIELDS})
 
     def reading(self, t: float, point: int, command, pressure, position, axis) -> None:
+        """Append one tracker reading to /stream."""
         for key, value in zip(schema.PROBE_STREAM_FIELDS, (t, point, command, pressure, position, axis), strict=True):
             self.stream[key].append(value)
 
     def point(self, **row) -> None:
+        """Append one held point's row to /probe."""
         for key in schema.PROBE_FIELDS:
             self.points[key].append(row[key])
 
@@ -121,6 +123,7 @@ class ProbeLog:
         return out
 
     def arrays(self) -> tuple[dict, dict]:
+        """(/probe columns, /stream columns) as arrays."""
         return self._arrays(self.points, schema.PROBE_FIELDS, self.n), self._arrays(
             self.stream, schema.PROBE_STREAM_FIELDS, self.n
         )
@@ -184,6 +187,7 @@ class ProbeRun:
         self.t0 = self._last_sent = clock()
 
     def start(self) -> None:
+        """Greet both devices, arm the pump and start the clock."""
         self.pump.hello()
         self.tracker.hello()
         self.pump.arm()
@@ -292,6 +296,7 @@ class ProbeRun:
         )
 
     def vent(self) -> None:
+        """Vent the pump at the end of the run (a failed vent is logged; the device watchdog vents)."""
         from softnav.plant.clients import DeviceError
 
         try:

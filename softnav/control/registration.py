@@ -47,12 +47,14 @@ class Registration:
 
     @classmethod
     def from_config(cls, cfg) -> "Registration":
+        """The registration of the ``calibrate`` section (rotation in deg, translation and coil offset in mm)."""
         c = cfg.calibrate
         w = np.radians(np.asarray(c.registration_rotation_deg, float))
         return cls(rotation(w), np.asarray(c.registration_translation_mm, float), float(c.coil_offset_mm))
 
     @property
     def is_identity(self) -> bool:
+        """True when readings need no change at all (no rotation, translation or coil offset)."""
         return bool(np.array_equal(self.R, np.eye(3)) and not np.any(self.t) and self.coil_mm == 0.0)
 
     def to_robot(self, x_tracker: np.ndarray, a_tracker: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -63,6 +65,7 @@ class Registration:
 
     @property
     def is_rigid_identity(self) -> bool:
+        """True when the frames coincide (a coil offset may remain)."""
         return bool(np.array_equal(self.R, np.eye(3)) and not np.any(self.t))
 
     def reading(self, pose):

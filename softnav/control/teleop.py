@@ -115,6 +115,7 @@ class ScriptedInput:
         self.duration_s = float(self.rows[-1, 0])
 
     def poll(self, t: float) -> Deflection:
+        """The deflection of the script row in force at ``t`` (s); absent before the first row."""
         i = int(np.searchsorted(self.rows[:, 0], t + 1e-12, side="right")) - 1
         if i < 0:
             return Deflection(present=False)
@@ -124,6 +125,7 @@ class ScriptedInput:
         return Deflection(float(dx), float(dy))
 
     def close(self) -> None:
+        """Nothing to release."""
         pass
 
 
@@ -162,9 +164,11 @@ class TeleopLoop:
 
     @property
     def u(self) -> np.ndarray:
+        """The last commanded pressures (N,) kPa."""
         return self.loop.u
 
     def start(self) -> None:
+        """Start the closed loop and log the input source and speed."""
         self.loop.start()
         self.log.event(0.0, "teleop", f"input {self.source.name}, {self.speed:g} mm/s at full deflection")
 
@@ -245,6 +249,7 @@ class TeleopLoop:
         return True
 
     def vent(self) -> None:
+        """Vent the pump (as :meth:`ClosedLoop.vent`)."""
         self.loop.vent()
 
 

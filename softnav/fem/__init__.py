@@ -1,1 +1,1 @@
-
+"""Finite elements of the robot: materials, model assembly, Newton solve, tip pose and sensitivities."""

@@ -81,9 +81,11 @@ class FelupeModel(LoadedModel):
         return self.field[0].values
 
     def checkpoint(self):
+        """A copy of the state, for :meth:`restore`."""
         return self.u.copy(), self.solid.checkpoint()
 
     def restore(self, ck):
+        """Return to a state from :meth:`checkpoint`."""
         self.u[:] = ck[0]
         self.solid.restore(ck[1])
 
@@ -133,6 +135,7 @@ class FelupeModel(LoadedModel):
         return out
 
     def residual(self, p_mpa: np.ndarray, gscale: float, tangent: bool = True):
+        """(r, K) as :meth:`residual_tangent` (felupe always assembles the tangent)."""
         return self.residual_tangent(p_mpa, gscale)
 
     def residual_tangent(self, p_mpa: np.ndarray, gscale: float):

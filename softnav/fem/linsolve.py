@@ -22,6 +22,7 @@ log = logging.getLogger(__name__)
 
 
 def default_backend() -> str:
+    """The linear solver backend: pardiso where pypardiso imports, else superlu."""
     try:
         import pypardiso  # noqa: F401
 
@@ -55,6 +56,7 @@ class DirectSolver:
                 self._s.set_iparm(13, 1)  # weighted matching (default for mtype 11)
 
     def factorize(self, A: sp.csr_matrix) -> None:
+        """Factorise A (reusing the symbolic analysis while its pattern stays the same)."""
         if self.backend != "pardiso":
             from scipy.sparse.linalg import splu
 
@@ -94,12 +96,14 @@ class DirectSolver:
         s._call_pardiso(M, b)
 
     def solve(self, b: np.ndarray) -> np.ndarray:
+        """x with A x = b, for the last factorised A."""
         if self.backend != "pardiso":
             return self._lu.solve(b)
         self._s.set_phase(33)
         return self._s._call_pardiso(self._A, np.asfortranarray(b, dtype=float))
 
     def free(self) -> None:
+        """Release the factorisation's memory."""
         if self.backend == "pardiso" and self._pattern is not None:
             self._s.set_phase(-1)
             self._s._call_pardiso(self._A if self._A is not None else sp.eye(1, format="csr"), np.zeros((1, 1)))

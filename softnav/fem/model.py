@@ -152,11 +152,13 @@ class Model(LoadedModel):
 
     # ------------------------------------------------------------------ state
     def checkpoint(self):
+        """A copy of the state (u, cell pressures and the EAS parameters), for :meth:`restore`."""
         if self._eas is not None:
             return self.u.copy(), self.p_geo.copy(), self._eas.alpha.copy()
         return self.u.copy(), self.p_geo.copy()
 
     def restore(self, ck):
+        """Return to a state from :meth:`checkpoint`."""
         self.u[:] = ck[0]
         self.p_geo[:] = ck[1]
         if self._eas is not None:

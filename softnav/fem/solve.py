@@ -40,6 +40,9 @@ class TipPose:
 
 @dataclass
 class SolveResult:
+    """One Newton solve at ``pressure_kpa`` (N,): convergence, iteration counts, the final
+    residual norm, wall time (s), and, when asked for, the tip pose and its sensitivities."""
+
     pressure_kpa: np.ndarray
     converged: bool
     newton_iterations: int

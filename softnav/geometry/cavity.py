@@ -69,19 +69,26 @@ class RayHits:
 class Cavity(Protocol):
     """Interface shared by every intracavity surface."""
 
-    def intersect(self, origins: np.ndarray, directions: np.ndarray) -> RayHits: ...
+    def intersect(self, origins: np.ndarray, directions: np.ndarray) -> RayHits:
+        """First intersections of rays, origins and directions (n, 3); see :class:`RayHits`."""
 
-    def first_hit(self, origins: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]: ...
+    def first_hit(self, origins: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """First intersection of each ray with S (paper eq. 3): (points (n, 3), hit (n,) bool)."""
 
-    def contains(self, points: np.ndarray) -> np.ndarray: ...
+    def contains(self, points: np.ndarray) -> np.ndarray:
+        """(n,) bool: the points (n, 3) inside the closed surface."""
 
-    def closest_point(self, points: np.ndarray) -> np.ndarray: ...
+    def closest_point(self, points: np.ndarray) -> np.ndarray:
+        """(n, 3) closest surface point of each point (n, 3)."""
 
-    def normal_at(self, points: np.ndarray) -> np.ndarray: ...
+    def normal_at(self, points: np.ndarray) -> np.ndarray:
+        """(n, 3) outward unit normal at the closest surface point."""
 
-    def describe(self) -> dict: ...
+    def describe(self) -> dict:
+        """JSON-able description of the surface (what cavity hashes and files record)."""
 
-    def sha256(self) -> str: ...
+    def sha256(self) -> str:
+        """SHA-256 of the canonical JSON of :meth:`describe`."""
 
 
 # ----------------------------------------------------------------------------------------------

@@ -255,6 +255,7 @@ class SweepData:
 
     @property
     def n_samples(self) -> int:
+        """Number of samples (rows)."""
         return int(self.samples["pressure_kpa"].shape[0])
 
 
@@ -359,6 +360,7 @@ class LookupData:
 
     @property
     def n_samples(self) -> int:
+        """Number of samples (rows)."""
         return int(self.samples["pressure_kpa"].shape[0])
 
     @property
@@ -467,6 +469,7 @@ class TrackData:
 
     @property
     def n_steps(self) -> int:
+        """Number of logged steps."""
         return int(np.shape(self.steps["time_s"])[0])
 
     @classmethod
@@ -556,6 +559,7 @@ class TeleopData:
 
     @property
     def n_steps(self) -> int:
+        """Number of logged steps."""
         return self.track.n_steps
 
 
@@ -657,6 +661,7 @@ class ProbeData:
 
     @property
     def n_points(self) -> int:
+        """Number of held probe points."""
         return int(np.shape(self.points["time_s"])[0])
 
 

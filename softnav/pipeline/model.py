@@ -57,6 +57,8 @@ class _File(BaseModel):
 
 
 class PipelineFile(_File):
+    """A pipeline file: the config it runs, the stages in order, the results folder and workers."""
+
     name: StrictStr
     config: StrictStr
     stages: Annotated[tuple[StageName, ...], Field(min_length=1)] = STAGE_ORDER
@@ -65,6 +67,9 @@ class PipelineFile(_File):
 
 
 class StudyFile(_File):
+    """A study file: a base pipeline, the config keys to vary (a grid or a list of variants),
+    the keys held fixed, the stages to run per variant and the shared cache."""
+
     name: StrictStr
     base: StrictStr
     vary: Annotated[dict[str, Annotated[list[Any], Field(min_length=1)]], Field(min_length=1)]

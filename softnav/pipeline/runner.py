@@ -52,6 +52,7 @@ class RunOptions:
     config_path: Path | None = None  # the pipeline's config file (None: a study's variant)
 
     def context(self, base_dir: Path | None = None) -> RunContext:
+        """The stages' run context for these options (resume unless forced)."""
         return RunContext(
             workers=self.workers,
             scheduler=self.scheduler,

@@ -211,6 +211,7 @@ def study_table(payloads: list[dict], results: list[dict]) -> list[dict]:
 
 
 def table_csv(rows: list[dict]) -> str:
+    """The study's rows as CSV text, one column per key of the first row."""
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=list(rows[0]), lineterminator="\n")
     w.writeheader()
@@ -219,6 +220,7 @@ def table_csv(rows: list[dict]) -> str:
 
 
 def table_markdown(rows: list[dict], title: str) -> str:
+    """The study's rows as a markdown table under the heading ``Study <title>`` (floats to 3 decimals)."""
     cols = list(rows[0])
     fmt = lambda v: "" if v is None else (f"{v:.3f}" if isinstance(v, float) else str(v))
     lines = [f"# Study {title}", "", "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]

@@ -221,6 +221,7 @@ class RigPlant:
             raise ValueError("RigPlant: the chamber + line volume is not strictly increasing with pressure")
 
     def tip_pose(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Tip pose at ``p`` (N,) kPa in the rig's frame: the body's pose moved by the mounting."""
         x, a = self.body.tip_pose(p)
         return self._R @ x + self._t, self._R @ a
 
@@ -231,10 +232,12 @@ class RigPlant:
             ahead(p)
 
     def volume_from_pressure(self, p: np.ndarray) -> np.ndarray:
+        """Chamber volumes (N,) mm3 at ``p`` (N,) kPa: the body's plus the supply lines'."""
         p = check_vector(p, self.n_chambers, "p")
         return np.asarray(self.body.volume_from_pressure(p), dtype=float) + line_volume(p, self.dev)
 
     def pressure_from_volume(self, v: np.ndarray) -> np.ndarray:
+        """Pressures (N,) kPa at volumes ``v`` (N,) mm3, inverting :meth:`volume_from_pressure`."""
         v = check_vector(v, self.n_chambers, "v")
         return np.array([interp_extrap(x, vk, self._p) for x, vk in zip(v, self._v)])
 
@@ -249,6 +252,7 @@ class SensorFrame:
     coil_offset_mm: float
 
     def __call__(self, position: np.ndarray, axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The coil's (position mm, axis) in the tracker frame from the tip's in the robot frame."""
         coil = np.asarray(position, float) + self.coil_offset_mm * np.asarray(axis, float)
         return self.rotation @ coil + self.translation_mm, self.rotation @ np.asarray(axis, float)
 

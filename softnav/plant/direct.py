@@ -31,9 +31,11 @@ class FakeClock:
         self.devices: list[Device] = []
 
     def __call__(self) -> float:
+        """The current time (s)."""
         return self.t
 
     def sleep(self, seconds: float) -> None:
+        """Advance the clock by ``seconds``, ticking the devices on the way."""
         end = self.t + max(0.0, float(seconds))
         while self.t < end:
             dt = min(self.tick_s, end - self.t)
@@ -55,14 +57,17 @@ class DirectLink:
 
     @property
     def in_waiting(self) -> int:
+        """Bytes of replies not yet read."""
         return len(self._out)
 
     def read(self, size: int = 1) -> bytes:
+        """Up to ``size`` bytes of the devices' replies."""
         data = bytes(self._out[:size])
         del self._out[:size]
         return data
 
     def write(self, data: bytes) -> int:
+        """Hand the frames in ``data`` to their devices and queue the replies."""
         for frame in self._parser.feed(bytes(data)) + self._parser.flush():
             device = self.devices.get(frame.addr)
             reply = device.handle(frame) if device is not None else None
@@ -71,9 +76,11 @@ class DirectLink:
         return len(data)
 
     def reset_input_buffer(self) -> None:
+        """Drop the unread replies."""
         self._out.clear()
 
     def close(self) -> None:
+        """Drop the unread replies."""
         self._out.clear()
 
     def __enter__(self) -> "DirectLink":

@@ -104,12 +104,15 @@ class LinearPlant:
                 raise ValueError(f"{name} must be finite and > 0, got {value}")
 
     def volume_from_pressure(self, p: np.ndarray) -> np.ndarray:
+        """Chamber volume changes (N,) mm3 at ``p`` (N,) kPa."""
         return self.compliance_mm3_per_kpa * check_vector(p, self.n_chambers, "p")
 
     def pressure_from_volume(self, v: np.ndarray) -> np.ndarray:
+        """Pressures (N,) kPa at volume changes ``v`` (N,) mm3."""
         return check_vector(v, self.n_chambers, "v") / self.compliance_mm3_per_kpa
 
     def tip_pose(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(tip position mm, unit tip axis) of the constant-curvature arc at ``p`` (N,) kPa."""
         p = check_vector(p, self.n_chambers, "p")
         angles = 2.0 * np.pi * np.arange(self.n_chambers) / self.n_chambers
         push = -np.array([p @ np.cos(angles), p @ np.sin(angles)])  # away from inflated side

@@ -103,6 +103,7 @@ def stop_solver_process(proc, conn) -> None:
 
 
 def cpu_count() -> int:
+    """The cores this process may run on (its CPU affinity where the OS has one)."""
     try:
         return len(os.sched_getaffinity(0))
     except AttributeError:  # pragma: no cover
@@ -110,6 +111,8 @@ def cpu_count() -> int:
 
 
 class SerialExecutor:
+    """Runs each task at submission, in this process (``--workers 0``)."""
+
     name = "serial"
     workers = 1
 
@@ -117,19 +120,24 @@ class SerialExecutor:
         self._done = []
 
     def submit(self, task):
+        """Solve ``task`` now; a handle for :meth:`wait_any`."""
         handle = object()
         self._done.append((handle, solve_chain(task)))
         return handle
 
     def wait_any(self, timeout=None):
+        """Every (handle, result) solved since the last call."""
         done, self._done = self._done, []
         return done
 
     def close(self, cancel: bool = False):
+        """Drop the uncollected results."""
         self._done = []
 
 
 class ProcessExecutor:
+    """Runs tasks on ``workers`` spawned local processes, each with its share of the threads."""
+
     name = "process"
 
     def __init__(self, workers: int, threads: int | None = None):
@@ -142,15 +150,18 @@ class ProcessExecutor:
         self.pending: set = set()
 
     def submit(self, task):
+        """Queue ``task`` on the pool; its future."""
         fut = self.pool.submit(solve_chain, task)
         self.pending.add(fut)
         return fut
 
     def wait_any(self, timeout=None):
+        """(future, result) of the tasks finished within ``timeout`` s (at least one unless it expires)."""
         done, self.pending = cf.wait(self.pending, timeout=timeout, return_when=cf.FIRST_COMPLETED)
         return [(f, f.result()) for f in done]
 
     def close(self, cancel: bool = False):
+        """Shut the pool down (``cancel``: drop the queued tasks)."""
         self.pool.shutdown(wait=not cancel, cancel_futures=cancel)
 
 
@@ -180,11 +191,13 @@ class DaskExecutor:
         self.pending: set = set()
 
     def submit(self, task):
+        """Submit ``task`` to the cluster; its future."""
         fut = self.client.submit(solve_chain, task, pure=False)
         self.pending.add(fut)
         return fut
 
     def wait_any(self, timeout=None):
+        """(future, result) of the tasks finished within ``timeout`` s; none if it expires."""
         from distributed import wait
 
         try:
@@ -195,6 +208,7 @@ class DaskExecutor:
         return [(f, f.result()) for f in res.done]
 
     def close(self, cancel: bool = False):
+        """Cancel the pending tasks if asked; close the client if this executor made it."""
         if cancel and self.pending:
             self.client.cancel(list(self.pending))
         if self._own:
@@ -202,6 +216,8 @@ class DaskExecutor:
 
 
 def make_executor(workers: int | None = None, scheduler: str | None = None, client=None):
+    """The executor for the run: Dask with a ``client`` or ``scheduler``, else serial for
+    ``workers`` = 0 and local processes otherwise (default: one per core)."""
     if client is not None or scheduler:
         return DaskExecutor(scheduler, client=client)
     n = workers if workers is not None else cpu_count()

@@ -70,6 +70,7 @@ def alternate(i: int, j: int) -> tuple[int, int] | None:
 
 
 def rotation_z(angle_rad: float) -> np.ndarray:
+    """(3, 3) rotation by ``angle_rad`` about the z axis."""
     c, s = math.cos(angle_rad), math.sin(angle_rad)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 

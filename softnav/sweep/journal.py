@@ -28,6 +28,9 @@ STATE_KEYS = ("u", "dU", "pressure_kpa")  # the model's state is its displacemen
 
 
 class Journal:
+    """The per-point results of a sweep as one ``.npz`` each, next to the output (``<output>.parts``)
+    or in ``directory``: what a resumed sweep reuses."""
+
     def __init__(self, output: Path | None = None, directory: str | Path | None = None):
         if directory is not None:
             self.dir = Path(directory)
@@ -37,9 +40,11 @@ class Journal:
             raise TypeError("Journal needs output or directory")
 
     def path(self, index: int) -> Path:
+        """The entry file of point ``index``."""
         return self.dir / f"p{index:05d}.npz"
 
     def write(self, result: dict) -> None:
+        """Write one point's result atomically (temporary file, fsync, rename)."""
         arrays: dict[str, np.ndarray | np.generic] = {"converged": np.bool_(result["converged"])}
         for k in ("newton_iterations", "residual", "solve_seconds", "pressure_kpa"):
             arrays[k] = np.asarray(result[k])
@@ -60,6 +65,7 @@ class Journal:
         os.replace(tmp, final)
 
     def read(self, index: int) -> dict:
+        """The stored result of point ``index``; a damaged entry raises InputError."""
         try:
             with np.load(self.path(index)) as z:
                 d = {k: z[k] for k in z.files}
@@ -69,12 +75,14 @@ class Journal:
         return d
 
     def state(self, index: int) -> dict | None:
+        """The model state of point ``index`` (a continuation's start), None if it did not converge."""
         d = self.read(index)
         if not d["converged"]:
             return None
         return {k: d["state." + k] for k in STATE_KEYS}
 
     def done(self) -> set[int]:
+        """Indices of the points with an entry."""
         if not self.dir.exists():
             return set()
         return {int(p.stem[1:]) for p in self.dir.glob("p*.npz")}

@@ -244,6 +244,7 @@ class Renderer:
 
     @property
     def n_frames(self) -> int:
+        """Number of frames of the video."""
         return int(self.frames.size)
 
     def frame_for_time(self, time_s: float) -> int:
