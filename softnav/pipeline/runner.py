@@ -190,8 +190,12 @@ def run_stages(
     Without ``cache_root`` each output is written in ``results``; with it, in
     ``cache_root/<stage>/<key>/`` (shared, locked) with a link from ``results``.
     """
+    from softnav.io.files import check_output
+
     registry = default_registry() if registry is None else registry
-    results = Path(results)
+    results = check_output(results, folder=True, option="results")
+    if cache_root is not None:
+        check_output(cache_root, folder=True, option="cache")
     results.mkdir(parents=True, exist_ok=True)
     if cache_root is None:  # one run at a time per results folder
         with cache_lock(results, on_wait=echo):

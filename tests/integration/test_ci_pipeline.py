@@ -17,16 +17,34 @@ calibrated model well below the nominal's).
 from __future__ import annotations
 
 import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
+import pytest
+
+from softnav.hashing import content_hash
 from softnav.pipeline import runner as run_mod
 from softnav.report.stats import compare_stats
+from softnav.stages.cache import read_stamp
 
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def test_ci_pipeline_reproduces_reference(tmp_path):
-    done = run_mod.run_pipeline(ROOT / "pipelines" / "ci.yaml", results=tmp_path, echo=lambda s: None)
+@pytest.fixture(scope="module")
+def ci_run(tmp_path_factory):
+    """One run of the ci pipeline (its results folder and what run_pipeline returned)."""
+    results = tmp_path_factory.mktemp("ci")
+    return results, run_mod.run_pipeline(ROOT / "pipelines" / "ci.yaml", results=results, echo=lambda s: None)
+
+
+@pytest.mark.slow
+def test_ci_pipeline_reproduces_reference(ci_run):
+    tmp_path, done = ci_run
     assert list(done) == [
         "mesh",
         "truth",
@@ -83,3 +101,51 @@ def test_ci_pipeline_reproduces_reference(tmp_path):
     for fig in ("fig6_angles", "fig7_shapes", "fig8_trajectory", "fig9_error", "fig_models"):
         assert (tmp_path / "report" / f"{fig}.png").stat().st_size > 10_000
         assert (tmp_path / "report" / f"{fig}.pdf").read_bytes()[:4] == b"%PDF"
+
+
+@pytest.mark.slow
+def test_a_gain_change_then_ctrl_c_is_rerun_never_up_to_date(ci_run, tmp_path):
+    """The review's measurement on the real pipeline: change controller.gain, Ctrl-C (SIGINT)
+    1.5 s into the nominal stage: the run stops with 130 (no report), the interrupted
+    nominal run is unstamped, --status names it and the calibrated track (the gain reaches
+    the stages after calibrate), and the next run re-runs them."""
+    results, _ = ci_run
+    (tmp_path / "configs").mkdir()
+    text = (ROOT / "configs" / "ci_fabricated.yaml").read_text()
+    text, n = re.subn(r"(?m)^(\s*gain:\s*)0\.7\b", r"\g<1>0.63", text)
+    assert n == 1
+    (tmp_path / "configs" / "ci_fabricated.yaml").write_text(text)
+    pipe = tmp_path / "ci.yaml"
+    pipe.write_text((ROOT / "pipelines" / "ci.yaml").read_text().replace("results: results/ci", f"results: {results}"))
+    softnav = [sys.executable, "-m", "softnav"]
+    log = tmp_path / "run.log"
+    with open(log, "w") as out:
+        proc = subprocess.Popen(
+            [*softnav, "run", str(pipe)],
+            stdout=out,
+            stderr=subprocess.STDOUT,
+            env=dict(os.environ, PYTHONUNBUFFERED="1"),
+            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+        )
+        deadline = time.monotonic() + 300
+        while "nominal: running" not in log.read_text():
+            assert proc.poll() is None and time.monotonic() < deadline, log.read_text()
+            time.sleep(0.05)
+        time.sleep(1.5)
+        proc.send_signal(signal.SIGINT)
+        code = proc.wait(timeout=120)
+    lines = log.read_text()
+    assert code == 130, lines
+    assert "report: running" not in lines and "did not complete" in lines
+    assert read_stamp(results / "nominal") is None and (results / "nominal" / "track.h5").exists()
+    status = subprocess.run([*softnav, "run", str(pipe), "--status"], capture_output=True, text=True, check=True)
+    rows = {ln.split()[0]: ln for ln in status.stdout.splitlines()[:-1]}
+    assert "no stamp" in rows["nominal"] and "config controller changed" in rows["track"]
+    assert "up to date" in rows["calibrate"] and "up to date" in rows["sweep"]
+    again = subprocess.run([*softnav, "run", str(pipe)], capture_output=True, text=True)
+    assert again.returncode == 0, again.stdout + again.stderr
+    assert "4 of 10 stages ran (nominal, track, open_loop, report)" in again.stdout
+    # the calibrated track ran with the new gain (its key holds the new controller section)
+    new = run_mod.load_pipeline_config(tmp_path / "configs" / "ci_fabricated.yaml")
+    assert new.controller.gain == 0.63
+    assert read_stamp(results / "track.h5")["sections"]["controller"] == content_hash(new.controller)

@@ -247,3 +247,11 @@ def Config_validate(cfg):
     from softnav.config import Config
 
     return Config.model_validate(json.loads(cfg.model_dump_json()))
+
+
+def test_a_results_folder_that_is_a_file_is_one_line_exit_2(tmp_path, scripted):
+    pipe = _write_pipeline(tmp_path)
+    (tmp_path / "taken").write_text("a file")
+    code, lines = _cli("run", pipe, "--results", tmp_path / "taken")
+    assert code == 2 and len(lines) == 1 and "taken" in lines[0] and "existing file" in lines[0]
+    assert scripted.calls == [] and (tmp_path / "taken").read_text() == "a file"
