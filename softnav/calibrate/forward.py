@@ -30,10 +30,6 @@ analytically, using that the residual is linear in every FEM parameter at fixed 
   (measured on the ci robot at [40, 10, 25] kPa, chamber 2: h = 1e-2 mm gave the wrong
   sign, 1e-4 agrees with central differences of whole solves to 1e-5).
 
-The elements q1p0 and q1p0_ans (residuals of u alone) take these; q1p0_eas condenses
-its enhanced parameters, so its residual is not linear in the constants at fixed u and
-calibration refuses it (ConfigError) rather than differentiating something else.
-
 The pose derivative along dU/dtheta_j is the central difference of the Kabsch fit along
 the linearised displacement, exactly as ``softnav.fem.solve.Newton.sensitivity`` does it
 for pressures (step 1e-3 of the scaled coordinate: the fit is cheap and smooth, its
@@ -52,7 +48,7 @@ from softnav.calibrate import rigid
 from softnav.calibrate.params import fem_size, geometry_start, geometry_vector, geometry_with
 from softnav.config import Config
 from softnav.errors import ConfigError
-from softnav.fem import compiled, solid, solid_ans
+from softnav.fem import compiled, solid
 from softnav.fem.model import Model
 from softnav.fem.solve import Newton, tip_pose
 from softnav.mesh.build import build_mesh
@@ -123,10 +119,7 @@ def residual_derivatives(model: Model, p_kpa: np.ndarray, loads: list, which: np
             if j < 4:
                 c[j] = 1.0
             law = solid.Law(model.law.id, c)
-            if model._ans is not None:
-                solid_ans.assemble_residual(model.conn, model._ans, model.u, law, bulk, r, v, g)
-            else:
-                solid.assemble_residual(model.conn, model.dNdX, model.dV, model.u, law, bulk, r, v, g)
+            solid.assemble_residual(model.conn, model.dNdX, model.dV, model.u, law, bulk, r, v, g)
         elif j == 5:  # fibre modulus
             X = model.mesh.points
             area = np.ascontiguousarray(model.mesh.truss_area_mm2, dtype=np.float64)
@@ -157,11 +150,6 @@ class Forward:
     """
 
     def __init__(self, cfg: Config, pressure_kpa: np.ndarray):
-        if cfg.robot.element == "q1p0_eas":
-            raise ConfigError(
-                "robot.element = 'q1p0_eas': calibrate needs a residual linear in the material constants "
-                "at fixed displacement (q1p0 or q1p0_ans; docs/calibration.md)"
-            )
         self.cfg = cfg
         self.model = Model.build(build_mesh(cfg.robot), cfg.robot, cfg.solver)
         self.geometry = geometry_vector(cfg.robot.geometry)  # (N, 4) of self.model

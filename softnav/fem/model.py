@@ -35,7 +35,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from softnav.config import Robot, Solver
-from softnav.fem import compiled, kernels, solid, solid_ans, solid_eas
+from softnav.fem import compiled, kernels, solid
 from softnav.mesh.build import Mesh
 
 
@@ -123,22 +123,6 @@ class Model(LoadedModel):
         self.p_geo = np.zeros(len(self.conn))
         self._v = self.Vcell.copy()
         self._g = np.zeros((len(self.conn), 24))
-        # robot.element "q1p0_eas": the web cells get 9 condensed incompatible modes
-        # (softnav.fem.solid_eas, carrying their own parameters); the wrapped chamber wall
-        # and the cap plug stay Q1/P0 (solid_eas.enhanced_cells says why)
-        self._eas = None
-        if getattr(self.robot, "element", "q1p0") == "q1p0_eas":
-            law = getattr(self, "law", None)  # solid's isochoric law, if it has one
-            lid, lc = (law.id, law.params) if law is not None else (solid_eas.LAW_NEO_HOOKE, [self.mu / 2, 0, 0, 0])
-            self._eas = solid_eas.EASSolid(
-                self.conn, mesh.points, self.bulk, lid, lc, active=solid_eas.enhanced_cells(mesh)
-            )
-        # robot.element "q1p0_ans": every cell with assumed (tied) transverse shear strains
-        # (softnav.fem.solid_ans; nodal unknowns only, same volumetric part and interface;
-        # solid_ans.robot_geometry says which shears are tied in the wall and the webs)
-        self._ans = None
-        if getattr(self.robot, "element", "q1p0") == "q1p0_ans":
-            self._ans = solid_ans.robot_geometry(mesh.points, self.conn, mesh.hex_part)
         prepare_loads(self, fixed_dofs)
         # per-chamber effective gains on the follower load (robot.chamber_gains, fitted by
         # softnav calibrate): chamber k is loaded by g_k p_k, its unit load is g_k f_k
@@ -152,15 +136,11 @@ class Model(LoadedModel):
 
     # ------------------------------------------------------------------ state
     def checkpoint(self):
-        if self._eas is not None:
-            return self.u.copy(), self.p_geo.copy(), self._eas.alpha.copy()
         return self.u.copy(), self.p_geo.copy()
 
     def restore(self, ck):
         self.u[:] = ck[0]
         self.p_geo[:] = ck[1]
-        if self._eas is not None:
-            self._eas.alpha[:] = ck[2]
 
     def advance(self, du: np.ndarray) -> None:
         """u += du, with the cell pressures updated by the linearised volume change
@@ -168,10 +148,7 @@ class Model(LoadedModel):
         made at the current u: the Newton loop evaluates, solves, then advances)."""
         du = np.asarray(du).reshape(-1, 3)
         du_cells = du[self.conn].reshape(len(self.conn), 24)
-        if self._eas is not None:  # the enhanced parameters follow their linearised equation
-            dv = self._eas.advance(du_cells)
-        else:
-            dv = np.einsum("hk,hk->h", self._g, du_cells)
+        dv = np.einsum("hk,hk->h", self._g, du_cells)
         self.u += du
         self.p_geo[:] = self.bulk * ((self._v + dv) / self.Vcell - 1.0)
 
@@ -180,13 +157,7 @@ class Model(LoadedModel):
         or the rest state)."""
         self.u[:] = u
         r = np.zeros(self.ndof)
-        if self._eas is not None:  # and the enhanced parameters in local equilibrium
-            self._eas.equilibrate(self.u, r)
-            self._v[:] = self._eas.v
-        elif self._ans is not None:
-            solid_ans.assemble_residual(self.conn, self._ans, self.u, self.law, self.bulk, r, self._v, self._g)
-        else:
-            solid.assemble_residual(self.conn, self.dNdX, self.dV, self.u, self.law, self.bulk, r, self._v, self._g)
+        solid.assemble_residual(self.conn, self.dNdX, self.dV, self.u, self.law, self.bulk, r, self._v, self._g)
         self.p_geo[:] = self.bulk * (self._v / self.Vcell - 1.0)
 
     # ------------------------------------------------------------------ assembly
@@ -245,16 +216,7 @@ class Model(LoadedModel):
         X = self.mesh.points
         r = np.zeros(self.ndof)
         data = np.zeros(self._nnz) if tangent else None
-        if self._eas is not None:
-            self._eas.assemble(self.u, self.p_geo, self._pos_hex, r, data, tangent)
-            self._v[:] = self._eas.v
-        elif self._ans is not None and tangent:
-            solid_ans.assemble_residual_tangent(
-                self.conn, self._ans, self.u, self.law, self.bulk, self.p_geo, self._pos_hex, r, data, self._v, self._g
-            )
-        elif self._ans is not None:
-            solid_ans.assemble_residual(self.conn, self._ans, self.u, self.law, self.bulk, r, self._v, self._g)
-        elif tangent:
+        if tangent:
             solid.assemble_residual_tangent(
                 self.conn,
                 self.dNdX,

@@ -3,8 +3,8 @@
 A hyper-reduced force is f_r(q) = sum_e w_e Phi_e^T f_e(Phi_e q) over a sample of elements
 e with weights w_e (ECSW, Farhat, Avery, Chapman & Cortial 2014, IJNME 98, 625-662), and
 its tangent K_r = sum_e w_e Phi_e^T K_e Phi_e is its exact derivative. The element forces
-are the full model's own compiled kernels (:mod:`softnav.fem.solid`, ``solid_ans``,
-``solid_eas``, :mod:`softnav.fem.compiled`), called on a private copy of the sampled
+are the full model's own compiled kernels (:mod:`softnav.fem.solid`,
+:mod:`softnav.fem.compiled`), called on a private copy of the sampled
 elements in which every element has its own nodes (node ids 0..k*E-1): the kernels then
 leave each element's force and matrix unscattered (the force in r, the matrix in the
 ``data`` array at positions 0..), so the weights are applied in the projection, and the
@@ -15,9 +15,7 @@ sampled cell. The reduced model uses the consistent cell pressure p = K (v(u)/V 
 (its geometric term too), so that K_r is the exact Hessian of the reduced potential:
 the exact reduced tangent gives the exact tip sensitivities (the full Newton carries a
 linearised p instead, which agrees at equilibrium; ``solid.assemble_residual_tangent``).
-For Q1/P0 and the ANS variant the cell volume v(u) is one cheap pass (:func:`cell_volumes`,
-the same Q1 volume both kernels use); the EAS cells evaluate their own volume (with their
-enhanced parameters in local equilibrium), so they are evaluated twice.
+The cell volume v(u) is one cheap pass (:func:`cell_volumes`, the kernel's own Q1 volume).
 """
 
 from __future__ import annotations
@@ -25,7 +23,7 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-from softnav.fem import compiled, solid, solid_ans, solid_eas
+from softnav.fem import compiled, solid
 from softnav.fem.kernels import SLACK_STRAIN
 
 
@@ -174,14 +172,13 @@ class Family:
 
 
 class SolidFamily(Family):
-    """Solid cells of the model's element (``robot.element``) and law."""
+    """Solid cells (Q1/P0) of the model's law."""
 
     def __init__(self, model, ids: np.ndarray, basis: np.ndarray, w: np.ndarray, offset=None):
         ids = np.asarray(ids, np.int64)
         conn = model.conn[ids]
         super().__init__(conn, basis, w, offset)
         self.conn = _private(conn, 8)
-        Xp = model.mesh.points[conn].reshape(-1, 3)
         self.law, self.bulk = model.law, model.bulk
         self.dNdX = np.ascontiguousarray(model.dNdX[ids])
         self.dV = np.ascontiguousarray(model.dV[ids])
@@ -189,39 +186,13 @@ class SolidFamily(Family):
         self.v = self.Vcell.copy()
         self.g = np.zeros((self.E, 24))
         self.p = np.zeros(self.E)
-        self.kind = getattr(model.robot, "element", "q1p0")
-        if self.kind == "q1p0_ans":
-            self.geo = solid_ans.robot_geometry(Xp, self.conn)
-        elif self.kind == "q1p0_eas":
-            m = model.robot.material
-            lid, lc = solid._law_args(model.law)
-            active = solid_eas.enhanced_cells(model.mesh)[ids]
-            self.eas = solid_eas.EASSolid(self.conn, Xp, float(m.bulk_modulus_mpa), lid, lc, active=active)
 
     def evaluate(self, u, tangent):
         self.r[:] = 0.0
         if tangent:
             self.data[:] = 0.0
-        if self.kind == "q1p0_eas":
-            # the enhanced parameters in local equilibrium at u; then the consistent pressure
-            self.eas.assemble(u, self.p, self._nopos, self.r, self.data, tangent=False, equilibrate=True)
-            if not tangent:
-                return
-            self.p[:] = self.bulk * (self.eas.v / self.eas.Vcell - 1.0)
-            self.r[:] = 0.0
-            self.eas.assemble(u, self.p, self.pos, self.r, self.data, tangent=True, equilibrate=False)
-            return
-        if tangent:
             cell_volumes(self.dNdX, self.dV, u, self.v)
             self.p[:] = self.bulk * (self.v / self.Vcell - 1.0)
-        if self.kind == "q1p0_ans":
-            if tangent:
-                solid_ans.assemble_residual_tangent(
-                    self.conn, self.geo, u, self.law, self.bulk, self.p, self.pos, self.r, self.data, self.v, self.g
-                )
-            else:
-                solid_ans.assemble_residual(self.conn, self.geo, u, self.law, self.bulk, self.r, self.v, self.g)
-        elif tangent:
             solid.assemble_residual_tangent(
                 self.conn,
                 self.dNdX,

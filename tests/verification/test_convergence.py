@@ -1,15 +1,14 @@
-"""Element technology and mesh convergence (issue 11, part 3; docs/model.md "Mesh convergence").
+"""Mesh convergence of the Q1/P0 hexahedron (docs/model.md "Mesh convergence").
 
-* the Q1/P0 + EAS cell (softnav.fem.solid_eas): reference kernel = gradient and Hessian of
-  its energy (finite differences), compiled kernel = reference, the compiled cell with
-  Mooney-Rivlin and Yeoh laws against finite differences, no enhanced modes = Q1/P0;
 * the patch test: a distorted block under a homogeneous finite deformation of its boundary
-  reproduces it exactly inside, with zero enhanced parameters;
+  reproduces it exactly inside;
 * a slender cantilever under a tip load against beam theory (E = 3 mu, nearly
-  incompressible Neo-Hooke, small strain): Q1/P0 locks on the coarse mesh, Q1/P0 + EAS
-  does not;
-* the observed convergence rate of Q1/P0 in bending, fitted with np.polyfit over 3
-  refinements (and a slow one on the ci robot).
+  incompressible Neo-Hooke, small strain): Q1/P0 locks on the coarse mesh (the robot's
+  cell aspect ratio) and converges towards beam theory under refinement, at a fitted rate;
+* the observed convergence rate of Q1/P0 in bending on the ci robot (slow).
+
+(The element variants that unlocked the cantilever, incompatible modes and assumed shear
+strains, were removed; docs/model.md "History: removed options" keeps what they measured.)
 """
 
 from __future__ import annotations
@@ -21,7 +20,7 @@ import pytest
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from softnav.fem import solid, solid_eas
+from softnav.fem import solid
 
 try:
     from ._hexblocks import block_mesh
@@ -33,25 +32,29 @@ MU, BULK = 0.038, 19.0  # the robots' silicone: K/mu = 500
 
 # ----------------------------------------------------------------------------- helpers
 class Block:
-    """A small hex model on the compiled EAS kernel (``enhanced=False``: no enhanced
-    parameter active, which is the Q1/P0 cell) with sparse Newton on the free dofs."""
+    """A small hex model on the compiled Q1/P0 kernel (softnav.fem.solid) with sparse
+    Newton on the free dofs."""
 
-    def __init__(self, P, cells, enhanced=True, law=solid_eas.LAW_NEO_HOOKE, c=(MU / 2, 0, 0, 0)):
-        self.P, self.cells = P, cells
-        act = np.full((len(cells), 9), bool(enhanced))
-        self.s = solid_eas.EASSolid(cells, P, BULK, law, c, active=act)
+    def __init__(self, P, cells):
+        self.P, self.cells = P, np.ascontiguousarray(cells, np.int64)
+        self.dNdX, self.dV = solid.hex_gradients(P[self.cells])
+        self.Vcell = self.dV.sum(1)
+        self.law = solid.neo_hooke_law(MU)
         self.ndof = 3 * len(P)
-        d = (3 * cells[:, :, None] + np.arange(3)).reshape(len(cells), 24)
+        d = (3 * self.cells[:, :, None] + np.arange(3)).reshape(len(cells), 24)
         self.rows = np.repeat(d, 24, axis=1).ravel()
         self.cols = np.tile(d, (1, 24)).ravel()
         self.pos = np.arange(len(cells) * 576, dtype=np.int64).reshape(len(cells), 576)
 
     def residual_tangent(self, u):
-        """Residual and tangent of the reduced potential Pi(u, alpha*(u)) (alpha in local
-        equilibrium, consistent cell pressures: the exact Hessian)."""
-        r = np.zeros(self.ndof)
-        data = np.zeros(self.pos.size)
-        self.s.assemble(u, np.zeros(len(self.cells)), self.pos, r, data, tangent=True, equilibrate=True)
+        """Residual and tangent with the consistent cell pressures p = K (v(u)/V - 1) (the
+        exact Hessian of the reduced potential)."""
+        n = len(self.cells)
+        v, g = np.zeros(n), np.zeros((n, 24))
+        solid.assemble_residual(self.cells, self.dNdX, self.dV, u, self.law, BULK, np.zeros(self.ndof), v, g)
+        p = BULK * (v / self.Vcell - 1.0)
+        r, data = np.zeros(self.ndof), np.zeros(self.pos.size)
+        solid.assemble_residual_tangent(self.cells, self.dNdX, self.dV, u, self.law, BULK, p, self.pos, r, data, v, g)
         K = sp.coo_matrix((data, (self.rows, self.cols)), shape=(self.ndof, self.ndof)).tocsc()
         return r, K
 
@@ -62,7 +65,7 @@ class Block:
         free = np.flatnonzero(~fixed)
         f = np.zeros(self.ndof) if f_ext is None else f_ext
         for _ in range(its):
-            r, K = self.residual_tangent(u.reshape(-1, 3))
+            r, K = self.residual_tangent(np.ascontiguousarray(u.reshape(-1, 3)))
             g = (r - f)[free]
             du = spla.spsolve(K[free][:, free].tocsc(), -g)
             u[free] += du
@@ -71,149 +74,11 @@ class Block:
         return u.reshape(-1, 3)
 
 
-def _cells_state(ci_config, n=40, seed=0):
-    from softnav.mesh.build import build_mesh
-
-    mesh = build_mesh(ci_config.robot)
-    conn = np.ascontiguousarray(mesh.hexes[:n], np.int64)
-    X = mesh.points
-    rng = np.random.default_rng(seed)
-    z = X[:, 2] / X[:, 2].max()
-    u = np.stack([8.0 * z**2, -3.0 * z**2, 1.5 * z], axis=1) + rng.normal(size=X.shape) * 0.05
-    alpha = rng.normal(size=(n, 3, 3)) * 0.05
-    return mesh, conn, u, alpha
-
-
-# ----------------------------------------------------------------------------- the cell
-def test_eas_reference_is_gradient_and_hessian_of_its_energy(ci_config):
-    mesh, conn, u, alpha = _cells_state(ci_config)
-    G, dV = solid_eas.eas_gradients(mesh.points[conn])
-    n = len(conn)
-    r, K, _, _, _ = solid_eas.q1p0_eas_reference(G, dV, u[conn], alpha, MU, BULK)
-    d = np.random.default_rng(1).normal(size=(n, 11, 3)) * 1e-6
-    rp, _, Ep, _, _ = solid_eas.q1p0_eas_reference(G, dV, u[conn] + d[:, :8], alpha + d[:, 8:], MU, BULK)
-    rm, _, Em, _, _ = solid_eas.q1p0_eas_reference(G, dV, u[conn] - d[:, :8], alpha - d[:, 8:], MU, BULK)
-    dE = (Ep - Em) / 2
-    assert abs(dE - np.sum(r * d.reshape(n, 33))) < 1e-7 * abs(dE)
-    Kd = np.einsum("eij,ej->ei", K, d.reshape(n, 33))
-    assert np.abs((rp - rm) / 2 - Kd).max() < 1e-6 * np.abs(Kd).max()
-    assert np.abs(K - K.transpose(0, 2, 1)).max() < 1e-10 * np.abs(K).max()
-
-
-def test_compiled_eas_equals_reference_after_condensation(ci_config):
-    mesh, conn, u, alpha = _cells_state(ci_config)
-    n = len(conn)
-    G, dV = solid_eas.eas_gradients(mesh.points[conn])
-    r, K, _, g, v = solid_eas.q1p0_eas_reference(G, dV, u[conn], alpha, MU, BULK)
-    rc, Kc, xa, xr = solid_eas.condense(r, K)
-    s = solid_eas.EASSolid(conn, mesh.points, BULK, solid_eas.LAW_NEO_HOOKE, (MU / 2, 0, 0, 0))
-    s.alpha[:] = alpha.reshape(n, 9)
-    rr = np.zeros(3 * len(mesh.points))
-    data = np.zeros(n * 576)
-    pbar = BULK * (v / dV.sum(1) - 1.0)
-    s.assemble(u, pbar, np.arange(n * 576).reshape(n, 576), rr, data)
-    dofs = (3 * conn[:, :, None] + np.arange(3)).reshape(n, 24)
-    rref = np.bincount(dofs.ravel(), rc.ravel(), minlength=len(rr))
-    assert np.abs(data.reshape(n, 24, 24) - Kc).max() < 1e-10 * np.abs(Kc).max()
-    assert np.abs(rr - rref).max() < 1e-10 * np.abs(rref).max()
-    assert np.abs(s.xa - xa).max() < 1e-8 * np.abs(xa).max()
-    assert np.abs(s.xr - xr).max() < 1e-8 * np.abs(xr).max()
-    assert np.allclose(s.v, v, rtol=1e-13)
-    assert np.allclose(s.gu, g[:, :24], atol=1e-12) and np.allclose(s.ga, g[:, 24:], atol=1e-12)
-
-
-@pytest.mark.parametrize(
-    "law,c",
-    [
-        (solid_eas.LAW_MOONEY_RIVLIN, (0.012, 0.007, 0.0, 0.0)),
-        (solid_eas.LAW_YEOH, (0.019, 0.0, -0.0004, 0.00002)),
-        (solid_eas.LAW_YEOH, (0.019, 0.0, 0.0002, 0.00001)),
-    ],
-)
-def test_compiled_cell_is_gradient_and_hessian_for_each_law(ci_config, law, c):
-    """The uncondensed compiled cell (all three laws through ``_psi``) against central
-    differences of its energy and residual; c = (C10, C01, C20, C30) MPa."""
-    mesh, conn, u, alpha = _cells_state(ci_config, n=6)
-    G, dV = solid_eas.eas_gradients(mesh.points[conn])
-    c = np.array(c, float)
-    buf = dict(
-        Ke=np.empty((33, 33)),
-        re=np.empty(33),
-        ge=np.empty(33),
-        F=np.empty((8, 3, 3)),
-        Jq=np.empty(8),
-        P=np.empty((3, 3)),
-        A=np.empty((9, 9)),
-        H=np.empty((3, 3)),
-        D1=np.empty((3, 3)),
-        D2=np.empty((3, 3)),
-        T=np.empty((11, 9, 3)),
-    )
-
-    def cell(e, de):
-        v, V, en = solid_eas._element(
-            de,
-            G[e],
-            dV[e],
-            law,
-            c,
-            BULK,
-            0.0,
-            True,
-            buf["Ke"],
-            buf["re"],
-            buf["ge"],
-            buf["F"],
-            buf["Jq"],
-            buf["P"],
-            buf["A"],
-            buf["H"],
-            buf["D1"],
-            buf["D2"],
-            buf["T"],
-            0.0,
-            np.zeros((3, 3)),
-            11,
-        )
-        return buf["re"].copy(), buf["Ke"].copy(), en
-
-    rng = np.random.default_rng(2)
-    for e in range(len(conn)):
-        de = np.concatenate([u[conn[e]], alpha[e]], axis=0)
-        r, K, _ = cell(e, de)
-        d = rng.normal(size=(11, 3)) * 1e-6
-        rp, _, Ep = cell(e, de + d)
-        rm, _, Em = cell(e, de - d)
-        assert abs((Ep - Em) / 2 - r @ d.ravel()) < 1e-7 * abs((Ep - Em) / 2)
-        Kd = K @ d.ravel()
-        assert np.abs((rp - rm) / 2 - Kd).max() < 1e-6 * np.abs(Kd).max()
-        assert np.abs(K - K.T).max() < 1e-10 * np.abs(K).max()
-
-
-def test_without_enhanced_modes_the_cell_is_q1p0(ci_config):
-    mesh, conn, u, _ = _cells_state(ci_config)
-    n = len(conn)
-    dN, dV = solid.hex_gradients(mesh.points[conn])
-    r0, K0, _ = solid.q1p0_neo_hooke(dN, dV, u[conn], MU, BULK)
-    s = solid_eas.EASSolid(
-        conn, mesh.points, BULK, solid_eas.LAW_NEO_HOOKE, (MU / 2, 0, 0, 0), active=np.zeros((n, 9), bool)
-    )
-    rr = np.zeros(3 * len(mesh.points))
-    data = np.zeros(n * 576)
-    s.assemble(u, np.zeros(n), np.arange(n * 576).reshape(n, 576), rr, data, equilibrate=True)
-    dofs = (3 * conn[:, :, None] + np.arange(3)).reshape(n, 24)
-    assert np.abs(rr - np.bincount(dofs.ravel(), r0.ravel(), minlength=len(rr))).max() < 1e-12 * np.abs(r0).max()
-    assert np.abs(data.reshape(n, 24, 24) - K0).max() < 1e-10 * np.abs(K0).max()
-    assert not s.alpha.any()
-
-
 # ----------------------------------------------------------------------------- patch test
-@pytest.mark.parametrize("enhanced", [True, False])
-def test_patch_homogeneous_deformation_is_reproduced(enhanced):
+def test_patch_homogeneous_deformation_is_reproduced():
     """Distorted 3 x 3 x 3 block; boundary nodes moved by a homogeneous finite deformation
     (stretch, shear and a volume change of 0.2 %); Newton from the interior nodes displaced
-    off it by up to 0.01 mm: they return to it to round-off and the enhanced parameters to
-    zero."""
+    off it by up to 0.01 mm: they return to it to round-off."""
     P, cells = block_mesh(3, 3, 3, 3.0, 3.0, 6.0, distort=0.25)
     Fh = np.array([[1.15, 0.08, 0.02], [-0.03, 0.92, 0.05], [0.04, -0.02, 1.06]])
     Fh *= (1.002 / np.linalg.det(Fh)) ** (1 / 3)  # J = 1.002: the cell pressure 0.04 MPa ~ mu
@@ -221,21 +86,20 @@ def test_patch_homogeneous_deformation_is_reproduced(enhanced):
     lo, hi = P.min(0), P.max(0)
     bnd = np.any((np.abs(P - lo) < 1e-9) | (np.abs(P - hi) < 1e-9), axis=1)
     fixed = np.repeat(bnd, 3)
-    blk = Block(P, cells, enhanced=enhanced)
+    blk = Block(P, cells)
     u0 = u_aff + np.random.default_rng(3).uniform(-0.01, 0.01, size=P.shape)
     u = blk.solve(fixed, u_aff.ravel()[fixed], u0=u0)
     assert np.abs(u - u_aff).max() < 1e-10
-    assert np.abs(blk.s.alpha).max() < 1e-10
-    r, _ = blk.residual_tangent(u_aff)
+    r, _ = blk.residual_tangent(np.ascontiguousarray(u_aff))
     assert np.abs(r[~fixed]).max() < 1e-12
 
 
 # ----------------------------------------------------------------------------- bending
-def cantilever(n_section, n_axial, enhanced, L=40.0, b=4.0, load=1e-5):
+def cantilever(n_section, n_axial, L=40.0, b=4.0, load=1e-5):
     """Tip displacement (mm) of a clamped square cantilever (side b, length L along z) under
     a transverse tip load ``load`` (N, along x, spread over the tip face nodes)."""
     P, cells = block_mesh(n_section, n_section, n_axial, b, b, L)
-    blk = Block(P, cells, enhanced=enhanced)
+    blk = Block(P, cells)
     base = np.abs(P[:, 2]) < 1e-9
     tip = np.abs(P[:, 2] - L) < 1e-9
     fixed = np.repeat(base, 3)
@@ -257,19 +121,15 @@ def beam_theory(L=40.0, b=4.0, load=1e-5):
     return load * L**3 / (3 * E * I) + load * L / (5 / 6 * MU * A)
 
 
-def test_cantilever_bending_q1p0_locks_eas_does_not():
+def test_cantilever_bending_q1p0_locks_on_the_coarse_mesh():
     """Coarse mesh: 2 x 2 cells across, 5 along (cell aspect ratio 4, as the robot's wall
-    cells). Measured: Q1/P0 42 % of beam theory (too stiff: parasitic shear), Q1/P0 + EAS
-    103 % (the fine-mesh limit is 97.5 %: the clamp's restraint of the cross-section)."""
-    ref = beam_theory()
-    q1 = cantilever(2, 5, enhanced=False)
-    eas = cantilever(2, 5, enhanced=True)
-    assert q1 < 0.5 * ref
-    assert eas == pytest.approx(ref, rel=0.05)
+    cells). Measured: Q1/P0 42 % of beam theory (too stiff: parasitic shear; the fine-mesh
+    limit is 97.5 %, the clamp's restraint of the cross-section)."""
+    assert cantilever(2, 5) < 0.5 * beam_theory()
 
 
 def _richardson(h, f):
-    """f0 and p of f = f0 + C h^p through three points with h = 1, 1/2, 1/3 (bisection)."""
+    """f0 and p of f = f0 + C h^p through three points of decreasing h (bisection)."""
     ratio = (f[0] - f[1]) / (f[1] - f[2])
     lo, hi = 0.3, 8.0
     for _ in range(100):
@@ -279,24 +139,23 @@ def _richardson(h, f):
     return f[2] - (f[1] - f[2]) / (h[1] ** p - h[2] ** p) * h[2] ** p, p
 
 
-def test_bending_convergence_rate_fitted_over_three_refinements():
-    """The cantilever refined in every direction (2 x 2 x 5, 4 x 4 x 10, 6 x 6 x 15 cells).
-    Q1/P0 + EAS: Richardson limit within 3 % of beam theory (measured 97.5 %), observed
-    order (np.polyfit of log |f - f0| against log h) about 2 (measured 2.4). Q1/P0: still
-    locked on these meshes (43, 75, 87 % of the limit: pre-asymptotic, fitted order ~1),
-    its finest mesh further from the limit than the enhanced coarsest."""
-    levels = np.array([1, 2, 3])
+def test_bending_convergence_rate_fitted_over_refinements():
+    """The cantilever refined in every direction (2 x 2 x 5 cells times s = 1..4). Q1/P0
+    converges monotonically from below (measured 42, 73, 85, 90 % of beam theory); the
+    Richardson limit of s = 2, 3, 4 lies within 5 % of beam theory (measured 100.6 %) and
+    its observed order (np.polyfit of log |f - f0| against log h) rises with refinement
+    (measured 0.76 over s = 1-3, 1.38 over s = 2-4): the coarse meshes are pre-asymptotic,
+    locked in bending."""
+    levels = np.array([1, 2, 3, 4])
     h = 1.0 / levels
-    eas = np.array([cantilever(2 * s, 5 * s, enhanced=True) for s in levels])
-    q1 = np.array([cantilever(2 * s, 5 * s, enhanced=False) for s in levels])
-    f0, p = _richardson(h, eas)
-    rate = np.polyfit(np.log(h), np.log(np.abs(eas - f0)), 1)[0]
-    assert f0 == pytest.approx(beam_theory(), rel=0.03)
-    assert 1.6 < rate < 3.2 and abs(rate - p) < 0.5
-    rate_q1 = np.polyfit(np.log(h), np.log(np.abs(q1 - f0)), 1)[0]
-    assert 0.5 < rate_q1 < 2.0
-    assert np.all(np.diff(q1) > 0) and q1[-1] < f0
-    assert abs(q1[-1] - f0) > 2 * abs(eas[0] - f0)  # measured 13 % against 5.6 %
+    q1 = np.array([cantilever(2 * s, 5 * s) for s in levels])
+    ref = beam_theory()
+    assert np.all(np.diff(q1) > 0) and q1[-1] < ref
+    f0, p = _richardson(h[1:], q1[1:])
+    assert f0 == pytest.approx(ref, rel=0.05)
+    rate = np.polyfit(np.log(h[1:]), np.log(np.abs(q1[1:] - f0)), 1)[0]
+    _, p_coarse = _richardson(h[:3], q1[:3])
+    assert abs(rate - p) < 0.1 and 1.0 < p < 2.5 and p_coarse < p
 
 
 # ----------------------------------------------------------------------------- the robot
