@@ -2,8 +2,7 @@
 
     python benchmarks/bench_rom.py [--sweep SWEEP.h5] [--rom ROM.h5] [--points 20] [--steps 400]
 
-* ``--kind``: ``local`` (default; ``rom.kind: local``, the lattice-cell bases of
-  softnav.rom.local) or ``global`` (one POD basis with ECSW).
+* The model: the lattice-cell bases of softnav.rom.local.
 * Build: ``softnav rom`` on the sweep (timed; skipped with --rom). Without --sweep, the
   paper sweep with displacement snapshots is made first into benchmarks/.cache/ (about
   3.5 min of both cores idle) and reused by later runs.
@@ -69,9 +68,6 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=400, help="figure-eight steps per loop")
     ap.add_argument("--fem-steps", type=int, default=30, help="of those, solved by the full FEM too")
     ap.add_argument("--seed", type=int, default=12)
-    ap.add_argument(
-        "--kind", choices=["local", "global"], default="local", help="rom.kind: local lattice bases or one POD basis"
-    )
     ap.add_argument("--local-ecsw", default=None, help="rom.local_ecsw_tolerance ('none': every cell)")
     args = ap.parse_args()
 
@@ -83,12 +79,11 @@ def main() -> None:
     from softnav.stages.rom import load_rom
 
     cfg = paper_config(args.config)
-    rom_update: dict = {"kind": args.kind}
+    rom_update: dict = {}
     if args.local_ecsw is not None:
         rom_update["local_ecsw_tolerance"] = None if args.local_ecsw == "none" else float(args.local_ecsw)
     cfg = cfg.model_copy(update={"rom": cfg.rom.model_copy(update=rom_update)})
     print(f"rom.local_ecsw_tolerance: {cfg.rom.local_ecsw_tolerance}")
-    print(f"rom.kind: {args.kind}")
     print(f"load average at start: {load_avg()}")
     sweep = args.sweep
     if sweep is None:
@@ -98,7 +93,7 @@ def main() -> None:
     build_s = None
     rom_path = args.rom
     if rom_path is None:
-        rom_path = CACHE / f"{cfg.name}_{args.kind}_{cfg.rom.local_ecsw_tolerance}_rom.h5"
+        rom_path = CACHE / f"{cfg.name}_local_{cfg.rom.local_ecsw_tolerance}_rom.h5"
         CACHE.mkdir(parents=True, exist_ok=True)
         t = time.perf_counter()
         print(ROM.run(cfg, {"sweep": sweep}, rom_path, RunContext(progress=None)).line())
@@ -182,8 +177,7 @@ def main() -> None:
         "axis_error_median_deg": float(np.median(ax_err_a)),
         "rom_newton_iterations_mean": float(np.mean(rom_it)),
         "fem_newton_iterations_mean": float(np.mean(fem_it)),
-        "kind": args.kind,
-        "basis_size": int(a["basis_size"]) if args.kind == "global" else 2**3 * 4 - 1,
+        "basis_size": int(a["basis_size"]),
         "sampled_cells": (
             len(rom.sample.hexes)
             if getattr(rom, "boxes", None) is None

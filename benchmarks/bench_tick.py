@@ -8,7 +8,7 @@ runs: whether a full collection falls inside the run depends on the process's hi
 ``RESULTS`` is a ``softnav run`` results folder of ``CONFIG`` holding lookup.h5 and
 truth_sweep.h5, and with ``plant.model: rom`` / ``controller.jacobian: online`` also
 truth_rom.h5 / rom.h5 (the paper figures in the README: the paper config with
-``rom.kind: local``, ``plant.model: rom``, ``controller.jacobian: online``, whose builds
+``plant.model: rom``, ``controller.jacobian: online``, whose builds
 take ~45 min of both cores). Default: configs/ci.yaml, whose results folder is made first
 (``softnav run pipelines/ci_scaled.yaml`` builds it in results/ci_scaled, ~20 s).
 

@@ -197,12 +197,6 @@ class Robot(_Model):
     wrapping: Wrapping = Wrapping()
     u_max_kpa: Positive
     min_wall_mm: Positive = 0.5
-    #: solid element (docs/model.md "Mesh convergence"): "q1p0" the Q1/P0 mean-dilatation
-    #: hexahedron (softnav.fem.solid); "q1p0_eas" the same with 9 condensed incompatible
-    #: modes (softnav.fem.solid_eas, as Abaqus C3D8I(H)), free of bending (shear) locking;
-    #: "q1p0_ans" Q1/P0 with assumed natural shear strains (softnav.fem.solid_ans): free of
-    #: the bending locking with no non-nodal mode, so the wall cells too
-    element: Literal["q1p0", "q1p0_eas", "q1p0_ans"] = "q1p0"
     #: per-chamber effective pressure gains g_k (chamber k is loaded by g_k times its
     #: pressure; None: all 1), as fitted by ``softnav calibrate`` (docs/calibration.md)
     chamber_gains: tuple[Positive, ...] | None = None
@@ -800,33 +794,16 @@ class Calibrate(_Model):
 
 
 class Rom(_Model):
-    """The hyper-reduced online model (``softnav rom``, softnav.rom, docs/rom.md).
+    """The hyper-reduced online model (``softnav rom``, softnav.rom, docs/rom.md): local
+    affine bases on a lattice of full FEM states (``lattice_levels``, softnav.rom.local),
+    the rubber cells sampled per lattice box by ECSW (``local_ecsw_tolerance``). Measured
+    on the paper robot (benchmarks/bench_rom.py, 20 random held-out pressures): tip max
+    0.181 mm, axis max 0.136 deg; a warm step 12.2 ms against the full FEM's 99 ms; ~300 s
+    to build on 2 workers (idle). Validated at ``validation_points`` random pressures
+    (``seed``)."""
 
-    ``kind: local`` (the default; softnav.rom.local): local affine bases on a lattice of
-    full FEM states (``lattice_levels``), the rubber cells sampled per lattice box by ECSW
-    (``local_ecsw_tolerance``). Measured on the paper robot (benchmarks/bench_rom.py, 20
-    random held-out pressures): tip max 0.181 mm, axis max 0.136 deg; a warm step 12.2 ms
-    against the full FEM's 99 ms; ~300 s to build on 2 workers (idle).
-
-    ``kind: global``: one POD basis of ``basis_size`` modes of the sweep's snapshots (plus
-    full solves at the interior grid of ``interior_levels`` per axis), ECSW of the solid,
-    fibre and pressure forces to ``ecsw_tolerance`` on ``training_states`` snapshots. It
-    builds in ~90 s and solves in ~8 ms, but on the paper robot it is 1.5-27 mm off at
-    held-out points: the linear Galerkin model locks (docs/rom.md); it serves as a
-    Jacobian, not as a robot. Both are validated at ``validation_points`` random
-    pressures (``seed``)."""
-
-    basis_size: PosInt = 48
-    ecsw_tolerance: Annotated[float, Field(gt=0, lt=1, allow_inf_nan=False)] = 1e-3
-    interior_levels: Annotated[int, Field(ge=0, le=8)] = 3
-    training_states: Annotated[int, Field(ge=2)] = 150
     validation_points: Annotated[int, Field(ge=0)] = 6
     seed: int = 0
-    #: ``local``: local affine bases on a lattice of full FEM states (softnav.rom.local):
-    #: measured on the paper robot 0.181 mm / 0.136 deg at 20 held-out random pressures;
-    #: ``global``: the one POD basis (27 mm there). Local became the default when it met
-    #: the accuracy target (a rom plant should be the robot, not a 27 mm-off copy of it)
-    kind: Literal["global", "local"] = "local"
     #: the local lattice's levels per chamber as fractions of u_max, from 0 to 1, graded
     #: towards 0 where the rings switch between slack and taut (measured: the uniform-ish
     #: 8 levels 0, .1, .25, ... gave 0.31 mm at 1.1 kPa; these 9 give 0.17 mm)
@@ -846,16 +823,6 @@ class Rom(_Model):
                 f"rom.lattice_levels = {lv}: needs increasing fractions of u_max from 0.0 to 1.0 (at least two)"
             )
         return self
-
-    @model_serializer(mode="wrap")
-    def _dump(self, handler):
-        # the local kind's keys stay out of dumps of a global model (its kind stays in: the
-        # default is local, and a dump must load back as the same model)
-        d = handler(self)
-        if self.kind == "global":
-            d.pop("lattice_levels", None)
-            d.pop("local_ecsw_tolerance", None)
-        return d
 
 
 class Config(_Model):

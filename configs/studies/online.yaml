@@ -5,9 +5,9 @@
 # the paper's own suggestion). The last two variants run the simulated robot on its own
 # reduced model (plant.model: rom) instead of the truth sweep's interpolant. All variants
 # share one sweep (with displacements, for the reduced models), one lookup, one truth sweep.
-# The reduced models are the local ones (rom.kind: local: 0.18 mm / 0.14 deg at random
-# held-out pressures; the global model's 27 mm made it a Jacobian, not a robot); the online
-# Jacobian solves in its own process with a deadline of half the control period.
+# The reduced models are the local ones (0.18 mm / 0.14 deg at random held-out pressures;
+# docs/rom.md); the online Jacobian solves in its own process with a deadline of half the
+# control period.
 #   softnav study configs/studies/online.yaml --workers 1
 name: online
 base: ../paper.yaml
@@ -17,6 +17,5 @@ vary:
   plant.model:         [table,  table,    table,  table,     rom,      rom]
 fixed:
   sweep.store_displacements: true
-  rom.kind: local
 stages: [sweep, lookup, track]
 results: results/studies/online

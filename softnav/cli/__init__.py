@@ -448,8 +448,8 @@ def rom_command(
     sweep_file: Path = typer.Option(..., "--sweep", help="sweep.h5 of this config with displacement snapshots."),
     output: Path = typer.Option(..., "-o", "--output", help="Output rom.h5 (the reduced model)."),
 ):
-    """Reduced model of the FEM model from a sweep's snapshots: rom.kind global (one POD basis
-    + ECSW) or local (bases on a lattice of full FEM states, ECSW per box; docs/rom.md)."""
+    """Reduced model of the FEM model from a sweep's snapshots: local bases on a lattice of
+    full FEM states, ECSW per box (docs/rom.md)."""
     from softnav.stages import ROM
 
     typer.echo(ROM.run(_load(config), {"sweep": sweep_file}, output, _ctx(config, progress=None)).line())

@@ -120,7 +120,7 @@ class BudgetedRomSensitivities:
     pressures as :class:`OnlineRomSensitivities`, in a process of its own, with a deadline.
 
     Why: a synchronous solve holds the control thread for as long as Newton takes. On the
-    paper robot's local model (``rom.kind: local``) that was up to 246 ms while the approach
+    paper robot's local model that was up to 246 ms while the approach
     phase stepped several kPa into boxes not yet built (a box model costs 48-111 ms), and
     the host missed the pump's 0.2 s watchdog (docs/rom.md). Here the control step posts
     ``u`` (the newest request replaces an older one not yet started) and waits at most

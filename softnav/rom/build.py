@@ -1,17 +1,14 @@
-"""Build the reduced model of a config from its sweep (``softnav rom``).
+"""Build the reduced model of a config from its sweep (``softnav rom``): the local model of
+:mod:`softnav.rom.local`.
 
-1. Snapshots: the sweep's solved displacement fields (its (a, b, 0) grid), plus full FEM
-   solves at the interior points (a, b, c > 0) of a coarse grid (``rom.interior_levels``
-   per axis, one solve per orbit of the chamber rotation), which the (a, b, 0) grid and its
-   rotations do not contain; each from the nearest snapshot, as the sweep's continuation.
-2. POD of the snapshots and of their exact rotated copies (:mod:`softnav.rom.basis`),
-   ``rom.basis_size`` modes.
-3. ECSW (:mod:`softnav.rom.ecsw`) of the solid cells, the fibre trusses and each chamber's
-   pressure faces, trained on ``rom.training_states`` snapshots (rotated copies included)
-   projected on the basis, to the relative tolerance ``rom.ecsw_tolerance``.
+1. Snapshots: the sweep's solved displacement fields (refused if of another config or
+   without displacements), the continuation starts of the lattice's full FEM solves.
+2. The lattice of full FEM states and their sensitivities (``rom.lattice_levels``, one
+   solve per rotation orbit), on ``workers`` processes.
+3. ECSW of the rubber cells per lattice box (:mod:`softnav.rom.box_ecsw`,
+   ``rom.local_ecsw_tolerance``).
 4. Validation: the reduced model against full FEM solves at ``rom.validation_points``
-   random pressures in [0, u_max]^N (seeded; not used in training), and at the interior
-   training points.
+   random pressures in [0, u_max]^N (seeded; not used in training).
 """
 
 from __future__ import annotations
@@ -38,20 +35,6 @@ ROM_SECTIONS = ("robot", "solver", "sweep", "rom")
 def rom_hash(cfg: Config) -> str:
     """The ``config_sha256`` of a rom.h5 of ``cfg``."""
     return sections_hash(cfg, ROM_SECTIONS)
-
-
-def interior_points(u_max: float, levels: int, n_chambers: int, orbits: bool = True) -> np.ndarray:
-    """(m, N) kPa: one representative per rotation orbit of the grid u_max * {1..levels}/levels
-    in every chamber (all chambers pressurised); ``orbits`` False (a model without rotation
-    copies): every point of that grid."""
-    if levels <= 0:
-        return np.zeros((0, n_chambers))
-    lv = u_max * np.arange(1, levels + 1) / levels
-    idx = np.stack(np.meshgrid(*[np.arange(levels)] * n_chambers, indexing="ij"), -1).reshape(-1, n_chambers)
-    if not orbits:
-        return np.array([lv[list(i)] for i in idx], float)
-    reps = {min(tuple(np.roll(i, k)) for k in range(n_chambers)) for i in map(tuple, idx)}
-    return np.array([lv[list(r)] for r in sorted(reps)], float)
 
 
 @dataclass
@@ -120,30 +103,6 @@ def _fem_states(model, snaps, P, progress, label) -> FemState:
     )
 
 
-def _training_matrix(family, Q: np.ndarray, solves: list, scale: float = 1.0):
-    """(G, b) of one family: for each state q_s the n rows K_s^-1 Phi_e^T f_e(q_s) per
-    element, times ``scale`` / max(|q_s|, 1 mm).
-
-    Why K_s^-1 (the unreduced reduced tangent at the state, ``solves[s]`` its LU): what a
-    force error does is the displacement error K^-1 df it causes. The robot's internal
-    forces are dominated by stiff components (near-incompressible cells, Kevlar fibres
-    ~1e6 times stiffer than the rubber) that cancel to the small loads, so a force error
-    of 1e-3 of |f| measured plainly is many millimetres at the tip (measured on the ci
-    robot: ECSW to 1e-2 of the plain force gave 7 mm at the tip); measured through K^-1 the
-    tolerance is a relative displacement error (the ``scale`` of a pressure family is the
-    pressure u_max, its loads' factor)."""
-    import scipy.linalg as sl
-
-    rows = []
-    for q, lu in zip(Q, solves):
-        C = family.contributions(q)  # (E, n)
-        rows.append(sl.lu_solve(lu, C.T) * (scale / max(float(np.linalg.norm(q)), 1.0)))
-    if not rows:
-        return np.zeros((0, family.E)), np.zeros(0)
-    G = np.concatenate(rows)
-    return G, G.sum(1)
-
-
 @dataclass
 class RomBuild:
     """What :func:`build_rom` gives (and rom.h5 holds): see :class:`softnav.io.schema.RomData`."""
@@ -158,8 +117,7 @@ class RomBuild:
     interior_pressure_kpa: np.ndarray
     timing: dict = field(default_factory=dict)
     rotation_copies: bool = True
-    kind: str = "global"
-    #: the local model's lattice (rom.h5's LOCAL_ROM_FIELDS), else empty
+    #: the lattice (rom.h5's LOCAL_ROM_FIELDS)
     lattice: dict = field(default_factory=dict)
 
 
@@ -231,100 +189,14 @@ def _snapshots_and_model(cfg: Config, sweep_path: Path):
 
 
 def build_rom(cfg: Config, sweep_path: Path, progress=None, workers: int = 1) -> RomBuild:
-    """The reduced model of ``cfg`` from the snapshots of ``sweep_path`` (see module doc)."""
-    from softnav.rom.basis import pod
-    from softnav.rom.ecsw import nnls_sparse
-    from softnav.rom.sampled import FaceFamily, SolidFamily, TrussFamily
-
-    rc = cfg.rom
-    progress = progress or (lambda label: None)
-    if rc.kind == "local":
-        return build_local_rom(cfg, sweep_path, progress, workers)
-    t0 = time.perf_counter()
-    P, U, model, maps, snaps = _snapshots_and_model(cfg, sweep_path)
-    N = model.mesh.n_chambers
-    timing = {"read_s": time.perf_counter() - t0}
-
-    # 1. interior training solves and held-out validation solves (full FEM)
-    t = time.perf_counter()
-    P_int = interior_points(cfg.robot.u_max_kpa, rc.interior_levels, N, orbits=maps is not None)
-    interior = _fem_states(model, snaps, P_int, progress, "interior")
-    rng = np.random.default_rng(rc.seed)
-    P_val = rng.uniform(0.0, cfg.robot.u_max_kpa, size=(rc.validation_points, N))
-    validation = _fem_states(model, snaps, P_val, progress, "validation")
-    timing["fem_s"] = time.perf_counter() - t
-
-    # 2. POD of all snapshots and their rotations
-    t = time.perf_counter()
-    allP = np.concatenate([P, interior.pressure_kpa])
-    allU = np.concatenate([np.asarray(U, float), interior.u])
-    basis, sv = pod(allU, maps, rc.basis_size)
-    basis[model._fixed] = 0.0
-    snaps_all = SnapshotSet(allP, allU, maps)
-    S = np.stack([snaps_all.field(i).ravel() for i in range(len(snaps_all.P))])  # (m_rot, ndof)
-    proj = S - (S @ basis) @ basis.T
-    pod_err = float(np.max(np.linalg.norm(proj.reshape(len(S), -1, 3), axis=2)))
-    timing["pod_s"] = time.perf_counter() - t
-    progress("pod")
-
-    # 3. ECSW of each family
-    t = time.perf_counter()
-    m = len(S)
-    pick = np.unique(np.linspace(0, m - 1, min(rc.training_states, m)).round().astype(int))
-    Q = S[pick] @ basis
-    solves = _tangents(model, basis, Q, snaps_all.P[pick])
-    full = RomSample.full(model)
-    ones = np.ones
-    fams = {
-        "solid": SolidFamily(model, full.hexes, basis, ones(len(full.hexes))),
-        "truss": TrussFamily(model, full.trusses, basis, ones(len(full.trusses))),
-    }
-    for k in range(N):
-        fams[f"faces_{k}"] = FaceFamily(model, k, full.faces[k], basis, ones(len(full.faces[k])))
-    weights, errors = {}, {"pod_max_node_error_mm": pod_err}
-    for name, fam in fams.items():
-        scale = cfg.robot.u_max_kpa * 1e-3 if name.startswith("faces") else 1.0
-        G, b = _training_matrix(fam, Q, solves, scale)
-        w, rel = nnls_sparse(G, b, rc.ecsw_tolerance)
-        weights[name] = w
-        errors[f"ecsw_{name}_relative_residual"] = rel
-        progress(f"ecsw {name}")
-    timing["ecsw_s"] = time.perf_counter() - t
-
-    def nz(w):
-        i = np.flatnonzero(w > 0)
-        return i, w[i]
-
-    hx, hw = nz(weights["solid"])
-    tx, tw = nz(weights["truss"])
-    faces = [nz(weights[f"faces_{k}"]) for k in range(N)]
-    sample = RomSample(hx, hw, tx, tw, [f[0] for f in faces], [f[1] for f in faces])
-
-    # 4. validation of the reduced model against the full FEM
-    t = time.perf_counter()
-    from softnav.rom.model import ReducedModel
-
-    rom = ReducedModel(model, basis, sample)
-    val_pos, val_ax = _rom_errors(rom, cfg, validation)
-    int_pos, int_ax = _rom_errors(rom, cfg, interior)
-    timing["validation_s"] = time.perf_counter() - t
-    errors.update(
-        validation_tip_error_max_mm=float(val_pos.max(initial=0.0)),
-        validation_axis_error_max_deg=float(val_ax.max(initial=0.0)),
-        interior_tip_error_max_mm=float(int_pos.max(initial=0.0)),
-        interior_axis_error_max_deg=float(int_ax.max(initial=0.0)),
-    )
-    timing["total_s"] = time.perf_counter() - t0
-    return RomBuild(basis, sv, sample, errors, P_val, val_pos, val_ax, P_int, timing, maps is not None)
-
-
-def build_local_rom(cfg: Config, sweep_path: Path, progress, workers: int = 1) -> RomBuild:
-    """The local model of ``cfg`` (``rom.kind: local``, :mod:`softnav.rom.local`): the
-    lattice of full FEM states (on ``workers`` processes), then its validation against
-    full FEM solves at ``rom.validation_points`` random pressures (seeded, held out)."""
+    """The local model of ``cfg`` (:mod:`softnav.rom.local`) from the snapshots of
+    ``sweep_path``: the lattice of full FEM states (on ``workers`` processes), then its
+    validation against full FEM solves at ``rom.validation_points`` random pressures
+    (seeded, held out)."""
     from softnav.rom.local import LocalRom, build_lattice, lattice_levels
 
     rc = cfg.rom
+    progress = progress or (lambda label: None)
     t0 = time.perf_counter()
     _, _, model, maps, snaps = _snapshots_and_model(cfg, sweep_path)
     N = model.mesh.n_chambers
@@ -385,20 +257,8 @@ def build_local_rom(cfg: Config, sweep_path: Path, progress, workers: int = 1) -
         np.zeros((0, N)),
         timing,
         maps is not None,
-        kind="local",
         lattice=arrays,
     )
-
-
-def _tangents(model, basis, Q, P) -> list:
-    """LU factors of the unreduced reduced tangent (every element, weight 1) at each
-    training state q_s with its pressures."""
-    import scipy.linalg as sl
-
-    from softnav.rom.model import ReducedModel
-
-    full = ReducedModel(model, basis, RomSample.full(model))
-    return [sl.lu_factor(full.residual(q, p)[1]) for q, p in zip(Q, P)]
 
 
 def _rom_errors(rom, cfg, states: FemState):

@@ -1,4 +1,4 @@
-"""Local affine reduced bases on a lattice of full FEM states (``rom.kind: local``).
+"""Local affine reduced bases on a lattice of full FEM states (``softnav rom``).
 
 Why local (measured, docs/rom.md): one global POD basis of the paper robot locks. Its
 Galerkin solution is 12-27 mm off at random pressures although the basis represents

@@ -38,22 +38,15 @@ class RomSummary(Summary):
     validation_tip_error_max_mm: float
     validation_axis_error_max_deg: float
     seconds: float
-    kind: str = "global"
     lattice_nodes: int = 0
     cells: str = "every element"
 
     def line(self) -> str:
-        if self.kind == "local":
-            return (
-                f"{self.name}: local model on a lattice of {self.lattice_nodes} full FEM states (one per rotation "
-                f"orbit), cell bases of up to {self.basis_size} modes, {self.cells}; held-out tip error max "
-                f"{self.validation_tip_error_max_mm:.3f} mm, {self.validation_axis_error_max_deg:.3f} deg "
-                f"({self.seconds:.1f} s) -> {self.output}"
-            )
         return (
-            f"{self.name}: {self.basis_size} modes, ECSW sample {self.hexes} cells + {self.trusses} trusses + "
-            f"{self.faces} faces; held-out tip error max {self.validation_tip_error_max_mm:.3f} mm, "
-            f"{self.validation_axis_error_max_deg:.3f} deg ({self.seconds:.1f} s) -> {self.output}"
+            f"{self.name}: local model on a lattice of {self.lattice_nodes} full FEM states (one per rotation "
+            f"orbit), cell bases of up to {self.basis_size} modes, {self.cells}; held-out tip error max "
+            f"{self.validation_tip_error_max_mm:.3f} mm, {self.validation_axis_error_max_deg:.3f} deg "
+            f"({self.seconds:.1f} s) -> {self.output}"
         )
 
 
@@ -113,19 +106,16 @@ def build_rom_file(cfg: Config, sweep_path: Path, output: Path, ctx: RunContext)
     from softnav.hashing import file_hash
     from softnav.io import schema
     from softnav.mesh.build import build_mesh
-    from softnav.rom.build import build_rom, interior_points, rom_hash
+    from softnav.rom.build import build_rom, rom_hash
+    from softnav.rom.local import lattice_orbits
 
     n = cfg.robot.geometry.n_chambers
-    if cfg.rom.kind == "local":  # the lattice's solves, then the validation's
-        from softnav.rom.local import lattice_orbits
+    # the lattice's solves, the box ECSW trainings, then the validation's
+    steps = len(lattice_orbits(len(cfg.rom.lattice_levels), n, cfg.sweep.symmetry_copies))
+    if cfg.rom.local_ecsw_tolerance is not None:
+        from softnav.rom.box_ecsw import box_orbits
 
-        steps = len(lattice_orbits(len(cfg.rom.lattice_levels), n, cfg.sweep.symmetry_copies))
-        if cfg.rom.local_ecsw_tolerance is not None:
-            from softnav.rom.box_ecsw import box_orbits
-
-            steps += len(box_orbits(len(cfg.rom.lattice_levels), n, cfg.sweep.symmetry_copies))
-    else:  # the interior solves, POD, ECSW of 2 + N families, after the validation's
-        steps = len(interior_points(cfg.robot.u_max_kpa, cfg.rom.interior_levels, n, cfg.sweep.symmetry_copies)) + 3 + n
+        steps += len(box_orbits(len(cfg.rom.lattice_levels), n, cfg.sweep.symmetry_copies))
     update, stop = _progress(ctx.progress, steps + cfg.rom.validation_points)
     try:
         from softnav.sweep.executors import cpu_count
@@ -134,17 +124,18 @@ def build_rom_file(cfg: Config, sweep_path: Path, output: Path, ctx: RunContext)
     finally:
         stop()
     s = b.sample
+    cell_basis = 2**n * (n + 1) - 1  # a box's basis: the other corners' states and every corner's dU/dp
     attrs = {
         "config_sha256": rom_hash(cfg),
         "sweep_sha256": file_hash(sweep_path),
         "mesh_sha256": schema.mesh_sha256(build_mesh(cfg.robot)),
-        "element": cfg.robot.element,
+        "element": "q1p0",  # the solid element (softnav.fem.solid), the only one
         "law": cfg.robot.material.law,
         "n_chambers": cfg.robot.geometry.n_chambers,
-        "basis_size": int(b.basis.shape[1]),
-        "ecsw_tolerance": float(cfg.rom.ecsw_tolerance),
+        "basis_size": cell_basis,
+        "ecsw_tolerance": float(cfg.rom.local_ecsw_tolerance or 0.0),
         "rotation_copies": bool(b.rotation_copies),
-        "model_kind": b.kind,
+        "model_kind": "local",
         "errors_json": json.dumps(dict(b.errors, **{f"timing_{k}": v for k, v in b.timing.items()})),
     }
     arrays = {
@@ -165,31 +156,31 @@ def build_rom_file(cfg: Config, sweep_path: Path, output: Path, ctx: RunContext)
     return RomSummary(
         output=Path(output),
         name=cfg.name,
-        basis_size=int(b.basis.shape[1]) if b.kind == "global" else 2**n * (n + 1) - 1,
+        basis_size=cell_basis,
         hexes=len(s.hexes),
         trusses=len(s.trusses),
         faces=int(sum(len(f) for f in s.faces)),
         validation_tip_error_max_mm=float(b.errors["validation_tip_error_max_mm"]),
         validation_axis_error_max_deg=float(b.errors["validation_axis_error_max_deg"]),
         seconds=float(b.timing["total_s"]),
-        kind=b.kind,
         lattice_nodes=int(b.errors.get("lattice_nodes_solved", 0)),
         cells=(
             "every element"
-            if b.kind != "local" or cfg.rom.local_ecsw_tolerance is None
+            if cfg.rom.local_ecsw_tolerance is None
             else f"ECSW {b.errors['box_cells_min']}-{b.errors['box_cells_max']} cells per box (all trusses, faces)"
         ),
     )
 
 
 def load_rom(cfg: Config, path: Path):
-    """(ReducedModel, full Model, RomData) of ``cfg`` from rom.h5; a rom.h5 of another
-    config is an InputError naming the file."""
+    """(LocalRom, full Model, RomData) of ``cfg`` from rom.h5; a rom.h5 of another config
+    (or a global model of an earlier softnav) is an InputError naming the file."""
     from softnav.fem.model import Model
     from softnav.io import schema
     from softnav.mesh.build import build_mesh
+    from softnav.rom.basis import rotation_maps
     from softnav.rom.build import rom_hash
-    from softnav.rom.model import ReducedModel, RomSample
+    from softnav.rom.local import Lattice, LocalRom, expand_boxes
 
     data = schema.read_rom(path)
     if str(data.attrs.get("config_sha256")) != rom_hash(cfg):
@@ -199,16 +190,10 @@ def load_rom(cfg: Config, path: Path):
         )
     model = Model.build(build_mesh(cfg.robot), cfg.robot, cfg.solver)
     a = data.arrays
-    if str(data.attrs.get("model_kind", "global")) == "local":
-        from softnav.rom.basis import rotation_maps
-        from softnav.rom.local import Lattice, LocalRom, expand_boxes
-
-        maps = rotation_maps(model.mesh.points, model.mesh.n_chambers) if data.attrs.get("rotation_copies") else None
-        lat = Lattice(a["lattice_levels_kpa"], a["lattice_index"], a["lattice_u_mm"], a["lattice_du_mm_per_kpa"], maps)
-        boxes = expand_boxes(a["box_index"], a["box_offsets"], a["box_cells"], a["box_weights"], model, maps)
-        return LocalRom(model, lat, boxes), model, data
-    sample = RomSample(a["hexes"], a["hex_weights"], a["trusses"], a["truss_weights"], data.faces, data.face_weights)
-    return ReducedModel(model, a["basis"], sample, offset=a["offset_mm"]), model, data
+    maps = rotation_maps(model.mesh.points, model.mesh.n_chambers) if data.attrs.get("rotation_copies") else None
+    lat = Lattice(a["lattice_levels_kpa"], a["lattice_index"], a["lattice_u_mm"], a["lattice_du_mm_per_kpa"], maps)
+    boxes = expand_boxes(a["box_index"], a["box_offsets"], a["box_cells"], a["box_weights"], model, maps)
+    return LocalRom(model, lat, boxes), model, data
 
 
 @dataclass(frozen=True)

@@ -1,6 +1,7 @@
-"""``softnav rom`` end to end on a tiny ci sweep (3 x 3 grid): the file, its hashes, the
-CLI solve with the full-model residual, and the reduced model against the full FEM at a
-state inside the training set (the basis holds it: the reduced solve must find it)."""
+"""``softnav rom`` end to end on a tiny ci sweep (3 x 3 grid) and a 2-level lattice: the
+file, its hashes, the CLI solve with the full-model residual, and the reduced model
+against the full FEM at a lattice state (a full FEM state of the lattice: the reduced
+solve must find it)."""
 
 from __future__ import annotations
 
@@ -14,7 +15,7 @@ from typer.testing import CliRunner
 pytestmark = pytest.mark.slow
 
 
-def test_rom_stage_builds_a_model_that_reproduces_its_interior_training_state(tmp_path, ci_config):
+def test_rom_stage_builds_a_model_that_reproduces_its_lattice_state(tmp_path, ci_config):
     import yaml
 
     from softnav.cli import app
@@ -25,14 +26,7 @@ def test_rom_stage_builds_a_model_that_reproduces_its_interior_training_state(tm
 
     raw = yaml.safe_load((Path(__file__).resolve().parents[2] / "configs" / "ci.yaml").read_text())
     raw["sweep"] = {"points_per_axis": 3, "store_displacements": True}
-    raw["rom"] = {
-        "kind": "global",
-        "basis_size": 20,
-        "ecsw_tolerance": 1e-6,
-        "interior_levels": 1,
-        "validation_points": 1,
-        "training_states": 30,
-    }
+    raw["rom"] = {"lattice_levels": [0.0, 1.0], "validation_points": 1, "local_ecsw_tolerance": None}
     cfg_path = tmp_path / "tiny.yaml"
     cfg_path.write_text(yaml.safe_dump(raw))
     cfg = load_config(cfg_path)
@@ -44,12 +38,13 @@ def test_rom_stage_builds_a_model_that_reproduces_its_interior_training_state(tm
     assert res.exit_code == 0, res.output
     data = schema.read_rom(out)
     assert data.attrs["config_sha256"] == rom_hash(cfg)
-    assert data.arrays["basis"].shape[1] == 20
+    assert data.attrs["model_kind"] == "local"
     errors = json.loads(data.attrs["errors_json"])
-    # the interior state [55, 55, 55] is a training snapshot: the reduced model finds it
-    assert errors["interior_tip_error_max_mm"] < 0.05
-    np.testing.assert_allclose(data.arrays["interior_pressure_kpa"], [[55.0, 55.0, 55.0]])
-    # the CLI solve there, with the full model's residual at the reconstructed state
+    # 2^3 lattice nodes, one per rotation orbit: (8 - 2) / 3 + 2
+    assert errors["lattice_nodes_solved"] == 4
+    np.testing.assert_allclose(data.arrays["lattice_levels_kpa"], [0.0, 55.0])
+    # the CLI solve at the lattice state [55, 55, 55], with the full model's residual at the
+    # reconstructed state
     res = runner.invoke(app, ["solve", str(cfg_path), "-p", "55,55,55", "--rom", str(out), "--json", "--full-residual"])
     assert res.exit_code == 0, res.output
     got = json.loads(res.output)
@@ -59,7 +54,7 @@ def test_rom_stage_builds_a_model_that_reproduces_its_interior_training_state(tm
     ref = json.loads(full.output)
     assert np.linalg.norm(np.subtract(got["tip_position_mm"], ref["tip_position_mm"])) < 0.05
     # a rom.h5 of another config is refused
-    raw["rom"]["basis_size"] = 19
+    raw["rom"]["seed"] = 1
     other = tmp_path / "other.yaml"
     other.write_text(yaml.safe_dump(raw))
     res = runner.invoke(app, ["solve", str(other), "-p", "55,55,55", "--rom", str(out)])

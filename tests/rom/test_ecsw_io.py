@@ -12,7 +12,7 @@ from typer.testing import CliRunner
 
 from softnav.errors import InputError
 from softnav.io import schema
-from softnav.rom.build import interior_points, rom_hash
+from softnav.rom.build import rom_hash
 from softnav.rom.ecsw import nnls_sparse
 
 
@@ -39,16 +39,6 @@ def test_nnls_stops_at_the_tolerance_with_a_sparse_sample():
     assert rel <= 1e-2
     assert np.linalg.norm(G @ w - b) / np.linalg.norm(b) == pytest.approx(rel)
     assert 0 < np.count_nonzero(w) <= 20
-
-
-def test_interior_points_are_one_per_rotation_orbit():
-    P = interior_points(30.0, 3, 3)
-    assert P.min() > 0 and P.max() == 30.0
-    # 27 grid points, 3 on the diagonal and 24 in orbits of 3: 11 representatives
-    assert len(P) == 11
-    orbits = {min(tuple(np.roll(p, k)) for k in range(3)) for p in map(tuple, P)}
-    assert len(orbits) == 11
-    assert len(interior_points(30.0, 0, 3)) == 0
 
 
 def _rom_data(n_nodes: int, cfg_hash: str) -> schema.RomData:

@@ -1,4 +1,4 @@
-"""The local reduced model (``rom.kind: local``, softnav.rom.local) on the ci robot at its
+"""The local reduced model (softnav.rom.local) on the ci robot at its
 production settings (element, K/mu, fibres, gravity of configs/ci.yaml), against the full
 FEM: at its lattice states, between them at random pressures, along a warm path that
 crosses cells, and its sensitivities against finite differences of its own solves."""
@@ -28,7 +28,7 @@ def local(tmp_path_factory):
     folder = tmp_path_factory.mktemp("local_rom")
     raw = yaml.safe_load((ROOT / "configs" / "ci.yaml").read_text())
     raw["sweep"] = {"points_per_axis": 3, "store_displacements": True}
-    raw["rom"] = {"kind": "local", "lattice_levels": LEVELS, "validation_points": 0, "local_ecsw_tolerance": None}
+    raw["rom"] = {"lattice_levels": LEVELS, "validation_points": 0, "local_ecsw_tolerance": None}
     cfg = Config.model_validate(raw)
     (folder / "local.yaml").write_text(yaml.safe_dump(raw))
     sweep = folder / "sweep.h5"
@@ -153,7 +153,7 @@ def test_bad_lattice_levels_name_the_key(levels):
     from softnav.errors import ConfigError
 
     raw = yaml.safe_load((ROOT / "configs" / "ci.yaml").read_text())
-    raw["rom"] = {"kind": "local", "lattice_levels": levels}
+    raw["rom"] = {"lattice_levels": levels}
     with pytest.raises((ConfigError, ValueError), match="lattice_levels"):
         Config.model_validate(raw)
 
@@ -183,7 +183,7 @@ def hyper(local, tmp_path_factory):
 
     cfg0, path0, _, _ = local
     raw = cfg0.model_dump()
-    raw["rom"] = {"kind": "local", "lattice_levels": [0.0, 0.5, 1.0], "validation_points": 0}
+    raw["rom"] = {"lattice_levels": [0.0, 0.5, 1.0], "validation_points": 0}
     cfg = Config.model_validate(raw)  # local_ecsw_tolerance: its default
     assert cfg.rom.local_ecsw_tolerance is not None
     folder = tmp_path_factory.mktemp("local_ecsw")

@@ -1,5 +1,5 @@
 """The reduced model live (issue 12 items 3-4): the ``rom`` plant and the ``online`` Jacobian
-on a tiny ci reduced model (3 x 3 sweep, 12 modes: built in a few seconds), against
+on a tiny ci reduced model (3 x 3 sweep, a 3-level lattice: built in seconds), against
 independent references: reduced solves from rest (the plant's warm-started sequence),
 the analytic mode's camera projection of the same sensitivities, central finite
 differences of reduced solves; and the config refusals and the pipeline's wiring."""
@@ -24,20 +24,13 @@ PATH_KPA = np.array([[0.0, 0.0, 0.0], [8.0, 2.0, 0.0], [16.0, 6.0, 3.0], [22.0, 
 def _tiny_raw() -> dict:
     raw = yaml.safe_load((ROOT / "configs" / "ci.yaml").read_text())
     raw["sweep"] = {"points_per_axis": 3, "store_displacements": True}
-    raw["rom"] = {
-        "kind": "global",
-        "basis_size": 12,
-        "ecsw_tolerance": 1e-3,
-        "interior_levels": 1,
-        "validation_points": 0,
-        "training_states": 20,
-    }
+    raw["rom"] = {"lattice_levels": [0.0, 0.5, 1.0], "validation_points": 0, "local_ecsw_tolerance": None}
     return raw
 
 
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory):
-    """(cfg, sweep.h5, rom.h5, ReducedModel) of a tiny ci model (~4 s)."""
+    """(cfg, sweep.h5, rom.h5, LocalRom) of a tiny ci model."""
     from softnav.stages.base import RunContext
     from softnav.stages.rom import build_rom_file, load_rom
     from softnav.sweep.engine import run_sweep
@@ -53,9 +46,7 @@ def tiny(tmp_path_factory):
 
 
 def _cold(rom, solver, p):
-    from softnav.rom.model import ReducedNewton
-
-    res = ReducedNewton(rom, solver).solve(np.asarray(p, float), with_sensitivity=True)
+    res = rom.newton(solver).solve(np.asarray(p, float), with_sensitivity=True)
     assert res.converged, res.message
     return res
 
@@ -79,7 +70,7 @@ def test_rom_plant_pose_is_the_reduced_solution_from_rest_along_a_warm_sequence(
     assert plant.stats()["solves"] == solves and plant.stats()["served_unsolved"] >= 1
     np.testing.assert_array_equal(again, pos)
     u = plant.displacement()
-    assert u.shape == (rom.basis.shape[0] // 3, 3) and np.all(np.isfinite(u))
+    assert u.shape == (rom.n // 3, 3) and np.all(np.isfinite(u))
     # the P-V relation is the one it was given
     np.testing.assert_allclose(plant.volume_from_pressure(PATH_KPA[2]), LinearPlant().volume_from_pressure(PATH_KPA[2]))
 
@@ -239,7 +230,7 @@ def test_rom_without_symmetry_copies_uses_no_rotations(ci_config):
     copies in its reduced model, whatever the mesh; the nominal ci mesh gets them."""
     from softnav.mesh.build import build_mesh
     from softnav.plant.deviations import truth_config
-    from softnav.rom.build import interior_points, rotation_copies
+    from softnav.rom.build import rotation_copies
 
     points = build_mesh(ci_config.robot).points
     assert rotation_copies(ci_config, points) is not None
@@ -247,7 +238,6 @@ def test_rom_without_symmetry_copies_uses_no_rotations(ci_config):
     tcfg = truth_config(fab)
     assert not tcfg.sweep.symmetry_copies
     assert rotation_copies(tcfg, points) is None
-    assert len(interior_points(55.0, 3, 3, orbits=False)) == 27 and len(interior_points(55.0, 3, 3)) == 11
 
 
 def test_fake_clock_track_with_the_rom_plant_and_the_online_jacobian(tmp_path):
