@@ -36,7 +36,7 @@ solver:
 controller:
   # The exact FEM sensitivities (the sweep stores them) instead of the paper's Jacobian fitted
   # to the FOV neighbours (eq. 5), and gain 0.7 with the reference feedforward (default on).
-  # Fake-clock replay on this pipeline's lookup and truth sweep (softnav.control.replay, 4
+  # Fake-clock replay on this pipeline's lookup and truth sweep (studies/replay.py, 4
   # plant seeds, pose filter 0.7; measured RMS / true RMS / true max, mm): fitted g 0.5
   # 1.32 / 1.07 / 3.4, g 0.7 2.28 / 2.10 / 12.0 (loses the path), g 1.0 4.61 / 4.54 / 19.7;
   # analytic g 0.5 1.14 / 0.85 / 2.6, g 0.7 1.06 / 0.73 / 2.5, g 1.0 1.04 / 0.69 / 2.3. The

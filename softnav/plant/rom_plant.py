@@ -94,7 +94,7 @@ class RomPlant:
         self._served, self._carried, self._failures = 0, 0, 0
         self._carry_kpa = 0.0
         #: readings carried farther than CARRY_BANDS_KPA (first-order error measured on the
-        #: paper plant, benchmarks/rom_plant_carry.py: max 0.09 mm up to 1 kPa, 0.49 mm at
+        #: paper plant, studies/rom_plant_carry.py: max 0.09 mm up to 1 kPa, 0.49 mm at
         #: 1-2, 1.9 mm at 2-4, 5.5 mm at 4-8 kPa)
         self._carried_beyond = [0] * len(CARRY_BANDS_KPA)
         self._busy = False

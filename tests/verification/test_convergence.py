@@ -167,7 +167,7 @@ def test_ci_robot_bending_converges_at_the_measured_order(ci_config):
     import sys
     from pathlib import Path
 
-    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "studies"))
     from convergence_study import refined, richardson
 
     from softnav.fem.model import Model

@@ -6,7 +6,7 @@ grid is ~3x the model's cost; a coarser grid is the remedy. Given one fine truth
 subset of the fine ones (every 2nd, 3rd, ... level) are built from its own samples, and
 their tip poses compared with the FEM solutions at the fine samples they did not see.
 
-    python benchmarks/truth_grid_error.py truth_sweep.h5
+    python studies/truth_grid_error.py truth_sweep.h5
 
 prints, per coarse grid: points per sector, RMS and max tip-position error (mm) and max
 axis error (deg) at the held-out FEM samples.

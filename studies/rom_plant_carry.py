@@ -1,6 +1,6 @@
 """The rom plant along a logged run: warm solve times and the error of its first-order carry.
 
-    python benchmarks/rom_plant_carry.py CONFIG TRUTH_ROM.h5 TRACK.h5 [--steps 400] [--spans 1,4,16]
+    python studies/rom_plant_carry.py CONFIG TRUTH_ROM.h5 TRACK.h5 [--steps 400] [--spans 1,4,16]
 
 Replays the measured chamber pressures of a track.h5 (one row per control step) through the
 plant's reduced model (``RomPlant``, blocking: the solves in this process, timed): a warm

@@ -1,7 +1,7 @@
 """Newton iterations per point of a sweep over the first LEVELS x LEVELS points of the paper
 grid (the cause of the sweep's time, independent of the machine's load).
 
-    python benchmarks/sweep_iterations.py [--levels 12] [--workers 2]
+    python studies/sweep_iterations.py [--levels 12] [--workers 2]
 
 Prints the points, the wall time, the mean and maximum Newton iterations per solved point and
 the mean solve time. Measured 2026-12-16 (12 levels, 144 points): 3.22 iterations per point with

@@ -1,7 +1,7 @@
 """Mesh convergence of the tip pose (issue 11, part 3): prints the refinement table.
 
-    python benchmarks/convergence_study.py [--config ci|paper|PATH] [--levels 1 2 3]
-        [--refine all|axial|segments|layers|section] [--element q1p0|...] [--json]
+    python studies/convergence_study.py [--config ci|paper|PATH] [--levels 1 2 3]
+        [--refine all|axial|segments|layers|section] [--json]
 
 Gravity is switched off (``solver.gravity_m_s2 = 0``) to isolate the discretisation.
 For each refinement level s the ``robot.divisions`` counts selected by ``--refine`` are
@@ -43,7 +43,6 @@ def refined(
     cfg,
     level: int,
     refine: str = "all",
-    element: str | None = None,
     gravity: float = 0.0,
     fibre_modulus_mpa: float | None = None,
 ):
@@ -57,8 +56,6 @@ def refined(
     for key in REFINE[refine]:
         div[key] = div[key] * level
     d["solver"]["gravity_m_s2"] = gravity
-    if element is not None:
-        d["robot"]["element"] = element
     if fibre_modulus_mpa is not None:
         d["robot"]["wrapping"]["fibre_modulus_mpa"] = fibre_modulus_mpa
     return Config.model_validate(d)
@@ -158,7 +155,6 @@ def main(argv=None) -> int:
     ap.add_argument("--config", default="ci")
     ap.add_argument("--levels", type=int, nargs="+", default=[1, 2, 3])
     ap.add_argument("--refine", choices=sorted(REFINE), default="all")
-    ap.add_argument("--element", choices=["q1p0", "q1p0_eas", "q1p0_ans"], default=None)
     ap.add_argument("--fibre-modulus", type=float, default=None, help="override robot.wrapping.fibre_modulus_mpa")
     ap.add_argument("--quick", action="store_true", help="only the quantities at [u_max/2, 0, 0]")
     ap.add_argument("--json", action="store_true")
@@ -166,7 +162,7 @@ def main(argv=None) -> int:
     base = load(a.config)
     rows = []
     print(
-        f"# {a.config}, refine {a.refine}, element {a.element or 'config default'}, "
+        f"# {a.config}, refine {a.refine}, "
         f"fibre modulus {a.fibre_modulus or 'config'}, gravity 0",
         flush=True,
     )
@@ -177,7 +173,7 @@ def main(argv=None) -> int:
     )
     print("|---|---|---|---|---|---|---|---|---|---|", flush=True)
     for s in a.levels:
-        r = measure(refined(base, s, a.refine, a.element, fibre_modulus_mpa=a.fibre_modulus), a.quick)
+        r = measure(refined(base, s, a.refine, fibre_modulus_mpa=a.fibre_modulus), a.quick)
         rows.append(r)
         print(
             f"| {s} | {r['hexes']} | {r['dofs']} | {r['bend_5']:.4f} | {r['bend_half']:.3f} | {r['bend_max']:.3f} "
@@ -196,7 +192,6 @@ def main(argv=None) -> int:
                 {
                     "config": a.config,
                     "refine": a.refine,
-                    "element": a.element,
                     "levels": a.levels,
                     "fibre_modulus_mpa": a.fibre_modulus,
                     "rows": rows,

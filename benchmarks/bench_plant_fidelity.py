@@ -1,7 +1,7 @@
 """How far the simulated robot (the table plant, softnav.plant.fem_plant.FemPlant) is from
 a direct FEM solve of its own robot, at random pressures in [0, u_max]^3.
 
-    python benchmarks/plant_fidelity.py CONFIG TRUTH_SWEEP.h5 [--points 12] [--seed 3]
+    python benchmarks/bench_plant_fidelity.py CONFIG TRUTH_SWEEP.h5 [--points 12] [--seed 3]
 
 CONFIG is the config the truth sweep was made for (its ``plant_config``: the fabricated
 robot, its tilted gravity); TRUTH_SWEEP.h5 its truth sweep, made with

@@ -18,7 +18,7 @@ training size n (the first n points of the training design) it fits
 * ``nominal``: the nominal FEM model with the registration fitted alone (rigid + coil).
 
 Prints a table of the test-set tip position RMS (mm) and one JSON line. Run:
-``python benchmarks/calibration_vs_lwpr.py [--sizes 8 16 32 64] [--test 32]``.
+``python studies/calibration_vs_lwpr.py [--sizes 8 16 32 64] [--test 32]``.
 """
 
 from __future__ import annotations

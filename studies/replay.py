@@ -1,5 +1,8 @@
 """Fake-clock replay of the closed loop: :class:`ClosedLoop` against the simulated robot
-without a serial line, a pty or real time, for studies of the control law.
+without a serial line, a pty or real time, for studies of the control law (the gain,
+pose-filter and Jacobian figures of docs/controller.md and docs/track.md). A study tool,
+not part of the package (it lived in softnav.control.replay up to ad132db): run from the
+repository root with ``sys.path.insert(0, "studies"); from replay import replay``.
 
 The loop is the real one (:class:`softnav.control.loop.ClosedLoop`, same controller,
 checks, filter, approach and log); the clients are replaced by direct calls:

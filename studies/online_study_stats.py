@@ -1,6 +1,6 @@
 """The live models' run statistics of a study's variants (the ``online`` study).
 
-    python benchmarks/online_study_stats.py [results/studies/online]
+    python studies/online_study_stats.py [results/studies/online]
 
 For each variant folder's track.h5: the online Jacobian's per-step reduced solves
 (``online_*``), the fem_async baseline's update rate and solve time (``fem_async_*``), the

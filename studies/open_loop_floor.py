@@ -1,7 +1,7 @@
 """What the open-loop (feedforward) error is made of: the calibrated model's open-loop
 figure-eight against the simulated robot with one part of the rig switched off at a time.
 
-    python benchmarks/open_loop_floor.py RESULTS [--out DIR]
+    python studies/open_loop_floor.py RESULTS [--out DIR]
 
 RESULTS is a pipeline's results folder (``softnav run pipelines/ci.yaml`` or paper.yaml:
 ``calibrate/calibrated.yaml``, ``sweep.h5``, ``lookup.h5``, ``truth_sweep.h5``). Each

@@ -1,7 +1,7 @@
 """Single-chamber pressure continuation: bending against pressure until Newton first fails
 (under pressure control, the limit point), upright and hanging.
 
-    python benchmarks/limit_point.py configs/paper.yaml [--max 200] [--step 2]
+    python studies/limit_point.py configs/paper.yaml [--max 200] [--step 2]
 
 Prints one line per pressure (bending, Newton iterations) and where the continuation stops.
 Warm-started Newton (softnav.fem.solve.Newton) from the previous converged state.
