@@ -162,8 +162,7 @@ def main(argv=None) -> int:
     base = load(a.config)
     rows = []
     print(
-        f"# {a.config}, refine {a.refine}, "
-        f"fibre modulus {a.fibre_modulus or 'config'}, gravity 0",
+        f"# {a.config}, refine {a.refine}, fibre modulus {a.fibre_modulus or 'config'}, gravity 0",
         flush=True,
     )
     print(
