@@ -338,17 +338,16 @@ class Solver(_Model):
 
 class Sweep(_Model):
     """The pressure grid: ``chambers`` are swept over ``points_per_axis`` values each from 0
-    to ``upper_kpa`` (default u_max); ``spacing`` 'uniform' or 'cosine' (denser near the ends)
-    or an explicit list of ``levels_kpa``. ``symmetry_copies``: the dihedral symmetry of the
-    cross-section does the rest: only the triangle p_c1 <= p_c0 of the grid is solved, the other
-    half is its mirror image (across the plane bisecting the swept chambers), and rotations by
-    360/N deg fill the other chambers; the sweep checks the mesh is symmetric, node by node,
-    and refuses otherwise (set it false for a robot with unequal chambers)."""
+    to ``upper_kpa`` (default u_max) in equal steps, or an explicit list of ``levels_kpa``.
+    ``symmetry_copies``: the dihedral symmetry of the cross-section does the rest: only the
+    triangle p_c1 <= p_c0 of the grid is solved, the other half is its mirror image (across
+    the plane bisecting the swept chambers), and rotations by 360/N deg fill the other
+    chambers; the sweep checks the mesh is symmetric, node by node, and refuses otherwise
+    (set it false for a robot with unequal chambers)."""
 
     chambers: tuple[int, ...] = (0, 1)
     points_per_axis: Annotated[int, Field(ge=2)] = 31
     upper_kpa: Positive | None = None
-    spacing: Literal["uniform", "cosine"] = "uniform"
     levels_kpa: tuple[NonNeg, ...] | None = None
     store_displacements: bool = False
     symmetry_copies: bool = True
@@ -393,8 +392,6 @@ class Cavity(_Model):
         return self
 
 
-#: fit weights of the local Jacobian (softnav.control.jacobian.fit_weights)
-Weighting = Literal["none", "inverse_du", "gaussian_du", "inverse_image"]
 #: how the controller gets its Jacobian (softnav.control.controller)
 #: "fitted": the paper's eq. 5 on the FOV neighbours; "analytic": the sweep's exact
 #: sensitivities interpolated at the current pressures; "fem_async": the full FEM solved in a
@@ -419,8 +416,6 @@ class Controller(_Model):
     fov_max_deg: Annotated[float, Field(gt=0, lt=90, allow_inf_nan=False)] = 30.0
     h_min: PosInt | None = None
     pressure_radius_kpa: Positive | None = None
-    weighting: Weighting = "none"
-    weight_scale: Positive | None = None
     qp_lambda: Positive = 1.0
     qp_w: NonNeg = 0.1
     du_max_kpa: Positive | None = 5.0
@@ -643,8 +638,8 @@ class Track(_Model):
 class Probe(_Model):
     """``softnav probe`` (docs/probe.md): the calibration sequence over [0, u_max]^N.
 
-    ``design`` 'sobol' (scrambled, scipy.stats.qmc.Sobol; ``points`` rounded up to a power of
-    two) or 'lhs' (Latin hypercube), seeded by ``seed``. After every ``return_every`` design
+    The design is a scrambled Sobol sequence (scipy.stats.qmc.Sobol; ``points`` rounded up to
+    a power of two), seeded by ``seed``. After every ``return_every`` design
     points the sequence steps back to ``return_fraction`` of the last point (towards zero)
     and holds there (phase "return": approached from above, it exposes hysteresis; 0: no
     returns). A point counts as settled when the mean tracker position of the last
@@ -660,7 +655,6 @@ class Probe(_Model):
     the model's error (softnav.calibrate.hysteresis); 0: no pairs. The default 3 kPa is
     6x the simulated robot's 0.5 kPa band, so the dip always crosses it."""
 
-    design: Literal["sobol", "lhs"] = "sobol"
     points: Annotated[int, Field(ge=2, le=4096)] = 64
     seed: int = 0
     return_every: Annotated[int, Field(ge=0)] = 4

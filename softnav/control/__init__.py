@@ -4,13 +4,7 @@ from softnav.control.camera import VirtualCamera, project_points
 from softnav.control.controller import Controller, ControllerParams, StepResult, controller_params
 from softnav.control.fov import FovSelection, select_neighbours
 from softnav.control.ik import IKParams, IKResult, OsqpWorkspace, solve_ik
-from softnav.control.jacobian import (
-    JacobianFit,
-    analytic_jacobian,
-    fit_jacobian,
-    fit_weights,
-    interpolate_sensitivities,
-)
+from softnav.control.jacobian import JacobianFit, analytic_jacobian, fit_jacobian, interpolate_sensitivities
 from softnav.control.operator import joystick_command
 
 __all__ = [
@@ -26,7 +20,6 @@ __all__ = [
     "analytic_jacobian",
     "controller_params",
     "fit_jacobian",
-    "fit_weights",
     "interpolate_sensitivities",
     "joystick_command",
     "project_points",

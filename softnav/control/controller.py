@@ -28,13 +28,7 @@ from softnav.config import JacobianMode
 from softnav.control.camera import project_points
 from softnav.control.fov import select_neighbours
 from softnav.control.ik import IKParams, OsqpWorkspace, solve_ik
-from softnav.control.jacobian import (
-    WEIGHTINGS,
-    analytic_jacobian,
-    fit_jacobian,
-    fit_weights,
-    interpolate_sensitivities,
-)
+from softnav.control.jacobian import analytic_jacobian, fit_jacobian, interpolate_sensitivities
 from softnav.control.operator import feedforward_command, joystick_command
 from softnav.geometry.cavity import Cavity
 from softnav.geometry.frames import tip_frames
@@ -62,12 +56,6 @@ class ControllerParams:
         Neighbours required (default N + 2; must exceed N).
     pressure_radius_kpa : float or None
         Also require ``|u_j - u| <= r`` for neighbours.
-    weighting : str
-        Fit weights, see :func:`softnav.control.jacobian.fit_weights`.
-    weight_scale : float or None
-        Scale of the weights (kPa, or image units for ``"inverse_image"``).
-    intercept : bool
-        Fit an image offset as well (default False, as in the paper).
     qp_lambda, qp_w, ls_mu : float
         IK weights, see :mod:`softnav.control.ik`.
     du_max_kpa : float or None
@@ -101,9 +89,6 @@ class ControllerParams:
     fov_max_deg: float = _default("fov_max_deg")
     h_min: int | None = _default("h_min")
     pressure_radius_kpa: float | None = _default("pressure_radius_kpa")
-    weighting: str = _default("weighting")
-    weight_scale: float | None = _default("weight_scale")
-    intercept: bool = False
     qp_lambda: float = _default("qp_lambda")
     qp_w: float = _default("qp_w")
     ls_mu: float = 1e-6
@@ -129,12 +114,9 @@ class ControllerParams:
             )
         if not np.isfinite(self.fov_widen_factor) or self.fov_widen_factor < 1.0:
             raise ValueError(f"ControllerParams.fov_widen_factor must be >= 1, got {self.fov_widen_factor!r}")
-        for name in ("pressure_radius_kpa", "weight_scale"):
-            value = getattr(self, name)
-            if value is not None and (not np.isfinite(value) or value <= 0.0):
-                raise ValueError(f"ControllerParams.{name} must be None or finite and > 0, got {value!r}")
-        if self.weighting not in WEIGHTINGS:
-            raise ValueError(f"ControllerParams.weighting must be one of {WEIGHTINGS}, got {self.weighting!r}")
+        r = self.pressure_radius_kpa
+        if r is not None and (not np.isfinite(r) or r <= 0.0):
+            raise ValueError(f"ControllerParams.pressure_radius_kpa must be None or finite and > 0, got {r!r}")
         if self.jacobian not in JACOBIAN_MODES:
             raise ValueError(f"ControllerParams.jacobian must be one of {JACOBIAN_MODES}, got {self.jacobian!r}")
         if self.sensitivity_k < 1:
@@ -355,8 +337,7 @@ class Controller:
             )
         image, _ = project_points(self.table.target_point_mm[sel.indices], p, rot, prm.focal_mm)
         du = self.table.pressure_kpa[sel.indices] - u
-        weights = fit_weights(prm.weighting, du, image, prm.weight_scale)
-        fit = fit_jacobian(image, du, weights, prm.intercept)
+        fit = fit_jacobian(image, du)
         return _Linearisation(fit.jacobian, fit.cond, fit.residual_rms, fit.rank, sel.indices.size, sel.alpha_deg)
 
     def _analytic(self, u, p, rot, pointing, normal) -> _Linearisation:
@@ -408,13 +389,13 @@ def controller_params(cfg, **overrides) -> ControllerParams:
     ----------
     cfg : softnav.config.Config
     **overrides
-        Fields not in the config section (``intercept``, ``focal_mm``, ``ls_mu``,
+        Fields not in the config section (``focal_mm``, ``ls_mu``,
         ``eq_tol``, ``reuse_solver``), or replacements for testing.
 
     Raises
     ------
     softnav.errors.ConfigError
-        If the combination is invalid (e.g. an unknown weighting, fov_half_angle_deg > fov_max_deg);
+        If the combination is invalid (e.g. an unknown Jacobian mode, fov_half_angle_deg > fov_max_deg);
         the message names the ``controller.`` key.
     """
     from softnav.errors import ConfigError

@@ -6,22 +6,9 @@ With neighbours j, image displacements ``y_j`` (the projections of ``s_j`` in
 the *current* camera L; the current pointing point is the image origin) and
 pressure differences ``du_j = u_j - u``, each row of J solves
 
-    min_J  sum_j  w_j || y_j - J du_j ||^2                    (eq. 5)
+    min_J  sum_j  || y_j - J du_j ||^2                    (eq. 5)
 
-i.e. a linear model through the image origin (``intercept=False``, the
-paper's choice and the default).  With ``intercept=True`` a constant offset
-``y_0`` is fitted too (``y_j ~ y_0 + J du_j``); it absorbs a mismatch between
-the current pointing point and the table (e.g. a plant that differs from the
-model), at the price of one more unknown per row.
-
-Weights (``weighting``), all normalised to mean 1:
-
-* ``"none"``: ``w_j = 1`` (paper);
-* ``"inverse_du"``: ``w_j = 1 / (|du_j| + scale)``, favouring samples close in pressure;
-* ``"gaussian_du"``: ``w_j = exp(-|du_j|^2 / (2 scale^2))``;
-* ``"inverse_image"``: ``w_j = 1 / (|y_j| + scale)``, favouring samples near the image centre.
-
-``scale`` defaults to the median of ``|du_j|`` (or of ``|y_j|``).
+i.e. an unweighted linear model through the image origin, the paper's choice.
 
 Analytic Jacobian
 -----------------
@@ -39,14 +26,10 @@ has ``x_c = (0, 0, t)``, so ``dy = (f / t) [x_L y_L]^T ds``.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import get_args
 
 import numpy as np
 
-from softnav.config import Weighting
 from softnav.lookup.table import SampleTable
-
-WEIGHTINGS: tuple[str, ...] = get_args(Weighting)
 
 
 @dataclass(frozen=True)
@@ -56,54 +39,22 @@ class JacobianFit:
     Attributes
     ----------
     jacobian : (2, N) float
-    offset : (2,) float
-        Fitted image intercept (zeros when not fitted).
     cond : float
-        2-norm condition number of the (weighted) design matrix; inf if rank deficient.
+        2-norm condition number of the design matrix; inf if rank deficient.
     residual_rms : float
-        RMS of the unweighted image residuals ``|y_j - y_0 - J du_j|``.
+        RMS of the image residuals ``|y_j - J du_j|``.
     rank : int
         Numerical rank of the design matrix.
     """
 
     jacobian: np.ndarray
-    offset: np.ndarray
     cond: float
     residual_rms: float
     rank: int
 
 
-def fit_weights(kind: str, du: np.ndarray, image: np.ndarray, scale: float | None = None) -> np.ndarray:
-    """Per-sample weights of the fit (see module docstring).
-
-    Parameters
-    ----------
-    kind : {"none", "inverse_du", "gaussian_du", "inverse_image"}
-    du : (h, N) float
-    image : (h, 2) float
-    scale : float, optional
-
-    Returns
-    -------
-    w : (h,) float
-        Positive, mean 1.
-    """
-    if kind == "none":
-        return np.ones(du.shape[0])
-    if kind not in WEIGHTINGS:
-        raise ValueError(f"weighting must be one of {WEIGHTINGS}, got {kind!r}")
-    dist = np.linalg.norm(image if kind == "inverse_image" else du, axis=1)
-    if scale is None:
-        scale = float(np.median(dist)) if dist.size else 1.0
-    scale = max(scale, 1e-12)
-    w = np.exp(-0.5 * (dist / scale) ** 2) if kind == "gaussian_du" else 1.0 / (dist + scale)
-    return w / w.mean()
-
-
-def fit_jacobian(
-    image: np.ndarray, du: np.ndarray, weights: np.ndarray | None = None, intercept: bool = False
-) -> JacobianFit:
-    """Weighted least-squares fit of ``y_j = [y_0 +] J du_j`` (paper eq. 5).
+def fit_jacobian(image: np.ndarray, du: np.ndarray) -> JacobianFit:
+    """Least-squares fit of ``y_j = J du_j`` (paper eq. 5).
 
     Parameters
     ----------
@@ -111,10 +62,6 @@ def fit_jacobian(
         Image displacements ``y_j`` relative to the image origin.
     du : (h, N) float
         Pressure differences ``u_j - u_current``.
-    weights : (h,) float, optional
-        Non-negative sample weights (default all 1).
-    intercept : bool
-        Also fit an image offset ``y_0``.
 
     Returns
     -------
@@ -128,18 +75,14 @@ def fit_jacobian(
     image, du = np.asarray(image, dtype=float), np.asarray(du, dtype=float)
     if image.ndim != 2 or image.shape[1] != 2 or du.ndim != 2 or du.shape[0] != image.shape[0]:
         raise ValueError(f"image must be (h, 2) and du (h, N) with the same h; got {image.shape}, {du.shape}")
-    design = np.column_stack([du, np.ones(du.shape[0])]) if intercept else du
-    if design.shape[0] < design.shape[1]:
-        raise ValueError(f"need at least {design.shape[1]} samples to fit, got {design.shape[0]}")
-    sw = np.ones(du.shape[0]) if weights is None else np.sqrt(np.asarray(weights, dtype=float))
-    coef, _, rank, sv = np.linalg.lstsq(design * sw[:, None], image * sw[:, None], rcond=None)
-    n = du.shape[1]
-    jac = coef[:n].T
-    offset = coef[n] if intercept else np.zeros(2)
-    resid = image - offset - du @ jac.T
-    cond = float(sv[0] / sv[-1]) if rank == design.shape[1] else float("inf")
+    if du.shape[0] < du.shape[1]:
+        raise ValueError(f"need at least {du.shape[1]} samples to fit, got {du.shape[0]}")
+    coef, _, rank, sv = np.linalg.lstsq(du, image, rcond=None)
+    jac = coef.T
+    resid = image - du @ jac.T
+    cond = float(sv[0] / sv[-1]) if rank == du.shape[1] else float("inf")
     rms = float(np.sqrt(np.mean(np.einsum("ij,ij->i", resid, resid))))
-    return JacobianFit(jacobian=jac, offset=offset, cond=cond, residual_rms=rms, rank=int(rank))
+    return JacobianFit(jacobian=jac, cond=cond, residual_rms=rms, rank=int(rank))
 
 
 def target_sensitivity(

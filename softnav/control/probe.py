@@ -4,8 +4,8 @@ workspace, each point held until the tip pose settles (docs/probe.md).
 Design (:func:`probe_sequence`)
 -------------------------------
 ``probe.points`` points of a scrambled Sobol sequence (``scipy.stats.qmc.Sobol``, the
-count rounded up to a power of two so the sequence keeps its balance) or a Latin
-hypercube (``qmc.LatinHypercube``), seeded by ``probe.seed``, scaled to [0, u_max]^N.
+count rounded up to a power of two so the sequence keeps its balance), seeded by
+``probe.seed``, scaled to [0, u_max]^N.
 After every ``probe.return_every`` design points the sequence steps back towards zero,
 to ``probe.return_fraction`` times the last point (phase ``return``): every chamber is
 then approached from above, where the design points are approached from either side,
@@ -56,11 +56,8 @@ def probe_design(n_chambers: int, u_max_kpa: float, p: Probe) -> np.ndarray:
     """The space-filling design (M, N) kPa in [0, u_max]^N (module docstring)."""
     from scipy.stats import qmc
 
-    if p.design == "sobol":
-        m = max(1, math.ceil(math.log2(p.points)))
-        unit = qmc.Sobol(d=n_chambers, scramble=True, seed=p.seed).random_base2(m)
-    else:
-        unit = qmc.LatinHypercube(d=n_chambers, seed=p.seed).random(p.points)
+    m = max(1, math.ceil(math.log2(p.points)))
+    unit = qmc.Sobol(d=n_chambers, scramble=True, seed=p.seed).random_base2(m)
     return np.clip(unit * u_max_kpa, 0.0, u_max_kpa)
 
 

@@ -112,7 +112,7 @@ class ProbeStage(Stage):
             "link": link_name,
             "status": status,
             "message": message,
-            "design": cfg.probe.design,
+            "design": "sobol",  # softnav.control.probe.probe_design
             "seed": cfg.probe.seed,
             "simulated": robot is not None,
             "u_max_kpa": u_max,

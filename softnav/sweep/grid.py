@@ -13,8 +13,8 @@ from softnav.errors import ConfigError
 def grid_levels(cfg: Config) -> np.ndarray:
     """Pressure levels (kPa) along each swept axis, ascending, starting at 0.
 
-    'uniform' is the paper's 31 equal steps; 'cosine' clusters points near both ends
-    (Chebyshev-Lobatto spacing), an example of the paper's "flexible function".
+    Equal steps (the paper's 31) from 0 to ``sweep.upper_kpa`` (default u_max), or the
+    explicit ``sweep.levels_kpa``.
     """
     s, umax = cfg.sweep, cfg.robot.u_max_kpa
     if s.levels_kpa is not None:
@@ -25,10 +25,7 @@ def grid_levels(cfg: Config) -> np.ndarray:
             raise ConfigError(f"sweep.levels_kpa = {list(s.levels_kpa)}: must start at 0 (the rest state)")
     else:
         upper = umax if s.upper_kpa is None else s.upper_kpa
-        t = np.linspace(0.0, 1.0, s.points_per_axis)
-        if s.spacing == "cosine":
-            t = 0.5 * (1.0 - np.cos(math.pi * t))
-        lv = upper * t
+        lv = upper * np.linspace(0.0, 1.0, s.points_per_axis)
     if lv[-1] > umax + 1e-12:
         raise ConfigError(f"sweep: grid reaches {lv[-1]} kPa, above robot.u_max_kpa = {umax}")
     return lv

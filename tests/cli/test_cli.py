@@ -50,7 +50,7 @@ def _set(dotted: str, value):
 
 # every section, every kind of bad value: (edit, text the one line must contain)
 BAD_VALUES = [
-    (_set("controller.weighting", "gausian"), "controller.weighting = 'gausian'"),
+    (_set("track.pose_filter", "kalman"), "track.pose_filter = 'kalman'"),
     (_set("controller.fov_half_angle_deg", 50.0), "fov_half_angle_deg = 50.0: above fov_max_deg"),
     (_set("controller.fov_max_deg", 95.0), "controller.fov_max_deg = 95.0"),
     (_set("controller.jacobian", "exact"), "controller.jacobian = 'exact'"),
@@ -61,7 +61,7 @@ BAD_VALUES = [
     (_set("plant.hysteresis_kpa", 80.0), "plant.hysteresis_kpa = 80.0"),
     (_set("solver.tol_force", float("inf")), "solver.tol_force"),
     (_set("solver.gravity_direction", [0.0, 0.0, 0.0]), "gravity_direction"),
-    (_set("sweep.spacing", "log"), "sweep.spacing = 'log'"),
+    (_set("robot.material.law", "ogden"), "robot.material.law = 'ogden'"),
     (_set("sweep.points_per_axis", 1), "sweep.points_per_axis = 1"),
     (_set("cavity.diameter_mm", -300.0), "cavity.diameter_mm = -300.0"),
     (_set("cavity.shape", "cube"), "cavity.shape = 'cube'"),
@@ -91,7 +91,7 @@ def test_mesh_refuses_any_bad_value_in_any_section(tmp_path, edit, text):
 
 
 def test_every_command_refuses_a_bad_config_the_same_way(tmp_path):
-    cfg = _config(tmp_path, _set("controller.weighting", "gausian"))
+    cfg = _config(tmp_path, _set("track.pose_filter", "kalman"))
     x = tmp_path / "x.h5"
     for args in (
         ["mesh", cfg, "-o", tmp_path / "m"],
@@ -103,7 +103,7 @@ def test_every_command_refuses_a_bad_config_the_same_way(tmp_path):
         ["report", cfg, "--sweep", x, "--track", x, "-o", tmp_path / "r"],
     ):
         code, lines = _cli(*args)
-        assert code == 2 and len(lines) == 1 and "controller.weighting = 'gausian'" in lines[0], (args, lines)
+        assert code == 2 and len(lines) == 1 and "track.pose_filter = 'kalman'" in lines[0], (args, lines)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["cfg.yaml"]
 
 

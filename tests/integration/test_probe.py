@@ -41,16 +41,16 @@ def truth(tmp_path_factory):
 
 
 # ------------------------------------------------------------------ the design
-def test_sobol_and_lhs_designs_stratify_every_axis():
-    for design, n in (("sobol", 16), ("lhs", 12)):
-        p = Probe(design=design, points=n, seed=4)
-        x = probe_design(3, U_MAX, p)
-        assert x.shape == (n, 3) and x.min() >= 0 and x.max() <= U_MAX
-        # both put exactly one point into each of the n equal bins of every axis
-        for k in range(3):
-            bins = np.floor(x[:, k] / U_MAX * n).astype(int)
-            assert sorted(bins) == list(range(n)), (design, k)
-        assert np.array_equal(x, probe_design(3, U_MAX, p))  # seeded
+def test_sobol_design_stratifies_every_axis():
+    n = 16
+    p = Probe(points=n, seed=4)
+    x = probe_design(3, U_MAX, p)
+    assert x.shape == (n, 3) and x.min() >= 0 and x.max() <= U_MAX
+    # exactly one point in each of the n equal bins of every axis
+    for k in range(3):
+        bins = np.floor(x[:, k] / U_MAX * n).astype(int)
+        assert sorted(bins) == list(range(n)), k
+    assert np.array_equal(x, probe_design(3, U_MAX, p))  # seeded
     assert probe_design(3, U_MAX, Probe(points=10)).shape == (16, 3)  # Sobol: a power of two
 
 
@@ -207,10 +207,10 @@ def test_cli_probe_and_bad_input(tmp_path, truth):
     assert res.exit_code == 0, res.output
     assert "4 of 4 points settled" in res.output and schema.read_probe(out).n_points == 4
     bad = yaml.safe_load(path.read_text())
-    bad["probe"]["design"] = "grid"
+    bad["probe"]["return_fraction"] = 1.5
     path.write_text(yaml.safe_dump(bad))
     res = CliRunner().invoke(app, ["probe", str(path), "--truth", str(truth), "-o", str(out)])
-    assert res.exit_code == 2 and "probe.design = 'grid'" in res.output and "Traceback" not in res.output
+    assert res.exit_code == 2 and "probe.return_fraction = 1.5" in res.output and "Traceback" not in res.output
 
 
 def test_fake_clock_keeps_the_device_safety(truth):

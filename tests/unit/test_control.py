@@ -16,7 +16,7 @@ from softnav.control.camera import VirtualCamera, project_points
 from softnav.control.controller import Controller, ControllerParams, controller_params
 from softnav.control.fov import cone_members, select_neighbours
 from softnav.control.ik import IKParams, OsqpWorkspace, solve_ik
-from softnav.control.jacobian import analytic_jacobian, fit_jacobian, fit_weights, interpolate_sensitivities
+from softnav.control.jacobian import analytic_jacobian, fit_jacobian, interpolate_sensitivities
 from softnav.errors import ConfigError
 from softnav.geometry.cavity import MeshCavity, Sphere
 from softnav.geometry.frames import paper_grid_pressures, pcc_pose_from_pressure, pcc_sweep, tip_frame
@@ -58,13 +58,8 @@ def test_fit_recovers_a_known_linear_map():
     fit = fit_jacobian(du @ A_TRUE.T, du)
     np.testing.assert_allclose(fit.jacobian, A_TRUE, rtol=0, atol=1e-9)
     assert fit.rank == 3 and fit.residual_rms < 1e-12 and np.isfinite(fit.cond)
-    offset = np.array([0.02, -0.01])
-    weights = fit_weights("gaussian_du", du, du @ A_TRUE.T)
-    fit = fit_jacobian(offset + du @ A_TRUE.T, du, weights, intercept=True)
-    np.testing.assert_allclose(fit.jacobian, A_TRUE, atol=1e-9)
-    np.testing.assert_allclose(fit.offset, offset, atol=1e-12)
-    with pytest.raises(ValueError, match="at least 4 samples"):
-        fit_jacobian(np.zeros((3, 2)), np.zeros((3, 3)), intercept=True)
+    with pytest.raises(ValueError, match="at least 3 samples"):
+        fit_jacobian(np.zeros((2, 2)), np.zeros((2, 3)))
 
 
 def test_controller_fits_a_synthetic_linear_table(sphere):
@@ -373,13 +368,13 @@ def test_controller_params_from_config(ci_config):
     # online_budget_s: the track stage's wiring of the online model (a deadline), not a step parameter
     shared = set(ControllerCfg.model_fields) - {"u_max_kpa", "online_budget_s"}
     assert all(getattr(params, k) == getattr(ci_config.controller, k) for k in shared)
-    # the config refuses an unknown weighting when it is loaded ...
-    with pytest.raises(ValueError, match="weighting"):
-        ControllerCfg(weighting="cubic")
+    # the config refuses an unknown Jacobian mode when it is loaded ...
+    with pytest.raises(ValueError, match="jacobian"):
+        ControllerCfg(jacobian="cubic")
     # ... and the parameter builder still refuses one that bypassed validation
-    unchecked = ControllerCfg.model_construct(**dict(ci_config.controller.model_dump(), weighting="cubic"))
+    unchecked = ControllerCfg.model_construct(**dict(ci_config.controller.model_dump(), jacobian="cubic"))
     bad = ci_config.model_copy(update={"controller": unchecked})
-    with pytest.raises(ConfigError, match="controller.weighting"):
+    with pytest.raises(ConfigError, match="controller.jacobian"):
         controller_params(bad)
 
 
