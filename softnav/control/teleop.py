@@ -34,6 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
+from softnav._optional import require
 from softnav.control.loop import ClosedLoop, TrackLog
 from softnav.errors import InputError
 from softnav.geometry.frames import tip_frame
@@ -286,11 +287,7 @@ def _pygame(what: str):
     import os
 
     os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")  # no banner on stdout
-    try:
-        import pygame
-    except ImportError:
-        raise InputError(f"{what} needs pygame (pip install 'softnav[teleop]')") from None
-    return pygame
+    return require("pygame", "teleop", what)
 
 
 class GamepadInput:

@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 
+from softnav._optional import require
 from softnav.config import Robot, Solver
 from softnav.fem import kernels
 from softnav.fem.model import LoadedModel, prepare_loads
@@ -31,14 +32,11 @@ def felupe_law(material):
     :class:`softnav.config.Material`), for ``SolidBodyNearlyIncompressible``: ``NeoHooke``,
     or felupe's ``mooney_rivlin`` / ``yeoh`` strain energies in ``Hyperelastic`` (automatic
     differentiation by tensortrax, felupe's optional dependency)."""
-    import felupe as fem
+    fem = require("felupe", "verify", "the felupe reference model")
 
     if material.law == "neo_hooke":
         return fem.NeoHooke(mu=material.shear_modulus_mpa)
-    try:
-        import tensortrax  # noqa: F401
-    except ImportError as exc:  # pragma: no cover - depends on the environment
-        raise ImportError(f"felupe's {material.law} law needs tensortrax (pip install tensortrax)") from exc
+    require("tensortrax", "verify", f"felupe's {material.law} law")
     if material.law == "mooney_rivlin":
         return fem.Hyperelastic(fem.mooney_rivlin, C10=material.c10_mpa, C01=material.c01_mpa)
     if material.law == "yeoh":
@@ -59,7 +57,7 @@ class FelupeModel(LoadedModel):
     @classmethod
     def build(cls, mesh: Mesh, robot: Robot, solver: Solver, fixed_dofs: np.ndarray | None = None) -> "FelupeModel":
         """``fixed_dofs`` (ndof,) bool overrides the default clamp (all dofs of the base nodes)."""
-        import felupe as fem
+        fem = require("felupe", "verify", "the felupe reference model")
 
         fmesh = fem.Mesh(mesh.points.copy(), mesh.hexes.copy(), "hexahedron")
         region = fem.RegionHexahedron(fmesh)

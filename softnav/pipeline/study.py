@@ -19,6 +19,7 @@ from collections.abc import Callable, Mapping
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
+from softnav._optional import require
 from softnav.config import Config
 from softnav.pipeline.model import StudyFile, load_study, study_variants
 from softnav.pipeline.runner import RunOptions, default_registry, run_stages
@@ -154,8 +155,8 @@ def _execute(
             p["options"] = dict(p["options"], workers=cores)
         return [_serial(p, registry, echo) for p in payloads]
     if scheduler is not None:
-        from dask.distributed import Client
-        from dask.distributed import as_completed as dask_completed
+        distributed = require("dask.distributed", "cluster", "the Dask scheduler (--scheduler)")
+        Client, dask_completed = distributed.Client, distributed.as_completed
 
         with Client(scheduler) as client:
             futures = [

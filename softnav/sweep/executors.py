@@ -17,6 +17,7 @@ import multiprocessing as mp
 import os
 from collections.abc import Iterator
 
+from softnav._optional import require
 from softnav.errors import InputError
 from softnav.sweep.worker import solve_chain
 
@@ -169,7 +170,7 @@ class DaskExecutor:
     name = "dask"
 
     def __init__(self, address: str | None = None, client=None, timeout_s: float = 10.0):
-        from distributed import Client
+        Client = require("dask.distributed", "cluster", "the Dask scheduler (--scheduler)").Client
 
         if client is None:
             try:
@@ -189,7 +190,7 @@ class DaskExecutor:
         return fut
 
     def wait_any(self, timeout=None):
-        from distributed import wait
+        from dask.distributed import wait
 
         try:
             res = wait(list(self.pending), timeout=timeout, return_when="FIRST_COMPLETED")

@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from softnav._optional import require
 from softnav.view.scene import OrthoView, Shot, cast_image, fov_footprint, shade_quads
 
 
@@ -347,8 +348,7 @@ def write_video(renderer: Renderer, path: Path, fps: float, progress: bool = Fal
                 bar.advance()
             frames[0].save(path, save_all=True, append_images=frames[1:], duration=int(round(1000 / fps)), loop=0)
         else:
-            import imageio_ffmpeg
-
+            imageio_ffmpeg = require("imageio_ffmpeg", "video", "an MP4 video (softnav view -o *.mp4)")
             h, w = renderer.cfg.height_px, renderer.cfg.width_px
             writer = imageio_ffmpeg.write_frames(
                 str(path),

@@ -166,7 +166,7 @@ def test_cli_teleop_runs_and_refuses_bad_input(files, ci_config, tmp_path):
     # no gamepad here: pygame missing or no device, one line either way
     res = _cli(base + ["--input", "gamepad", "--no-window", "-o", str(tmp_path / "b.h5")])
     assert res.exit_code == 2 and res.output.count("\n") == 1
-    assert "needs pygame" in res.output or "no gamepad" in res.output
+    assert "needs the teleop extra" in res.output or "no gamepad" in res.output
     assert not (tmp_path / "b.h5").exists()
 
 
