@@ -240,12 +240,6 @@ class Robot(_Model):
     wrapping: Wrapping = Wrapping()
     u_max_kpa: Positive
     min_wall_mm: Positive = 0.5
-    #: solid element (docs/model.md "Mesh convergence"): "q1p0" the Q1/P0 mean-dilatation
-    #: hexahedron (softnav.fem.solid); "q1p0_eas" the same with 9 condensed incompatible
-    #: modes (softnav.fem.solid_eas, as Abaqus C3D8I(H)), free of bending (shear) locking;
-    #: "q1p0_ans" Q1/P0 with assumed natural shear strains (softnav.fem.solid_ans): free of
-    #: the bending locking with no non-nodal mode, so the wall cells too
-    element: Literal["q1p0", "q1p0_eas", "q1p0_ans"] = "q1p0"
     #: per-chamber effective pressure gains g_k (chamber k is loaded by g_k times its
     #: pressure; None: all 1), as fitted by ``softnav calibrate`` (docs/calibration.md)
     chamber_gains: tuple[Positive, ...] | None = None
@@ -403,17 +397,16 @@ class Solver(_Model):
 
 class Sweep(_Model):
     """The pressure grid: ``chambers`` are swept over ``points_per_axis`` values each from 0
-    to ``upper_kpa`` (default u_max); ``spacing`` 'uniform' or 'cosine' (denser near the ends)
-    or an explicit list of ``levels_kpa``. ``symmetry_copies``: the dihedral symmetry of the
-    cross-section does the rest: only the triangle p_c1 <= p_c0 of the grid is solved, the other
-    half is its mirror image (across the plane bisecting the swept chambers), and rotations by
-    360/N deg fill the other chambers; the sweep checks the mesh is symmetric, node by node,
-    and refuses otherwise (set it false for a robot with unequal chambers)."""
+    to ``upper_kpa`` (default u_max) in equal steps, or an explicit list of ``levels_kpa``.
+    ``symmetry_copies``: the dihedral symmetry of the cross-section does the rest: only the
+    triangle p_c1 <= p_c0 of the grid is solved, the other half is its mirror image (across
+    the plane bisecting the swept chambers), and rotations by 360/N deg fill the other
+    chambers; the sweep checks the mesh is symmetric, node by node, and refuses otherwise
+    (set it false for a robot with unequal chambers)."""
 
     chambers: tuple[StrictInt, ...] = (0, 1)
     points_per_axis: Annotated[int, Strict(), Field(ge=2)] = 31
     upper_kpa: Positive | None = None
-    spacing: Literal["uniform", "cosine"] = "uniform"
     levels_kpa: tuple[NonNeg, ...] | None = None
     store_displacements: StrictBool = False
     symmetry_copies: StrictBool = True
@@ -461,8 +454,6 @@ class Cavity(_Model):
         return self
 
 
-#: fit weights of the local Jacobian (softnav.control.jacobian.fit_weights)
-Weighting = Literal["none", "inverse_du", "gaussian_du", "inverse_image"]
 #: how the controller gets its Jacobian (softnav.control.controller)
 #: "fitted": the paper's eq. 5 on the FOV neighbours; "analytic": the sweep's exact
 #: sensitivities interpolated at the current pressures; "fem_async": the full FEM solved in a
@@ -487,8 +478,6 @@ class Controller(_Model):
     fov_max_deg: Annotated[float, Strict(), Field(gt=0, lt=90, allow_inf_nan=False)] = 30.0
     h_min: PosInt | None = None
     pressure_radius_kpa: Positive | None = None
-    weighting: Weighting = "none"
-    weight_scale: Positive | None = None
     qp_lambda: Positive = 1.0
     qp_w: NonNeg = 0.1
     du_max_kpa: Positive | None = 5.0
@@ -715,8 +704,8 @@ class Track(_Model):
 class Probe(_Model):
     """``softnav probe`` (docs/probe.md): the calibration sequence over [0, u_max]^N.
 
-    ``design`` 'sobol' (scrambled, scipy.stats.qmc.Sobol; ``points`` rounded up to a power of
-    two) or 'lhs' (Latin hypercube), seeded by ``seed``. After every ``return_every`` design
+    The design is a scrambled Sobol sequence (scipy.stats.qmc.Sobol; ``points`` rounded up to
+    a power of two), seeded by ``seed``. After every ``return_every`` design
     points the sequence steps back to ``return_fraction`` of the last point (towards zero)
     and holds there (phase "return": approached from above, it exposes hysteresis; 0: no
     returns). A point counts as settled when the mean tracker position of the last
@@ -732,7 +721,6 @@ class Probe(_Model):
     the model's error (softnav.calibrate.hysteresis); 0: no pairs. The default 3 kPa is
     6x the simulated robot's 0.5 kPa band, so the dip always crosses it."""
 
-    design: Literal["sobol", "lhs"] = "sobol"
     points: Annotated[int, Strict(), Field(ge=2, le=4096)] = 64
     seed: StrictInt = 0
     return_every: Annotated[int, Strict(), Field(ge=0)] = 4
@@ -868,33 +856,16 @@ class Calibrate(_Model):
 
 
 class Rom(_Model):
-    """The hyper-reduced online model (``softnav rom``, softnav.rom, docs/rom.md).
+    """The hyper-reduced online model (``softnav rom``, softnav.rom, docs/rom.md): local
+    affine bases on a lattice of full FEM states (``lattice_levels``, softnav.rom.local),
+    the rubber cells sampled per lattice box by ECSW (``local_ecsw_tolerance``). Measured
+    on the paper robot (benchmarks/bench_rom.py, 20 random held-out pressures): tip max
+    0.181 mm, axis max 0.136 deg; a warm step 12.2 ms against the full FEM's 99 ms; ~300 s
+    to build on 2 workers (idle). Validated at ``validation_points`` random pressures
+    (``seed``)."""
 
-    ``kind: local`` (the default; softnav.rom.local): local affine bases on a lattice of
-    full FEM states (``lattice_levels``), the rubber cells sampled per lattice box by ECSW
-    (``local_ecsw_tolerance``). Measured on the paper robot (benchmarks/bench_rom.py, 20
-    random held-out pressures): tip max 0.181 mm, axis max 0.136 deg; a warm step 12.2 ms
-    against the full FEM's 99 ms; ~300 s to build on 2 workers (idle).
-
-    ``kind: global``: one POD basis of ``basis_size`` modes of the sweep's snapshots (plus
-    full solves at the interior grid of ``interior_levels`` per axis), ECSW of the solid,
-    fibre and pressure forces to ``ecsw_tolerance`` on ``training_states`` snapshots. It
-    builds in ~90 s and solves in ~8 ms, but on the paper robot it is 1.5-27 mm off at
-    held-out points: the linear Galerkin model locks (docs/rom.md); it serves as a
-    Jacobian, not as a robot. Both are validated at ``validation_points`` random
-    pressures (``seed``)."""
-
-    basis_size: PosInt = 48
-    ecsw_tolerance: Annotated[float, Strict(), Field(gt=0, lt=1, allow_inf_nan=False)] = 1e-3
-    interior_levels: Annotated[int, Strict(), Field(ge=0, le=8)] = 3
-    training_states: Annotated[int, Strict(), Field(ge=2)] = 150
     validation_points: Annotated[int, Strict(), Field(ge=0)] = 6
     seed: StrictInt = 0
-    #: ``local``: local affine bases on a lattice of full FEM states (softnav.rom.local):
-    #: measured on the paper robot 0.181 mm / 0.136 deg at 20 held-out random pressures;
-    #: ``global``: the one POD basis (27 mm there). Local became the default when it met
-    #: the accuracy target (a rom plant should be the robot, not a 27 mm-off copy of it)
-    kind: Literal["global", "local"] = "local"
     #: the local lattice's levels per chamber as fractions of u_max, from 0 to 1, graded
     #: towards 0 where the rings switch between slack and taut (measured: the uniform-ish
     #: 8 levels 0, .1, .25, ... gave 0.31 mm at 1.1 kPa; these 9 give 0.17 mm)
@@ -914,16 +885,6 @@ class Rom(_Model):
                 f"rom.lattice_levels = {lv}: needs increasing fractions of u_max from 0.0 to 1.0 (at least two)"
             )
         return self
-
-    @model_serializer(mode="wrap")
-    def _dump(self, handler):
-        # the local kind's keys stay out of dumps of a global model (its kind stays in: the
-        # default is local, and a dump must load back as the same model)
-        d = handler(self)
-        if self.kind == "global":
-            d.pop("lattice_levels", None)
-            d.pop("local_ecsw_tolerance", None)
-        return d
 
 
 class Config(_Model):

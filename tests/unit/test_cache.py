@@ -187,7 +187,7 @@ def test_nominal_keys_the_rom_section_only_when_it_builds_a_reduced_model(ci_con
     nominal = STAGES["nominal"]
     online = ci_config.model_copy(update={"controller": ci_config.controller.model_copy(update={"jacobian": "online"})})
     assert "rom" not in nominal.key_sections(ci_config) and "rom" in nominal.key_sections(online)
-    rom2 = online.model_copy(update={"rom": online.rom.model_copy(update={"basis_size": online.rom.basis_size + 1})})
+    rom2 = online.model_copy(update={"rom": online.rom.model_copy(update={"seed": online.rom.seed + 1})})
     assert nominal.key_sections(rom2)["rom"] != nominal.key_sections(online)["rom"]
 
 
