@@ -94,7 +94,7 @@ def _serve(conn, config_json: str, rom_path: str) -> None:  # pragma: no cover -
     from pathlib import Path
 
     from softnav.config import Config
-    from softnav.stages.rom import load_rom
+    from softnav.rom.load import load_rom
     from softnav.sweep.executors import lower_priority, newest_request
 
     lower_priority()  # the loop and the device tick come first

@@ -65,7 +65,7 @@ class RomPlant:
     Parameters
     ----------
     rom : softnav.rom.model.ReducedModel
-        The plant's reduced model (``softnav.stages.rom.load_rom`` of its config).
+        The plant's reduced model (``softnav.rom.load.load_rom`` of its config).
     solver : softnav.config.Solver
         Newton tolerances of the plant's config.
     pv : RobotPlant
@@ -112,7 +112,7 @@ class RomPlant:
         """The plant of ``cfg`` (the plant's config) on the reduced model at ``rom_path``;
         ``blocking`` False: solved in a spawned process (close the plant when done)."""
         from softnav.config import Config
-        from softnav.stages.rom import load_rom
+        from softnav.rom.load import load_rom
 
         rom, _, _ = load_rom(cfg, Path(rom_path))
         process = None
@@ -268,7 +268,7 @@ def _solve(newton, u: np.ndarray):
 def _serve(conn, config_json: str, rom_path: str) -> None:  # pragma: no cover - the spawned process
     """The solver process: solve the newest requested pressures, warm-started, until told to stop."""
     from softnav.config import Config
-    from softnav.stages.rom import load_rom
+    from softnav.rom.load import load_rom
     from softnav.sweep.executors import lower_priority, newest_request
 
     lower_priority()  # the loop and the device tick come first

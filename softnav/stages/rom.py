@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from softnav.config import Config
-from softnav.errors import InputError
+from softnav.rom.load import load_rom
 from softnav.stages.base import RunContext, Stage, Summary, need
 
 if TYPE_CHECKING:
@@ -170,30 +170,6 @@ def build_rom_file(cfg: Config, sweep_path: Path, output: Path, ctx: RunContext)
             else f"ECSW {b.errors['box_cells_min']}-{b.errors['box_cells_max']} cells per box (all trusses, faces)"
         ),
     )
-
-
-def load_rom(cfg: Config, path: Path):
-    """(LocalRom, full Model, RomData) of ``cfg`` from rom.h5; a rom.h5 of another config
-    (or a global model of an earlier softnav) is an InputError naming the file."""
-    from softnav.fem.model import Model
-    from softnav.io import schema
-    from softnav.mesh.build import build_mesh
-    from softnav.rom.basis import rotation_maps
-    from softnav.rom.build import rom_hash
-    from softnav.rom.local import Lattice, LocalRom, expand_boxes
-
-    data = schema.read_rom(path)
-    if str(data.attrs.get("config_sha256")) != rom_hash(cfg):
-        raise InputError(
-            f"{path}: a reduced model of another config (its config_sha256 differs from the robot, solver, sweep "
-            f"and rom sections of {cfg.name!r}); build one with `softnav rom`"
-        )
-    model = Model.build(build_mesh(cfg.robot), cfg.robot, cfg.solver)
-    a = data.arrays
-    maps = rotation_maps(model.mesh.points, model.mesh.n_chambers) if data.attrs.get("rotation_copies") else None
-    lat = Lattice(a["lattice_levels_kpa"], a["lattice_index"], a["lattice_u_mm"], a["lattice_du_mm_per_kpa"], maps)
-    boxes = expand_boxes(a["box_index"], a["box_offsets"], a["box_cells"], a["box_weights"], model, maps)
-    return LocalRom(model, lat, boxes), model, data
 
 
 @dataclass(frozen=True)
