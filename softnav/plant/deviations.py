@@ -35,8 +35,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .fem_plant import interp_extrap
-from .robot import RobotPlant, check_vector
+from .robot import RobotPlant, check_vector, interp_extrap
 
 if TYPE_CHECKING:
     from softnav.config import Config, RigDeviations, Robot

@@ -53,7 +53,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .robot import check_vector
+from .deviations import truth_config
+from .robot import check_vector, interp_extrap
 
 __all__ = ["FemPlant", "PoseMap", "plant_config", "split_common_mode", "PV_TABLE_POINTS"]
 
@@ -76,8 +77,6 @@ def plant_config(cfg):
     :func:`softnav.plant.deviations.truth_config`: that robot with its fabrication draws,
     gravity along the tilted mount, no symmetry copies (the truth stage solves every sector)."""
     if cfg.plant.robot is not None:
-        from .deviations import truth_config
-
         return truth_config(cfg)
     robot = cfg.robot
     # every isochoric constant of the law scaled (mu for Neo-Hooke, C10.. for the others)
@@ -128,15 +127,6 @@ class _PVCurve:
 
     def inverse(self, v: float) -> float:
         return interp_extrap(v, self.v, self.p)
-
-
-def interp_extrap(x: float, xs: np.ndarray, ys: np.ndarray) -> float:
-    """Piecewise-linear interpolation on the table, linear extrapolation at both ends."""
-    if x < xs[0]:
-        return float(ys[0] + (x - xs[0]) * (ys[1] - ys[0]) / (xs[1] - xs[0]))
-    if x > xs[-1]:
-        return float(ys[-1] + (x - xs[-1]) * (ys[-1] - ys[-2]) / (xs[-1] - xs[-2]))
-    return float(np.interp(x, xs, ys))
 
 
 class PoseMap:
@@ -368,13 +358,3 @@ def _pv_coupling(u: np.ndarray, volume: np.ndarray, curves: list[_PVCurve]) -> f
         swing = curve.v[-1] - curve.v[0]
         worst = max(worst, float(np.max(np.abs(volume[rows, k] - v0 - own)) / swing))
     return worst
-
-
-def __getattr__(name: str):
-    # ``make_devices`` lived here before the split; the stages still import it from here.
-    # New code: ``softnav.plant.rig.make_devices`` (or ``softnav.plant.make_devices``).
-    if name == "make_devices":
-        from .rig import make_devices
-
-        return make_devices
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -19,6 +19,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
+from .deviations import sensor_calibration
 from .hysteresis import PlayHysteresis
 from .pump import PumpParams
 from .tracker import TrackerParams
@@ -49,8 +50,6 @@ def pump_params(cfg: Config) -> PumpParams:
     p = cfg.plant
     gain = offset = None
     if p.deviations is not None:
-        from .deviations import sensor_calibration
-
         g, o = sensor_calibration(p.deviations, cfg.robot.geometry.n_chambers)
         gain, offset = tuple(float(x) for x in g), tuple(float(x) for x in o)
     return PumpParams(

@@ -6,6 +6,7 @@ import time
 from typing import TYPE_CHECKING
 
 from . import params
+from .deviations import rig_plant, sensor_frame
 from .framing import Clock
 from .pump import PumpDevice
 from .robot import RobotPlant
@@ -26,8 +27,6 @@ def make_devices(cfg: Config, plant: RobotPlant, clock: Clock = time.monotonic) 
     behind its compliant line, the pump's sensors carry their gain and offset and the
     tracker reports the coil in its own (registered) frame.
     """
-    from .deviations import rig_plant, sensor_frame
-
     plant = rig_plant(cfg, plant)
     dev = cfg.plant.deviations
     limits = params.pump_limits(cfg)

@@ -117,3 +117,12 @@ class LinearPlant:
         phi = float(np.arctan2(push[1], push[0]))
         length = self.length_mm * (1.0 + self.elongation_per_kpa * float(p.mean()))
         return constant_curvature_tip(bend, phi, length)
+
+
+def interp_extrap(x: float, xs: np.ndarray, ys: np.ndarray) -> float:
+    """Piecewise-linear interpolation on the table, linear extrapolation at both ends."""
+    if x < xs[0]:
+        return float(ys[0] + (x - xs[0]) * (ys[1] - ys[0]) / (xs[1] - xs[0]))
+    if x > xs[-1]:
+        return float(ys[-1] + (x - xs[-1]) * (ys[-1] - ys[-2]) / (xs[-1] - xs[-2]))
+    return float(np.interp(x, xs, ys))

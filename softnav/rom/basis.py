@@ -41,3 +41,13 @@ def rotate_field(u: np.ndarray, perm: np.ndarray, k: int, n_chambers: int) -> np
     out = np.empty_like(u)
     out[perm] = u @ R.T
     return out
+
+
+def cell_maps(conn: np.ndarray, node_maps) -> list[np.ndarray]:
+    """For each rotation k the cell map c_k (E,): cell e's nodes rotated by k sectors are
+    cell c_k[e]'s."""
+    lookup = {frozenset(map(int, c)): e for e, c in enumerate(conn)}
+    out = []
+    for perm in node_maps:
+        out.append(np.array([lookup[frozenset(map(int, perm[c]))] for c in conn], np.int64))
+    return out

@@ -28,6 +28,14 @@ import itertools
 
 import numpy as np
 
+from softnav.config import Config
+from softnav.fem.model import Model
+from softnav.mesh.build import build_mesh
+from softnav.rom.basis import rotation_maps
+from softnav.rom.ecsw import nnls_sparse
+from softnav.rom.local import Lattice, LocalRom, _pid
+from softnav.sweep.executors import thread_limits
+
 #: random training states per box, and their perturbation per mode (mm)
 RANDOM_STATES = 16
 PERTURBATION_MM = 0.5
@@ -41,20 +49,9 @@ def box_orbits(L: int, N: int, rotations: bool) -> list[tuple[int, ...]]:
     return idx
 
 
-def cell_maps(conn: np.ndarray, node_maps) -> list[np.ndarray]:
-    """For each rotation k the cell map c_k (E,): cell e's nodes rotated by k sectors are
-    cell c_k[e]'s."""
-    lookup = {frozenset(map(int, c)): e for e, c in enumerate(conn)}
-    out = []
-    for perm in node_maps:
-        out.append(np.array([lookup[frozenset(map(int, perm[c]))] for c in conn], np.int64))
-    return out
-
-
 def train_box(rom, lo, tol: float, seed: int = 0):
     """(cell ids, weights) of box ``lo`` of a :class:`softnav.rom.local.LocalRom` built
     with every element (module doc)."""
-    from softnav.rom.ecsw import nnls_sparse
 
     rng = np.random.default_rng([seed, *lo])
     rm, u0, B = rom.cell_model(lo)
@@ -95,11 +92,6 @@ _WORKER: dict = {}
 
 
 def _init_worker(cfg_json: str, lattice_arrays: tuple, rotations: bool) -> None:  # pragma: no cover - a worker
-    from softnav.config import Config
-    from softnav.fem.model import Model
-    from softnav.mesh.build import build_mesh
-    from softnav.rom.basis import rotation_maps
-    from softnav.rom.local import Lattice, LocalRom
 
     cfg = Config.model_validate_json(cfg_json)
     model = Model.build(build_mesh(cfg.robot), cfg.robot, cfg.solver)
@@ -116,7 +108,6 @@ def _box_task(args):  # pragma: no cover - runs in a worker process
 def train_boxes(cfg, model, lattice, tol: float, progress=None, workers: int = 1) -> dict:
     """rom.h5's box_* arrays: the ECSW sample of every box orbit representative (on
     ``workers`` spawned processes, one BLAS thread each; the same samples whatever the count)."""
-    from softnav.rom.local import LocalRom
 
     progress = progress or (lambda label: None)
     N = model.mesh.n_chambers
@@ -126,9 +117,6 @@ def train_boxes(cfg, model, lattice, tol: float, progress=None, workers: int = 1
     if workers > 1:
         import concurrent.futures as cf
         import multiprocessing as mp
-
-        from softnav.rom.local import _pid
-        from softnav.sweep.executors import thread_limits
 
         arrays = (lattice.levels_kpa, lattice.index, lattice.u, lattice.du)
         with thread_limits(1):

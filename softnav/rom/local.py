@@ -45,8 +45,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from softnav.config import Config
+from softnav.errors import InputError
+from softnav.fem.model import Model
+from softnav.fem.solve import Newton
+from softnav.mesh.build import build_mesh
+from softnav.rom.basis import cell_maps, rotate_field
 from softnav.rom.model import ReducedModel, ReducedNewton, RomResult, RomSample
 from softnav.rom.sampled import FaceFamily, QuadraticFaces
+from softnav.sweep.executors import thread_limits
 
 #: cells whose models are kept built by a solver. A cell's model costs 46-111 ms to build
 #: and ~9 MB with its ECSW sample (paper robot); the paper's figure-eight visits 26 boxes
@@ -71,7 +78,6 @@ def lattice_orbits(L: int, N: int, rotations: bool) -> list[tuple[int, ...]]:
 def rotate_node(ix, u: np.ndarray, du: np.ndarray, maps, k: int):
     """The lattice node ix rolled by k sectors with its state (ndof,) and sensitivities
     (ndof, N): chamber c's pressure becomes chamber c + k's."""
-    from softnav.rom.basis import rotate_field
 
     N = len(ix)
     key = tuple(np.roll(np.asarray(ix), k).tolist())
@@ -114,7 +120,6 @@ def _solve_node(model, p, start_u, start_p, pred, snap_u, snap_p):
     """u (ndof,), dU/dp (ndof, N) of the full FEM at p: from a solved neighbour with the
     tangent predictor in one increment (the sweep's continuation), else (or when that
     fails) from (start_u, start_p) in 4 increments; None if that fails too."""
-    from softnav.fem.solve import Newton
 
     res = None
     if pred is not None:
@@ -144,10 +149,6 @@ def _pid(_) -> int:  # pragma: no cover - runs in a worker process
 def _node_task(args):  # pragma: no cover - runs in a worker process
     cfg_json, rest = args[0], args[1:]
     if _WORKER.get("cfg") != cfg_json:
-        from softnav.config import Config
-        from softnav.fem.model import Model
-        from softnav.mesh.build import build_mesh
-
         cfg = Config.model_validate_json(cfg_json)
         _WORKER.update(cfg=cfg_json, model=Model.build(build_mesh(cfg.robot), cfg.robot, cfg.solver))
     return _solve_node(_WORKER["model"], *rest)
@@ -160,7 +161,6 @@ def build_lattice(model, snaps, levels_kpa: np.ndarray, maps, progress=None, cfg
     in the waves before (or the nearest sweep snapshot, if nearer), so the nodes of a wave
     are independent and run on ``workers`` processes (``cfg`` given; one BLAS thread each),
     and the lattice is the same whatever the worker count."""
-    from softnav.errors import InputError
 
     progress = progress or (lambda label: None)
     N = model.mesh.n_chambers
@@ -172,8 +172,6 @@ def build_lattice(model, snaps, levels_kpa: np.ndarray, maps, progress=None, cfg
     if workers > 1 and cfg is not None:
         import concurrent.futures as cf
         import multiprocessing as mp
-
-        from softnav.sweep.executors import thread_limits
 
         with thread_limits(1):
             pool = cf.ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"))
@@ -227,7 +225,6 @@ def expand_boxes(index, offsets, cells, weights, model, maps) -> dict | None:
     """lower corner -> (cell ids, weights) of every box from the stored orbit
     representatives (rom.h5's box_*), the rotated boxes' samples the rotated cells; None
     when no box has a sample (every cell)."""
-    from softnav.rom.box_ecsw import cell_maps
 
     if len(index) == 0:
         return None

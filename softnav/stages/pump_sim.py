@@ -1,6 +1,6 @@
 """Command ``pump-sim`` (a service, not a pipeline stage): serve the simulated pump and tracker until stopped.
 
-The devices (:func:`softnav.plant.fem_plant.make_devices`) run on the FEM plant of a
+The devices (:func:`softnav.plant.rig.make_devices`) run on the FEM plant of a
 truth sweep (``--truth``, or computed for ``plant_config(cfg)`` like the track stage)
 and tick in real time. They answer on a fresh pseudo-terminal, whose slave path is
 handed to ``on_ready`` (the CLI prints it), or on a given serial port / pyserial URL.

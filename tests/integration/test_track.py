@@ -23,7 +23,8 @@ from softnav.geometry.cavity import cavity_from_config
 from softnav.hashing import file_hash
 from softnav.io import schema
 from softnav.lookup.targets import load_table
-from softnav.plant.fem_plant import FemPlant, make_devices
+from softnav.plant.fem_plant import FemPlant
+from softnav.plant.rig import make_devices
 from softnav.plant.server import serve_pty
 from softnav.plant.synthetic import pcc_sweep_data
 from softnav.stages import LOOKUP, TRACK
