@@ -1,10 +1,13 @@
-"""Host side of the link (protocol version 2): sessions, request/reply with retries,
+"""Host side of the link (protocol version 3): sessions, request/reply with retries,
 reset detection, safe failure.
 
-``hello()`` opens a session; every later request carries its id, and a reply counts
-only if it carries the request's address, session id and sequence number and the
-expected message id (or ERROR); anything else on the line (another host's traffic,
-late replies) is discarded. A HELLO refused because another host holds the device
+``hello()`` opens a session (a fresh secret from the OS random source; the session key
+from it and the device's nonce, :class:`~softnav.plant.protocol.HostSession`); every
+later request carries the session id and its MAC, and a reply counts only if it carries
+the request's address, session id and sequence number, the expected message id (or
+ERROR) and a valid tag under the session key (or, unsigned, an ERROR or the ACK of a
+VENT: the device's answers outside a session, which can only stop this host); anything
+else on the line (another host's traffic, late replies, forgeries) is discarded. A HELLO refused because another host holds the device
 raises :class:`DeviceBusyError` (a :class:`~softnav.errors.SoftnavError`: one line,
 exit code 2). Each request gets a new sequence number; a retry resends the identical
 frame, so a device that did receive the first copy answers the duplicate from its
@@ -20,7 +23,6 @@ vents when the loop itself stalls.
 from __future__ import annotations
 
 import logging
-import random
 import time
 from dataclasses import dataclass
 from typing import cast
@@ -108,26 +110,32 @@ class _Client:
         self.stats = ClientStats()
         self.boot_id: int | None = None
         self.info: P.HelloReply | None = None
-        self.session = P.NO_SESSION
-        # random sequence start and HELLO nonce: two hosts' HELLOs (both outside a session) differ
-        self._random = random.SystemRandom()
-        self._seq = (self._random.randrange(0x10000) if seq_start is None else seq_start) & 0xFFFF
+        # random first sequence number, HELLO nonce and secret: two hosts' HELLOs differ
+        self._host = P.HostSession(address, seq_start)
         self._parser = P.FrameParser()
         link.timeout = min(0.005, self.timeout_s / 5)
+
+    @property
+    def session(self) -> int:
+        """The open session's id (0: none)."""
+        return self._host.session
 
     # ---- handshake shared by both devices
     def hello(self) -> P.HelloReply:
         """Handshake: open a session; learn the boot id, chamber count and limits.
+
+        In an open session this is the owner's re-HELLO (signed): the pump vents, then
+        a new session opens.
 
         Raises
         ------
         DeviceBusyError
             Another host's session is alive on the device (nothing changed).
         """
-        nonce = self._random.randrange(1, 2**32)
+        frame = self._host.hello()
         try:
             # _exchange returns only the REPLY_TO type of the request (an ERROR reply raises)
-            reply = cast(P.HelloReply, self._exchange(P.Hello(P.PROTOCOL_VERSION, nonce), check_boot=False))
+            reply = cast(P.HelloReply, self._send(frame, P.MsgId.HELLO, check_boot=False))
         except DeviceRefusedError as exc:
             if exc.code == P.ErrorCode.BUSY:
                 raise DeviceBusyError(
@@ -135,8 +143,8 @@ class _Client:
                     "nothing was sent to the device (wait for that run to end or stop it)"
                 ) from None
             raise
-        if reply.nonce != nonce or reply.session == P.NO_SESSION:
-            raise DeviceError(f"HELLO_REPLY with nonce {reply.nonce} / session {reply.session}: not ours")
+        if reply.session == P.NO_SESSION:
+            raise DeviceError(f"HELLO_REPLY with session {reply.session}: not ours")
         if reply.version != P.PROTOCOL_VERSION:
             raise DeviceError(f"device speaks protocol {reply.version}, host {P.PROTOCOL_VERSION}")
         if reply.kind != self.kind:
@@ -147,7 +155,7 @@ class _Client:
             )
         self.boot_id = reply.boot_id
         self.info = reply
-        self.session = reply.session
+        self._host.open(reply)
         self._parser = P.FrameParser(P.reply_payload_bound(max(reply.n_chambers, P.MAX_CHAMBERS)))
         return reply
 
@@ -162,36 +170,35 @@ class _Client:
         try:
             self._exchange(P.Bye())
         finally:
-            self.session = P.NO_SESSION
+            self._host.close()
 
     # ---- request/reply
     def _exchange(self, message: P.Message, check_boot: bool = True) -> P.Message:
-        seq = self._next_seq()
-        session = self.session
-        data = P.encode_frame(P.make_frame(self.address, seq, message, session))
-        expected = {P.REPLY_TO[message.MSG_ID], P.MsgId.ERROR}
+        return self._send(self._host.request(message), message.MSG_ID, check_boot)
+
+    def _send(self, frame: P.Frame, msg_id: int, check_boot: bool = True) -> P.Message:
+        data = P.encode_frame(frame)
         self.stats.requests += 1
         for attempt in range(1 + self.retries):
-            reply = self._attempt(data, session, seq, expected)
+            reply = self._attempt(data, frame)
             if reply is not None:
                 break
             self.stats.timeouts += 1
-            log.debug("no reply to 0x%02X seq %d (attempt %d)", message.MSG_ID, seq, attempt + 1)
+            log.debug("no reply to 0x%02X seq %d (attempt %d)", msg_id, frame.seq, attempt + 1)
         else:
             self.stats.link_errors += 1
             raise LinkError(
-                f"no reply from device 0x{self.address:02X} to message "
-                f"0x{message.MSG_ID:02X} after {1 + self.retries} attempts"
+                f"no reply from device 0x{self.address:02X} to message 0x{msg_id:02X} after {1 + self.retries} attempts"
             )
         if check_boot:
             self._check_boot(reply)
         if isinstance(reply, P.Error):
             raise DeviceRefusedError(reply.code, reply.msg_id)
-        if isinstance(reply, P.Ack) and reply.msg_id != message.MSG_ID:
-            raise DeviceError(f"ACK for 0x{reply.msg_id:02X}, sent 0x{message.MSG_ID:02X}")
+        if isinstance(reply, P.Ack) and reply.msg_id != msg_id:
+            raise DeviceError(f"ACK for 0x{reply.msg_id:02X}, sent 0x{msg_id:02X}")
         return reply
 
-    def _attempt(self, data: bytes, session: int, seq: int, expected: set[int]) -> P.Message | None:
+    def _attempt(self, data: bytes, request: P.Frame) -> P.Message | None:
         self._parser.reset()
         self.stats.attempts += 1
         try:
@@ -201,10 +208,10 @@ class _Client:
             return None
         deadline = time.monotonic() + self.timeout_s
         while time.monotonic() < deadline:
-            reply = self._match(self._parser.feed(self._read()), session, seq, expected)
+            reply = self._match(self._parser.feed(self._read()), request)
             if reply is not None:
                 return reply
-        return self._match(self._parser.flush(), session, seq, expected)
+        return self._match(self._parser.flush(), request)
 
     def _read(self) -> bytes:
         try:
@@ -214,13 +221,14 @@ class _Client:
             time.sleep(self.link.timeout or 0.001)
             return b""
 
-    def _match(self, frames: list[P.Frame], session: int, seq: int, expected: set[int]) -> P.Message | None:
+    def _match(self, frames: list[P.Frame], request: P.Frame) -> P.Message | None:
         for frame in frames:
             if (
                 frame.addr != self.address
-                or frame.session != session
-                or frame.seq != seq
-                or frame.msg_id not in expected
+                or frame.session != request.session
+                or frame.seq != request.seq
+                or frame.msg_id not in (P.REPLY_TO[request.msg_id], P.MsgId.ERROR)
+                or not self._authentic(frame, request)
             ):
                 self.stats.discarded += 1
                 continue
@@ -231,6 +239,17 @@ class _Client:
                 log.debug("undecodable reply discarded: %s", exc)
         return None
 
+    def _authentic(self, frame: P.Frame, request: P.Frame) -> bool:
+        """A reply signed with the session key (a HELLO_REPLY: with the key it implies); or the
+        device's unsigned answers outside a session, which can only stop this host: an ERROR,
+        the ACK of a VENT."""
+        if frame.msg_id == P.MsgId.HELLO_REPLY:
+            return self._host.hello_matches(frame)
+        if P.verify(frame, self._host.key):
+            return True
+        unsigned_ok = frame.msg_id == P.MsgId.ERROR or request.msg_id == P.MsgId.VENT
+        return unsigned_ok and frame.tag == P.NO_TAG
+
     def _check_boot(self, reply: P.Message) -> None:
         boot_id = getattr(reply, "boot_id", None)
         if boot_id is None:
@@ -239,11 +258,6 @@ class _Client:
             return  # no session yet (e.g. a vent before hello): nothing to compare
         if boot_id != self.boot_id:
             raise DeviceResetError(f"device 0x{self.address:02X} rebooted: boot id {self.boot_id} -> {boot_id}")
-
-    def _next_seq(self) -> int:
-        seq = self._seq
-        self._seq = (self._seq + 1) & 0xFFFF
-        return seq
 
 
 class PumpClient(_Client):
@@ -274,6 +288,8 @@ class PumpClient(_Client):
     ) -> None:
         super().__init__(link, address, retries, timeout_s)
         self.host_u_max_kpa = u_max_kpa
+        #: the last VENT was acknowledged by the pump and nothing was commanded since
+        self.vent_confirmed = False
 
     @property
     def n_chambers(self) -> int:
@@ -297,6 +313,7 @@ class PumpClient(_Client):
 
     def arm(self) -> None:
         """Enable actuation at 0 kPa (refused, FAULT_LATCHED, while a fault is latched: ``reset_fault`` first)."""
+        self.vent_confirmed = False
         self._safe(P.Arm())
 
     def reset_fault(self, fault: int | str) -> None:
@@ -318,6 +335,22 @@ class PumpClient(_Client):
             log.info("vent skipped: no session on pump 0x%02X", self.address)
             return
         self._exchange(P.Vent())
+        self.vent_confirmed = True
+
+    def close(self) -> None:
+        """BYE (the pump vents as the session ends); an acknowledged BYE confirms the vent."""
+        had_session = self.session != P.NO_SESSION
+        super().close()
+        if had_session:
+            self.vent_confirmed = True
+
+    def vent_report(self) -> str:
+        """What the host may say about the pump after its last vent: ``"pump vented"`` only
+        after an acknowledged VENT, else that the device watchdog vents within its time."""
+        if self.vent_confirmed:
+            return "pump vented"
+        within = f" within {self.info.watchdog_s:g} s" if self.info is not None else ""
+        return f"vent not confirmed: the device watchdog vents{within}"
 
     def set_pressure(self, u) -> None:
         """Command absolute chamber pressures.
@@ -334,6 +367,7 @@ class PumpClient(_Client):
         limit = self.u_max_kpa
         if not (np.all(np.isfinite(u)) and np.all(u >= 0.0) and np.all(u <= limit)):
             raise ValueError(f"setpoints {u.tolist()} outside [0, {limit}] kPa")
+        self.vent_confirmed = False
         self._safe(P.SetPressure(u))
 
     def heartbeat(self) -> None:
@@ -360,7 +394,7 @@ class PumpClient(_Client):
         if self.session == P.NO_SESSION:
             return
         try:
-            self._exchange(P.Vent())
+            self.vent()
             log.warning("link failure: pump vented")
         except DeviceError as exc:
             log.error("link failure: vent not confirmed (%s); relying on the device watchdog", exc)

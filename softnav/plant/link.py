@@ -22,11 +22,44 @@ from typing import Protocol, runtime_checkable
 
 import serial
 
-__all__ = ["Link", "open_link", "FdLink", "PtyPair", "DEFAULT_BAUDRATE"]
+__all__ = ["Link", "open_link", "ExclusiveSerial", "FdLink", "PtyPair", "DEFAULT_BAUDRATE", "TIOCGEXCL"]
 
 log = logging.getLogger(__name__)
 
 DEFAULT_BAUDRATE = 115_200
+
+#: Linux ioctl that reads a tty's exclusive-mode flag (not in the termios module)
+TIOCGEXCL = 0x80045440
+
+
+class ExclusiveSerial(serial.Serial):
+    """A serial port (or pty slave) in the kernel's exclusive mode while open (``TIOCEXCL``).
+
+    pyserial's ``exclusive=True`` takes an advisory ``flock`` that a program ignoring it
+    never sees; with ``TIOCEXCL`` every later ``open()`` of the tty by another program
+    fails with ``EBUSY`` (a process with ``CAP_SYS_ADMIN``, e.g. root, is still let in,
+    and descriptors opened before stay valid). Cleared on close (``TIOCNXCL``), so the next
+    host can open the port. Where the OS has no ``TIOCEXCL`` (or the path is no tty),
+    the ``flock`` alone remains.
+    """
+
+    def open(self) -> None:
+        super().open()
+        excl = getattr(termios, "TIOCEXCL", None)
+        if excl is not None and self.fd is not None:
+            try:
+                fcntl.ioctl(self.fd, excl)
+            except OSError as exc:  # not a tty: the flock alone
+                log.debug("TIOCEXCL not set on %s: %s", self.port, exc)
+
+    def close(self) -> None:
+        nxcl = getattr(termios, "TIOCNXCL", None)
+        if self.is_open and self.fd is not None and nxcl is not None:
+            try:
+                fcntl.ioctl(self.fd, nxcl)
+            except OSError:  # not a tty, or gone (a pulled USB adapter)
+                pass
+        super().close()
 
 
 @runtime_checkable
@@ -61,10 +94,13 @@ def open_link(
     """Open a serial port, a pty slave or a pyserial URL such as ``loop://``.
 
     A device path (not a ``scheme://`` URL) is opened with an exclusive lock (``flock``,
-    taken before anything on the port is touched): a second host process that opens the
-    same port gets :class:`~softnav.plant.clients.DeviceBusyError` at once and never reads
-    the line, so it cannot take bytes of the first host's replies. The lock is advisory;
-    a program that does not take it is still kept out by the protocol's sessions.
+    taken before anything on the port is touched) and put in the kernel's exclusive mode
+    (``TIOCEXCL``, :class:`ExclusiveSerial`): a second host process that opens the same
+    port gets :class:`~softnav.plant.clients.DeviceBusyError` at once and never reads the
+    line, so it cannot take bytes of the first host's replies; a program that ignores the
+    flock gets ``EBUSY`` from ``open()`` unless it is privileged. A program that still
+    reaches the line is kept out by the protocol's session keys (docs/protocol.md, the
+    threat model).
 
     Parameters
     ----------
@@ -90,12 +126,11 @@ def open_link(
         Another process holds the port's lock.
     """
     lock = exclusive if "://" not in url else None
+    kw = dict(baudrate=baudrate, timeout=timeout, write_timeout=write_timeout, exclusive=lock)
     try:
-        link = serial.serial_for_url(
-            url, baudrate=baudrate, timeout=timeout, write_timeout=write_timeout, exclusive=lock
-        )
+        link = ExclusiveSerial(url, **kw) if lock else serial.serial_for_url(url, **kw)
     except serial.SerialException as exc:
-        if lock and exc.errno in (errno.EWOULDBLOCK, errno.EAGAIN):
+        if lock and exc.errno in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EBUSY):
             from .clients import DeviceBusyError
 
             raise DeviceBusyError(

@@ -1,4 +1,4 @@
-"""Pure encode/decode of the pump and tracker link, protocol version 2: frames, CRC, messages.
+"""Pure encode/decode of the pump and tracker link, protocol version 3: frames, CRC, session MACs, messages.
 
 No I/O happens here: every function maps bytes to values or values to bytes,
 so the whole module can be fuzzed (see ``tests/property``) and cross-tested
@@ -13,11 +13,19 @@ offset  size    field
 1       1       payload length ``n`` (0..255, bounded by the parser)
 2       1       device address (``0x01`` pump, ``0x02`` tracker)
 3       2       session id, u16 little-endian (0: none, in HELLO)
-5       2       sequence number, u16 little-endian
-7       1       message id
-8       n       payload (little-endian integers, fixed point)
-8+n     2       CRC-16/MODBUS over bytes ``1 .. 7+n``, low byte first
+5       4       sequence number, u32 little-endian
+9       1       message id
+10      n       payload (little-endian integers, fixed point)
+10+n    8       tag: BLAKE2s-64 MAC over bytes ``1 .. 9+n`` under the session key (zeros outside a session)
+18+n    2       CRC-16/MODBUS over bytes ``1 .. 17+n``, low byte first
 ======  ======  ===================================================
+
+Sessions (version 3): the host's HELLO carries a 128-bit secret ``host_key`` drawn from
+the operating system's random source; the HELLO_REPLY carries the session id and a
+64-bit ``device_nonce`` from the device's. Both sides derive the session key
+``session_key(host_key, device_nonce, session, boot_id, addr)`` (BLAKE2s-128 keyed
+with ``host_key``); every later frame of the session, both ways, carries the MAC of
+its bytes under that key. The device never sends ``host_key`` or the key.
 
 Wire units (version 2; no floating point on the wire, so an MCU without an FPU
 handles every field with integer arithmetic, and two implementations agree bit
@@ -32,7 +40,10 @@ the most negative value of a signed field (and all ones in a u64 time) means
 from __future__ import annotations
 
 import enum
+import hashlib
+import hmac
 import math
+import secrets
 import struct
 from dataclasses import dataclass
 from typing import ClassVar
@@ -43,6 +54,10 @@ __all__ = [
     "PROTOCOL_VERSION",
     "START_BYTE",
     "HEADER_SIZE",
+    "TAG_SIZE",
+    "KEY_SIZE",
+    "HOST_KEY_SIZE",
+    "NO_TAG",
     "CRC_SIZE",
     "FRAME_OVERHEAD",
     "MAX_PAYLOAD",
@@ -87,6 +102,12 @@ __all__ = [
     "encode_message",
     "decode_message",
     "make_frame",
+    "frame_tag",
+    "sign",
+    "verify",
+    "session_key",
+    "new_host_key",
+    "HostSession",
     "wire_fields",
     "to_fixed",
     "from_fixed",
@@ -94,11 +115,15 @@ __all__ = [
     "reply_payload_bound",
 ]
 
-PROTOCOL_VERSION = 2
+PROTOCOL_VERSION = 3
 START_BYTE = 0xA5
-HEADER_SIZE = 8  # start, length, address, session (u16), seq (u16), msg id
+HEADER_SIZE = 10  # start, length, address, session (u16), seq (u32), msg id
+TAG_SIZE = 8  # BLAKE2s-64 MAC of the frame under the session key
+KEY_SIZE = 16  # the session key (BLAKE2s-128)
+HOST_KEY_SIZE = 16  # the host's secret in HELLO
+NO_TAG = bytes(TAG_SIZE)  # the tag of a frame outside a session
 CRC_SIZE = 2
-FRAME_OVERHEAD = HEADER_SIZE + CRC_SIZE
+FRAME_OVERHEAD = HEADER_SIZE + TAG_SIZE + CRC_SIZE
 MAX_PAYLOAD = 255  # the length field is one byte
 MAX_CHAMBERS = 8  # keeps a STATE payload (7 + 12 n bytes) below MAX_PAYLOAD
 
@@ -118,7 +143,7 @@ UM_PER_MM = 1000.0
 Q30 = float(2**30)
 US_PER_S = 1_000_000.0
 
-_HEADER = struct.Struct("<BBBHHB")
+_HEADER = struct.Struct("<BBBHIB")
 
 
 class MsgId(enum.IntEnum):
@@ -160,6 +185,7 @@ class ErrorCode(enum.IntEnum):
     BUSY = 8  # HELLO while another host's session is alive
     FAULT_MISMATCH = 9  # RESET_FAULT names a fault that is not the latched one
     INTERNAL = 10  # the device failed handling the request (vented, INTERNAL latched)
+    STALE = 11  # authentic, but its sequence number is not above the session's last one (a replay)
     HELLO_REQUIRED = 6  # version 1 name of NO_SESSION
 
 
@@ -249,18 +275,23 @@ def _float_vec(ints, scale: float) -> np.ndarray:
 
 @dataclass(frozen=True)
 class Frame:
-    """One framed message: address, session id, sequence number, message id and raw payload."""
+    """One framed message: address, session id, sequence number, message id, raw payload and tag.
+
+    ``tag`` is the frame's MAC under its session's key (:func:`sign`), or :data:`NO_TAG`
+    (eight zero bytes) for a frame outside a session.
+    """
 
     addr: int
     seq: int
     msg_id: int
     payload: bytes = b""
     session: int = NO_SESSION
+    tag: bytes = NO_TAG
 
     def __post_init__(self) -> None:
         for name, value, top in (
             ("addr", self.addr, 0xFF),
-            ("seq", self.seq, 0xFFFF),
+            ("seq", self.seq, 0xFFFFFFFF),
             ("msg_id", self.msg_id, 0xFF),
             ("session", self.session, 0xFFFF),
         ):
@@ -268,17 +299,25 @@ class Frame:
                 raise ValueError(f"Frame.{name} must be in [0, {top}], got {value}")
         if len(self.payload) > MAX_PAYLOAD:
             raise ValueError(f"payload is {len(self.payload)} bytes, at most {MAX_PAYLOAD}")
+        if len(self.tag) != TAG_SIZE:
+            raise ValueError(f"tag must be {TAG_SIZE} bytes, got {len(self.tag)}")
         object.__setattr__(self, "payload", bytes(self.payload))
+        object.__setattr__(self, "tag", bytes(self.tag))
 
     def message(self) -> "Message":
         """Decode the payload into its typed message (raises ProtocolError)."""
         return decode_message(self.msg_id, self.payload)
 
 
+def _authenticated_bytes(frame: Frame) -> bytes:
+    """Bytes ``1 .. 9+n`` of the frame (length to last payload byte): what the tag covers."""
+    head = _HEADER.pack(START_BYTE, len(frame.payload), frame.addr, frame.session, frame.seq, frame.msg_id)
+    return head[1:] + frame.payload
+
+
 def encode_frame(frame: Frame) -> bytes:
-    """Bytes on the wire for one frame (header, payload, CRC low byte first)."""
-    body = _HEADER.pack(START_BYTE, len(frame.payload), frame.addr, frame.session, frame.seq, frame.msg_id)
-    body += frame.payload
+    """Bytes on the wire for one frame (header, payload, tag, CRC low byte first)."""
+    body = bytes([START_BYTE]) + _authenticated_bytes(frame) + frame.tag
     return body + struct.pack("<H", crc16_modbus(body[1:]))
 
 
@@ -288,6 +327,48 @@ def decode_frame(data: bytes, max_payload: int = MAX_PAYLOAD) -> Frame:
     if len(frames) != 1 or len(encode_frame(frames[0])) != len(data):
         raise ProtocolError("data is not exactly one valid frame")
     return frames[0]
+
+
+# --------------------------------------------------------------- session MACs
+
+
+def frame_tag(frame: Frame, key: bytes) -> bytes:
+    """The frame's MAC: BLAKE2s with an 8-byte digest, keyed with ``key``, over bytes ``1 .. 9+n``."""
+    return hashlib.blake2s(_authenticated_bytes(frame), digest_size=TAG_SIZE, key=key).digest()
+
+
+def sign(frame: Frame, key: bytes | None) -> Frame:
+    """``frame`` with its tag under ``key`` (None: :data:`NO_TAG`, a frame outside a session)."""
+    tag = NO_TAG if key is None else frame_tag(frame, key)
+    return Frame(frame.addr, frame.seq, frame.msg_id, frame.payload, frame.session, tag)
+
+
+def verify(frame: Frame, key: bytes | None) -> bool:
+    """Whether ``frame`` carries the tag of ``key`` (constant-time compare; None: never)."""
+    return key is not None and hmac.compare_digest(frame.tag, frame_tag(frame, key))
+
+
+def session_key(host_key: bytes, device_nonce: int, session: int, boot_id: int, addr: int) -> bytes:
+    """The key of one session: BLAKE2s-128 keyed with the host's secret over what the device chose.
+
+    Parameters
+    ----------
+    host_key : (16,) bytes
+        The host's secret from its HELLO (never sent by the device).
+    device_nonce : int
+        u64 the device drew for this session (HELLO_REPLY).
+    session, boot_id, addr : int
+        The session id, the device's boot id and its address.
+    """
+    if len(host_key) != HOST_KEY_SIZE:
+        raise ValueError(f"host_key must be {HOST_KEY_SIZE} bytes, got {len(host_key)}")
+    data = b"softnav3" + struct.pack("<QHIB", device_nonce, session, boot_id, addr)
+    return hashlib.blake2s(data, digest_size=KEY_SIZE, key=host_key).digest()
+
+
+def new_host_key() -> bytes:
+    """A host secret for one HELLO, from the operating system's random source."""
+    return secrets.token_bytes(HOST_KEY_SIZE)
 
 
 @dataclass
@@ -374,14 +455,15 @@ class FrameParser:
         length = buf[1]
         if length > self.max_payload:
             return self._skip("bad_length")
-        total = HEADER_SIZE + length + CRC_SIZE
+        total = FRAME_OVERHEAD + length
         if len(buf) < total:
             return "need", None
         crc = buf[total - 2] | (buf[total - 1] << 8)
         if crc16_modbus(memoryview(buf)[1 : total - 2]) != crc:
             return self._skip("bad_crc")
         _, _, addr, session, seq, msg_id = _HEADER.unpack_from(buf)
-        frame = Frame(addr, seq, msg_id, bytes(buf[HEADER_SIZE : total - 2]), session)
+        end = HEADER_SIZE + length
+        frame = Frame(addr, seq, msg_id, bytes(buf[HEADER_SIZE:end]), session, bytes(buf[end : end + TAG_SIZE]))
         del buf[:total]
         self.stats.frames += 1
         return "frame", frame
@@ -448,20 +530,26 @@ class Message:
 
 @dataclass(frozen=True, eq=False)
 class Hello(Message):
-    """Host greeting: the host's protocol version and a random nonce echoed in HELLO_REPLY.
+    """Host greeting: protocol version, a nonce echoed in HELLO_REPLY and the host's secret.
 
-    The nonce tells a host its own HELLO_REPLY from another host's (both travel
-    outside a session), and makes a retried HELLO idempotent: the device answers a
-    HELLO carrying the nonce that opened the live session with the same reply.
+    The nonce (public: the device echoes it) tells a host its own HELLO_REPLY from
+    another host's. ``host_key`` (16 bytes from the OS random source, :func:`new_host_key`)
+    keys the session key together with the device's nonce; the device never sends it.
     """
 
     MSG_ID: ClassVar[int] = MsgId.HELLO
     version: int = PROTOCOL_VERSION
     nonce: int = 0
-    _FMT: ClassVar[struct.Struct] = struct.Struct("<BI")
+    host_key: bytes = bytes(HOST_KEY_SIZE)
+    _FMT: ClassVar[struct.Struct] = struct.Struct(f"<BI{HOST_KEY_SIZE}s")
+
+    def __post_init__(self) -> None:
+        if len(self.host_key) != HOST_KEY_SIZE:
+            raise ValueError(f"host_key must be {HOST_KEY_SIZE} bytes, got {len(self.host_key)}")
+        object.__setattr__(self, "host_key", bytes(self.host_key))
 
     def pack(self) -> bytes:
-        return self._FMT.pack(self.version, self.nonce)
+        return self._FMT.pack(self.version, self.nonce, self.host_key)
 
     @classmethod
     def unpack(cls, payload: bytes) -> "Hello":
@@ -487,6 +575,8 @@ class HelloReply(Message):
         Device-side slew limit of the setpoints (wire: u32 Pa/s; 0 for a tracker).
     watchdog_s : float
         A session with no liveness message for this long is closed (wire: u32 us).
+    device_nonce : int
+        u64 the device drew for this session from its random source (keys the session key).
     """
 
     MSG_ID: ClassVar[int] = MsgId.HELLO_REPLY
@@ -499,7 +589,8 @@ class HelloReply(Message):
     u_max_kpa: float
     slew_kpa_s: float
     watchdog_s: float
-    _FMT: ClassVar[struct.Struct] = struct.Struct("<BBBHIIiII")
+    device_nonce: int = 0
+    _FMT: ClassVar[struct.Struct] = struct.Struct("<BBBHIIiIIQ")
 
     def __post_init__(self) -> None:
         for name in ("u_max_kpa", "slew_kpa_s", "watchdog_s"):
@@ -517,12 +608,14 @@ class HelloReply(Message):
             to_fixed(self.u_max_kpa, PA_PER_KPA),
             to_fixed(self.slew_kpa_s, PA_PER_KPA, **u32),
             to_fixed(self.watchdog_s, US_PER_S, **u32),
+            self.device_nonce,
         )
 
     @classmethod
     def unpack(cls, payload: bytes) -> "HelloReply":
-        v, kind, n, session, boot, nonce, u_max, slew, wd = _unpack(cls._FMT, payload, cls.__name__)
-        return cls(v, kind, n, session, boot, nonce, from_fixed(u_max, PA_PER_KPA), slew / PA_PER_KPA, wd / US_PER_S)
+        v, kind, n, session, boot, nonce, u_max, slew, wd, dn = _unpack(cls._FMT, payload, cls.__name__)
+        u_max_kpa = from_fixed(u_max, PA_PER_KPA)
+        return cls(v, kind, n, session, boot, nonce, u_max_kpa, slew / PA_PER_KPA, wd / US_PER_S, dn)
 
 
 @dataclass(frozen=True, eq=False)
@@ -803,6 +896,9 @@ def wire_fields(msg_id: int, payload: bytes) -> tuple[int, ...]:
     if msg_id == MsgId.STATE:
         n = payload[0]
         return State._HEAD.unpack_from(payload) + struct.unpack_from(f"<{3 * n}i", payload, State._HEAD.size)
+    if msg_id == MsgId.HELLO:
+        version, nonce, host_key = Hello._FMT.unpack(payload)
+        return (version, nonce, *host_key)  # the key as 16 u8
     fmt = getattr(MESSAGE_TYPES[msg_id], "_FMT", None)
     return () if fmt is None else fmt.unpack(payload)
 
@@ -828,10 +924,11 @@ def decode_message(msg_id: int, payload: bytes) -> Message:
         raise ProtocolError(f"{cls.__name__}: {exc}") from exc
 
 
-def make_frame(addr: int, seq: int, message: Message, session: int = NO_SESSION) -> Frame:
-    """Frame carrying ``message`` to/from ``addr`` in ``session`` with sequence number ``seq``."""
+def make_frame(addr: int, seq: int, message: Message, session: int = NO_SESSION, key: bytes | None = None) -> Frame:
+    """Frame carrying ``message`` to/from ``addr`` in ``session`` with sequence number ``seq``,
+    signed with ``key`` (None: outside a session, :data:`NO_TAG`)."""
     msg_id, payload = encode_message(message)
-    return Frame(addr, seq, msg_id, payload, session)
+    return sign(Frame(addr, seq, msg_id, payload, session), key)
 
 
 def request_payload_bound(n_chambers: int) -> int:
@@ -842,3 +939,67 @@ def request_payload_bound(n_chambers: int) -> int:
 def reply_payload_bound(n_chambers: int) -> int:
     """Longest reply payload from a device with ``n_chambers`` (STATE, POSE or HELLO_REPLY)."""
     return max(State._HEAD.size + 12 * n_chambers, Pose._FMT.size, HelloReply._FMT.size)
+
+
+class HostSession:
+    """The host's half of one session with one device: pure state, no I/O.
+
+    Draws the HELLO's nonce and secret, derives the session key from the HELLO_REPLY,
+    numbers and signs the requests and checks the tags of the replies. Sequence numbers
+    rise by one per request (the device refuses one that is not above the last, STALE);
+    the first is random below 2**31, so no session of a host wraps it.
+
+    Parameters
+    ----------
+    addr : int
+        The device's address.
+    seq_start : int, optional
+        First sequence number (default: random in [1, 2**31)).
+    """
+
+    def __init__(self, addr: int, seq_start: int | None = None) -> None:
+        self.addr = int(addr)
+        self.seq = (secrets.randbelow(2**31 - 1) + 1) if seq_start is None else int(seq_start)
+        self.session = NO_SESSION
+        self.key: bytes | None = None
+        self._hello: Hello | None = None
+
+    def next_seq(self) -> int:
+        seq = self.seq
+        self.seq = (self.seq + 1) & 0xFFFFFFFF
+        return seq
+
+    def hello(self) -> Frame:
+        """A HELLO with a fresh nonce and secret; in an open session (the owner's re-HELLO) signed
+        with its key, else outside any session."""
+        self._hello = Hello(PROTOCOL_VERSION, secrets.randbelow(2**32 - 1) + 1, new_host_key())
+        return make_frame(self.addr, self.next_seq(), self._hello, self.session, self.key)
+
+    def reply_key(self, reply: "HelloReply") -> bytes:
+        """The session key a HELLO_REPLY to the last :meth:`hello` implies."""
+        if self._hello is None:
+            raise ValueError("no HELLO sent")
+        return session_key(self._hello.host_key, reply.device_nonce, reply.session, reply.boot_id, self.addr)
+
+    def hello_matches(self, frame: Frame) -> bool:
+        """Whether ``frame`` is an authentic HELLO_REPLY to the last :meth:`hello` (nonce and tag)."""
+        if self._hello is None or frame.msg_id != MsgId.HELLO_REPLY:
+            return False
+        try:
+            reply = HelloReply.unpack(frame.payload)
+        except ProtocolError:
+            return False
+        return reply.nonce == self._hello.nonce and verify(frame, self.reply_key(reply))
+
+    def open(self, reply: "HelloReply") -> None:
+        """Take the session a (checked) HELLO_REPLY opened."""
+        self.key = self.reply_key(reply)
+        self.session = reply.session
+
+    def close(self) -> None:
+        self.session = NO_SESSION
+        self.key = None
+
+    def request(self, message: Message) -> Frame:
+        """The next request frame of the session (signed; outside one: :data:`NO_TAG`)."""
+        return make_frame(self.addr, self.next_seq(), message, self.session, self.key)

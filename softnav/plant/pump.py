@@ -2,8 +2,10 @@
 
 What the firmware does, whatever the host sends (``docs/protocol.md``):
 
-* **sessions**: every request but HELLO must carry the open session's id; a second
-  host's HELLO is refused (BUSY) while the session is alive (:mod:`.framing`);
+* **sessions**: every request but HELLO must carry the open session's id and its MAC
+  under the session key, with a sequence number above the last; a second host's HELLO
+  is refused (BUSY) while the session is alive, the owner's re-HELLO vents first, and a
+  VENT is honoured from anyone (it vents and ends the session) (:mod:`.framing`);
 * **arming**: ``ARM`` only inside a session and with no fault latched; arming starts
   at 0 kPa;
 * **setpoint check**: every ``SET_PRESSURE`` is checked on the device against
@@ -181,6 +183,7 @@ class PumpDevice(FramedDevice):
 
     kind = P.DeviceKind.PUMP
     liveness = frozenset({P.MsgId.HEARTBEAT, P.MsgId.SET_PRESSURE, P.MsgId.ARM, P.MsgId.RESET_FAULT})
+    vent_from_anyone = True
     _armed: bool
     _fault: P.FaultCode
     _setpoints: np.ndarray
@@ -305,7 +308,7 @@ class PumpDevice(FramedDevice):
 
     # ---- internals
     def _boot(self) -> None:
-        self.boot_id = draw_boot_id(self._rng, self.boot_id)
+        self.boot_id = draw_boot_id(self.boot_id)
         self._armed = False
         self._fault = P.FaultCode.NONE
         self._clear_session()
@@ -369,8 +372,13 @@ class PumpDevice(FramedDevice):
             self._latch(P.FaultCode.WATCHDOG, f"no heartbeat for {silent:.4f} s")
 
     def _session_closing(self, reason: str) -> None:
-        if reason == "bye" and (self._armed or np.any(self._setpoints)):
-            self._vent("host ended the session")
+        # BYE, the owner's re-HELLO, a VENT from outside: vented before the session ends (the
+        # watchdog has latched WATCHDOG, which vented, if the pump was armed)
+        if self._armed or np.any(self._setpoints):
+            self._vent(f"session ends: {reason}")
+
+    def _vent_request(self, reason: str) -> None:
+        self._vent(f"VENT from outside the session: {reason}")
 
     def _latch(self, fault: P.FaultCode, detail: str) -> None:
         if self._fault != P.FaultCode.NONE:

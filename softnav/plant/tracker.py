@@ -121,7 +121,7 @@ class TrackerDevice(FramedDevice):
         self._pressure_source = pressure_source
         self._hysteresis = hysteresis
         self._rng = rng if rng is not None else np.random.default_rng(params.seed)
-        self.boot_id = draw_boot_id(self._rng)
+        self.boot_id = draw_boot_id()
         self._event("boot", f"boot_id={self.boot_id}")
 
     def body_pressure(self) -> np.ndarray:

@@ -108,7 +108,8 @@ class ProbeStage(Stage):
             finally:
                 run.vent()
                 end_sessions(pump, tracker)
-        if status != "completed":
+        if status != "completed":  # "pump vented" only after an acknowledged VENT (or BYE)
+            message = f"{message}; {pump.vent_report()}"
             log.warning("probe %s: %s", status, message)
         attrs = {
             "config_sha256": self.config_sha256(cfg),
@@ -177,7 +178,7 @@ class ProbeStage(Stage):
         )
         if status != "completed":
             raise ProbeAborted(
-                f"probe stopped ({attrs['message']}); pump vented; log of {summary.points} points in {target}",
+                f"probe stopped ({attrs['message']}); log of {summary.points} points in {target}",
                 summary,
             )
         return summary

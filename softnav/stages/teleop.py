@@ -147,7 +147,7 @@ class TeleopStage(Stage):
             if live is not None and live is not src:
                 live.close()
         if summary.status not in ("completed", "interrupted", "input_lost"):
-            raise TeleopAborted(f"teleop stopped ({summary.status}): {summary.message}; pump vented", summary)
+            raise TeleopAborted(f"teleop stopped ({summary.status}): {summary.message}", summary)
         return summary
 
 
@@ -173,6 +173,8 @@ def _run_on_link(cfg, controller, cavity, url, robot, src, live, n_steps, ctx, o
         finally:
             tl.vent()
             end_sessions(pump, tracker)
+    if status != "completed":  # "pump vented" only after an acknowledged VENT (or BYE)
+        message = f"{message}; {pump.vent_report()}"
     log_.event(time.monotonic() - tl.loop.t0, "stop", f"{status}: {message}")
     track = schema.TrackData(
         steps=log_.steps(),

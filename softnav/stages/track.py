@@ -280,7 +280,7 @@ class TrackStage(Stage):
         summary = replace(summary, unreachable_points=unreachable)
         if summary.status not in ("completed", "interrupted"):
             raise TrackAborted(
-                f"track stopped ({summary.status}): {summary.message}; pump vented; "
+                f"track stopped ({summary.status}): {summary.message}; "
                 f"log of {summary.steps} steps in {summary.output}",
                 summary,
             )
@@ -421,6 +421,8 @@ def _run_on_link(
         finally:
             loop.vent()
             end_sessions(pump, tracker)
+    if status != "completed":  # "pump vented" only after an acknowledged VENT (or BYE)
+        message = f"{message}; {pump.vent_report()}"
     log_.event(loop.clock() - loop.t0, "stop", f"{status}: {message}")
     if status != "completed":
         log.warning("track %s: %s", status, message)

@@ -18,6 +18,9 @@ from softnav.plant.robot import LinearPlant
 u8 = st.integers(0, 0xFF)
 u16 = st.integers(0, 0xFFFF)
 u32 = st.integers(0, 0xFFFFFFFF)
+u64 = st.integers(0, 2**64 - 1)
+key16 = st.binary(min_size=16, max_size=16)
+tag8 = st.binary(min_size=8, max_size=8)
 any_float = st.floats(allow_nan=True, allow_infinity=True, width=64)
 chambers = st.integers(1, P.MAX_CHAMBERS)
 
@@ -38,8 +41,8 @@ def states(draw):
 
 
 messages = st.one_of(
-    st.builds(P.Hello, u8, u32),
-    st.builds(P.HelloReply, u8, u8, u8, u16, u32, u32, any_float, any_float, any_float),
+    st.builds(P.Hello, u8, u32, key16),
+    st.builds(P.HelloReply, u8, u8, u8, u16, u32, u32, any_float, any_float, any_float, u64),
     st.just(P.Arm()),
     st.just(P.Vent()),
     st.just(P.Heartbeat()),
@@ -54,7 +57,14 @@ messages = st.one_of(
     st.builds(P.Error, u8, u8, u32),
 )
 
-frames = st.builds(lambda addr, seq, msg, session: P.make_frame(addr, seq, msg, session), u8, u16, messages, u16)
+frames = st.builds(
+    lambda addr, seq, msg, session, tag: replace(P.make_frame(addr, seq, msg, session), tag=tag),
+    u8,
+    u32,
+    messages,
+    u16,
+    tag8,
+)
 
 
 @given(st.binary(max_size=64), st.binary(max_size=64))
@@ -137,10 +147,11 @@ def reference_parse(stream: bytes, max_payload: int) -> list[P.Frame]:
                     out.append(
                         P.Frame(
                             stream[i + 2],
-                            int.from_bytes(stream[i + 5 : i + 7], "little"),
-                            stream[i + 7],
-                            bytes(stream[i + 8 : end - 2]),
+                            int.from_bytes(stream[i + 5 : i + 9], "little"),
+                            stream[i + 9],
+                            bytes(stream[i + 10 : end - 10]),
                             int.from_bytes(stream[i + 3 : i + 5], "little"),
+                            bytes(stream[end - 10 : end - 2]),
                         )
                     )
                     i = end
@@ -209,36 +220,42 @@ def test_parser_returns_exactly_the_valid_frames(pairs, tail, cuts):
 @given(st.lists(st.lists(st.one_of(st.floats(-50, 200), any_float), min_size=3, max_size=3), max_size=30))
 def test_device_never_accepts_a_setpoint_outside_limits(setpoints):
     pump = PumpDevice(3, 100.0, LinearPlant(), _pump_params(), clock=lambda: 0.0)
-    pump.handle(P.make_frame(pump.address, 0, P.Hello(nonce=1)))
-    pump.handle(P.make_frame(pump.address, 1, P.Arm(), pump.session))
-    for seq, u in enumerate(setpoints, start=2):
-        pump.handle(P.make_frame(pump.address, seq, P.SetPressure(u), pump.session))
+    host = P.HostSession(pump.address)
+    host.open(pump.handle(host.hello()).message())
+    pump.handle(host.request(P.Arm()))
+    for u in setpoints:
+        pump.handle(host.request(P.SetPressure(u)))
         pump.tick(0.01)
     history = pump.history()
     for values in (history.command_kpa, history.setpoint_kpa, history.pressure_kpa):
         assert np.all(np.isfinite(values)) and np.all(values >= 0) and np.all(values <= 100.0)
 
 
-# a stray host: any frame in any session but the open one changes nothing
+# a stray host: any frame but a VENT (honoured from anyone, the safe direction), in any
+# session id (the owner's included) with any tag, changes nothing
 @settings(max_examples=150)
-@given(st.lists(st.tuples(u16, frames), max_size=25))
+@given(st.lists(st.tuples(st.one_of(u16, st.just(-1)), frames), max_size=25))
 def test_frames_outside_the_session_never_change_the_pump(strays):
     pump = PumpDevice(3, 100.0, LinearPlant(), _pump_params(sensor_noise_kpa=0.0), clock=lambda: 0.0)
-    pump.handle(P.make_frame(pump.address, 0, P.Hello(nonce=1)))
+    host = P.HostSession(pump.address)
+    host.open(pump.handle(host.hello()).message())
     owner = pump.session
-    pump.handle(P.make_frame(pump.address, 1, P.Arm(), owner))
-    pump.handle(P.make_frame(pump.address, 2, P.SetPressure([10.0, 20.0, 30.0]), owner))
+    pump.handle(host.request(P.Arm()))
+    pump.handle(host.request(P.SetPressure([10.0, 20.0, 30.0])))
     before = pump.snapshot()
     for session, frame in strays:
-        session = session if session != owner else (owner + 1) & 0xFFFF
-        reply = pump.handle(P.Frame(pump.address, frame.seq, frame.msg_id, frame.payload, session))
+        if frame.msg_id == P.MsgId.VENT:
+            continue
+        session = owner if session < 0 else session  # -1: a guess at the owner's MAC
+        reply = pump.handle(replace(frame, addr=pump.address, session=session))
         if reply is not None:
-            assert reply.session == session
+            assert reply.session == session and reply.tag == P.NO_TAG  # nothing signed for a stray
             message = reply.message()
-            assert (
-                isinstance(message, P.Error)
-                and message.code in (P.ErrorCode.NO_SESSION, P.ErrorCode.BUSY)
-                or (frame.msg_id == P.MsgId.HELLO and isinstance(message, P.Error))
+            assert isinstance(message, P.Error) and message.code in (
+                P.ErrorCode.NO_SESSION,
+                P.ErrorCode.BUSY,
+                P.ErrorCode.BAD_PAYLOAD,
+                P.ErrorCode.VERSION_MISMATCH,
             )
     after = pump.snapshot()
     assert pump.session == owner and after.armed and after.fault == P.FaultCode.NONE

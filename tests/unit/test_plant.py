@@ -187,14 +187,16 @@ def test_pump_volumetric_dynamics_reach_setpoint(plant):
     # a slew limit far above the pistons' pace: this test is about the piston speed limit
     params = _pump_params(max_piston_rate_mm3_s=200.0, sensor_noise_kpa=0.0, slew_kpa_s=1e6)
     pump = PumpDevice(3, U_MAX, plant, params, clock=lambda: t[0])
-    for seq, msg in enumerate((P.Hello(nonce=1), P.Arm(), P.SetPressure(np.array([40.0, 10.0, 0.0])))):
-        pump.handle(P.make_frame(P.PUMP_ADDRESS, seq, msg, pump.session))
+    host = P.HostSession(P.PUMP_ADDRESS)  # the host's half of the session: signs the requests
+    host.open(pump.handle(host.hello()).message())
+    for msg in (P.Arm(), P.SetPressure(np.array([40.0, 10.0, 0.0]))):
+        pump.handle(host.request(msg))
     target_v = plant.volume_from_pressure(np.array([40.0, 10.0, 0.0]))
     dt, steps = 0.002, 0
     while np.any(np.abs(pump.true_pressure() - [40.0, 10.0, 0.0]) > 1e-9):
         t[0] += dt
         pump.tick(dt)
-        pump.handle(P.make_frame(P.PUMP_ADDRESS, steps + 3, P.Heartbeat(), pump.session))
+        pump.handle(host.request(P.Heartbeat()))
         steps += 1
         assert steps < 10_000
     # the piston speed limit sets the time: largest volume / rate

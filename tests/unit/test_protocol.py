@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import weakref
 from dataclasses import replace
 
 import numpy as np
@@ -39,8 +40,8 @@ def _tracker_params(**kw) -> TrackerParams:
 
 
 EXAMPLES = [
-    P.Hello(P.PROTOCOL_VERSION, 0x01020304),
-    P.HelloReply(2, int(P.DeviceKind.PUMP), 3, 0x1234, 0xDEADBEEF, 77, 120.5, 250.0, 0.2),
+    P.Hello(P.PROTOCOL_VERSION, 0x01020304, bytes(range(16))),
+    P.HelloReply(3, int(P.DeviceKind.PUMP), 3, 0x1234, 0xDEADBEEF, 77, 120.5, 250.0, 0.2, 2**64 - 3),
     P.Arm(),
     P.Vent(),
     P.SetPressure([0.0, 12.5, 99.75]),
@@ -77,12 +78,13 @@ def test_crc_empty_and_continuation():
 
 
 def test_frame_layout_golden():
-    frame = P.Frame(P.PUMP_ADDRESS, 0x0102, P.MsgId.HEARTBEAT, session=0xBEEF)
+    frame = P.Frame(P.PUMP_ADDRESS, 0x04030102, P.MsgId.HEARTBEAT, session=0xBEEF, tag=bytes(range(8)))
     data = P.encode_frame(frame)
-    assert data[:8] == bytes([0xA5, 0x00, 0x01, 0xEF, 0xBE, 0x02, 0x01, 0x05])
-    crc = P.crc16_modbus(data[1:8])
-    assert data[8:] == bytes([crc & 0xFF, crc >> 8])
-    assert len(data) == P.FRAME_OVERHEAD == 10
+    assert data[:10] == bytes([0xA5, 0x00, 0x01, 0xEF, 0xBE, 0x02, 0x01, 0x03, 0x04, 0x05])
+    assert data[10:18] == bytes(range(8))  # the tag, after the (empty) payload
+    crc = P.crc16_modbus(data[1:18])
+    assert data[18:] == bytes([crc & 0xFF, crc >> 8])
+    assert len(data) == P.FRAME_OVERHEAD == 20
 
 
 @pytest.mark.parametrize(
@@ -126,6 +128,8 @@ def test_every_message_type_has_an_example():
     [
         (P.MsgId.HELLO, b""),
         (P.MsgId.HELLO, b"\x02"),
+        (P.MsgId.HELLO, b"\x03" + b"\x00" * 4),  # a version 2 HELLO: no host key
+        (P.MsgId.BYE, b"\x00" * 12),
         (P.MsgId.ARM, b"\x00"),
         (P.MsgId.SET_PRESSURE, b"\x00" * 7),
         (P.MsgId.SET_PRESSURE, b"\x00" * 36),
@@ -149,7 +153,9 @@ def test_message_shapes_checked():
     with pytest.raises(ValueError, match="setpoints_kpa"):
         P.SetPressure([])
     with pytest.raises(ValueError, match="seq"):
-        P.Frame(1, 70000, 1)
+        P.Frame(1, 2**32, 1)
+    with pytest.raises(ValueError, match="tag"):
+        P.Frame(1, 1, 1, tag=b"\x00")
 
 
 # -------------------------------------------------------------------------- parser
@@ -215,18 +221,36 @@ def _pump(params: PumpParams | None = None, plant: RobotPlant | None = None):
     return PumpDevice(3, U_MAX, plant, params, clock=clock), clock
 
 
-def _send(device, seq: int, message: P.Message, session: int | None = None) -> P.Frame:
-    """The reply frame to ``message`` sent in ``session`` (default: the device's open session)."""
+#: the test host's (session, key) on each device, from the last HELLO_REPLY it got
+_OWNERS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+OWNER = object()  # sign with the test host's key when the frame carries its session
+
+
+def _send(device, seq: int, message: P.Message, session: int | None = None, key=OWNER) -> P.Frame:
+    """The reply frame to ``message`` sent in ``session`` (default: the device's open session),
+    signed with ``key`` (default: the test host's, for its own session; else unsigned)."""
     if session is None:
         session = P.NO_SESSION if isinstance(message, P.Hello) else device.session
-    reply = device.handle(P.make_frame(device.address, seq, message, session))
+    owner = _OWNERS.get(device)
+    if key is OWNER:
+        key = owner[1] if owner is not None and session == owner[0] else None
+    reply = device.handle(P.make_frame(device.address, seq, message, session, key))
     assert reply is not None and reply.seq == seq and reply.addr == device.address
     assert reply.session == session  # every reply carries the request's session field back
+    if isinstance(message, P.Hello) and reply.msg_id == P.MsgId.HELLO_REPLY:
+        r = reply.message()
+        k = P.session_key(message.host_key, r.device_nonce, r.session, r.boot_id, device.address)
+        assert P.verify(reply, k)  # the HELLO_REPLY is signed with the key it implies
+        _OWNERS[device] = (r.session, k)
+    elif owner is not None and key == owner[1]:
+        # replies in the session are signed; a refusal outside it (the session closed) is not
+        unsigned_ok = reply.msg_id == P.MsgId.ERROR or message.MSG_ID == P.MsgId.VENT  # VENT: from anyone
+        assert P.verify(reply, key) or (unsigned_ok and reply.tag == P.NO_TAG)
     return reply
 
 
-def _request(device, seq: int, message: P.Message, session: int | None = None) -> P.Message:
-    return _send(device, seq, message, session).message()
+def _request(device, seq: int, message: P.Message, session: int | None = None, key=OWNER) -> P.Message:
+    return _send(device, seq, message, session, key).message()
 
 
 def _armed_pump(**kw):
@@ -275,7 +299,7 @@ def test_hello_reply_reports_session_limits_and_echoes_nonce():
     assert isinstance(reply, P.HelloReply)
     assert reply.session == pump.session != P.NO_SESSION and reply.nonce == 0xCAFEF00D
     assert reply.u_max_kpa == U_MAX and reply.slew_kpa_s == 123.456 and reply.watchdog_s == 0.15
-    assert (reply.version, reply.kind, reply.n_chambers, reply.boot_id) == (2, 1, 3, pump.boot_id)
+    assert (reply.version, reply.kind, reply.n_chambers, reply.boot_id) == (3, 1, 3, pump.boot_id)
 
 
 def test_second_hello_refused_busy_and_changes_nothing():
@@ -284,9 +308,10 @@ def test_second_hello_refused_busy_and_changes_nothing():
     _request(pump, 2, P.SetPressure([10.0, 20.0, 30.0]))
     # another host: HELLO refused; requests with no or a guessed session refused
     assert _code(_request(pump, 100, P.Hello(nonce=2))) == P.ErrorCode.BUSY
-    for seq, message in enumerate([P.SetPressure([50.0] * 3), P.Vent(), P.Arm(), P.Heartbeat(), P.Bye()], 101):
-        for session in (P.NO_SESSION, (owner + 1) & 0xFFFF or 1):
-            assert _code(_request(pump, seq, message, session)) == P.ErrorCode.NO_SESSION
+    # (VENT is honoured from anyone: tests/unit/test_sessions_threats.py)
+    for seq, message in enumerate([P.SetPressure([50.0] * 3), P.Arm(), P.Heartbeat(), P.Bye()], 101):
+        for session in (P.NO_SESSION, (owner + 1) & 0xFFFF or 1, owner):  # the owner's id, unsigned
+            assert _code(_request(pump, seq, message, session, key=None)) == P.ErrorCode.NO_SESSION
     assert pump.session == owner and pump.armed
     np.testing.assert_array_equal(pump.snapshot().setpoints_kpa, [10.0, 20.0, 30.0])
     # the stray HEARTBEATs did not feed the watchdog: the owner's silence still trips it
@@ -327,15 +352,15 @@ def test_bye_vents_and_releases_the_session():
     pump, clock = _armed_pump(params=_pump_params(sensor_noise_kpa=0.0))
     _pressurise(pump, clock, [20.0, 0.0, 0.0], 0.1, seq0=2)
     assert pump.true_pressure()[0] == pytest.approx(20.0)
-    assert isinstance(_request(pump, 4, P.Bye()), P.Ack)
+    assert isinstance(_request(pump, 100, P.Bye()), P.Ack)
     assert not pump.armed and pump.session == P.NO_SESSION and np.all(pump.true_pressure() == 0)
-    assert isinstance(_request(pump, 5, P.Hello(nonce=5)), P.HelloReply)  # at once, no watchdog wait
+    assert isinstance(_request(pump, 101, P.Hello(nonce=5)), P.HelloReply)  # at once, no watchdog wait
 
 
-def test_boot_id_seeded_and_changes_on_reboot():
+def test_boot_id_random_not_seeded_and_changes_on_reboot():
     a, _ = _pump(_pump_params(seed=5))
     b, _ = _pump(_pump_params(seed=5))
-    assert a.boot_id == b.boot_id != 0
+    assert a.boot_id != b.boot_id and 0 not in (a.boot_id, b.boot_id)  # the OS random source, not the seed
     old = a.boot_id
     a.reboot()
     assert a.boot_id != old and not a.armed and a.session == P.NO_SESSION
@@ -355,20 +380,21 @@ def test_setpoint_refusal(u):
 
 def test_duplicate_request_applied_once_and_same_reply():
     pump, _ = _armed_pump()
-    frame = P.make_frame(pump.address, 7, P.SetPressure([10.0, 20.0, 30.0]), pump.session)
+    frame = P.make_frame(pump.address, 7, P.SetPressure([10.0, 20.0, 30.0]), pump.session, _OWNERS[pump][1])
     first = pump.handle(frame)
     second = pump.handle(frame)
-    assert first == second
+    assert first == second and isinstance(first.message(), P.Ack)
     kinds = [e.kind for e in pump.events()]
     assert kinds.count("setpoint") == 1 and kinds.count("duplicate") == 1
     assert pump.history().command_kpa.shape == (1, 3)
 
 
-def test_same_seq_different_content_is_a_new_request():
+def test_same_or_lower_seq_with_other_content_is_refused_stale():
     pump, _ = _armed_pump()
     _request(pump, 7, P.SetPressure([10.0, 20.0, 30.0]))
-    _request(pump, 7, P.SetPressure([1.0, 2.0, 3.0]))
-    np.testing.assert_array_equal(pump.snapshot().setpoints_kpa, [1.0, 2.0, 3.0])
+    assert _code(_request(pump, 7, P.SetPressure([1.0, 2.0, 3.0]))) == P.ErrorCode.STALE
+    assert _code(_request(pump, 6, P.SetPressure([1.0, 2.0, 3.0]))) == P.ErrorCode.STALE
+    np.testing.assert_array_equal(pump.snapshot().setpoints_kpa, [10.0, 20.0, 30.0])
 
 
 def test_setpoints_are_absolute_retransmission_cannot_double_inflate():
@@ -439,21 +465,25 @@ def test_watchdog_vents_latches_and_only_reset_fault_clears():
     assert pump.session == P.NO_SESSION  # the watchdog closed the quiet session
     assert _code(_request(pump, 5, P.SetPressure([1.0, 1.0, 1.0]), session=expired)) == P.ErrorCode.NO_SESSION
     assert _code(_request(pump, 50, P.Heartbeat(), session=expired)) == P.ErrorCode.NO_SESSION
-    # its host may still learn why (STATE) and vent, with the old id, until a new session opens
-    assert _request(pump, 51, P.GetState(), session=expired).fault == P.FaultCode.WATCHDOG
+    # its host may still learn why (STATE, signed with the old key) until a new session opens
+    state = _send(pump, 51, P.GetState(), session=expired)
+    assert state.message().fault == P.FaultCode.WATCHDOG and P.verify(state, _OWNERS[pump][1])
+    assert _code(_request(pump, 51, P.GetState(), session=expired)) == P.ErrorCode.STALE
+    assert _code(_request(pump, 52, P.GetState(), session=expired, key=None)) == P.ErrorCode.NO_SESSION
     assert isinstance(_request(pump, 52, P.Vent(), session=expired), P.Ack)
-    _request(pump, 6, P.Hello(nonce=6))
-    assert _code(_request(pump, 53, P.GetState(), session=expired)) == P.ErrorCode.NO_SESSION
+    old_key = _OWNERS[pump][1]
+    _request(pump, 60, P.Hello(nonce=6))
+    assert _code(_request(pump, 53, P.GetState(), session=expired, key=old_key)) == P.ErrorCode.NO_SESSION
     # a new session does not clear the latch, nor does ARM; RESET_FAULT must name the fault
-    assert _code(_request(pump, 7, P.Arm())) == P.ErrorCode.FAULT_LATCHED
-    assert _code(_request(pump, 8, P.ResetFault(int(P.FaultCode.SENSOR)))) == P.ErrorCode.FAULT_MISMATCH
+    assert _code(_request(pump, 61, P.Arm())) == P.ErrorCode.FAULT_LATCHED
+    assert _code(_request(pump, 62, P.ResetFault(int(P.FaultCode.SENSOR)))) == P.ErrorCode.FAULT_MISMATCH
     assert pump.fault == P.FaultCode.WATCHDOG
-    assert isinstance(_request(pump, 9, P.ResetFault(int(P.FaultCode.WATCHDOG))), P.Ack)
+    assert isinstance(_request(pump, 63, P.ResetFault(int(P.FaultCode.WATCHDOG))), P.Ack)
     assert pump.fault == P.FaultCode.NONE and not pump.armed  # reset does not arm
-    assert isinstance(_request(pump, 10, P.Arm()), P.Ack)
+    assert isinstance(_request(pump, 64, P.Arm()), P.Ack)
     assert pump.armed
     assert [e.kind for e in pump.events()].count("reset") == 1
-    assert _code(_request(pump, 11, P.ResetFault(int(P.FaultCode.WATCHDOG)))) == P.ErrorCode.FAULT_MISMATCH
+    assert _code(_request(pump, 65, P.ResetFault(int(P.FaultCode.WATCHDOG)))) == P.ErrorCode.FAULT_MISMATCH
 
 
 def test_watchdog_checked_before_a_late_request():
@@ -557,7 +587,7 @@ def test_exception_while_handling_vents_latches_internal_and_answers():
         raise ZeroDivisionError("firmware bug")
 
     pump.snapshot = broken_snapshot  # type: ignore[method-assign]
-    reply = _request(pump, 2, P.GetState())
+    reply = _request(pump, 100, P.GetState())
     assert _code(reply) == P.ErrorCode.INTERNAL
     assert pump.fault == P.FaultCode.INTERNAL and not pump.armed and np.all(pump.true_pressure() == 0)
     assert "ZeroDivisionError" in next(e for e in pump.events() if e.kind == "alarm").detail
@@ -707,8 +737,8 @@ def test_client_discards_wrong_seq_wrong_address_and_wrong_session():
 def test_client_retries_then_link_error_and_tries_to_vent():
     link = ScriptedLink(lambda frame: b"")
     client = PumpClient(link, retries=2, timeout_s=0.005)
-    client.info = P.HelloReply(2, 1, 3, 9, 5, 0, U_MAX, 250.0, 0.2)
-    client.boot_id, client.session = 5, 9
+    client.info = P.HelloReply(3, 1, 3, 9, 5, 0, U_MAX, 250.0, 0.2)
+    client.boot_id, client._host.session, client._host.key = 5, 9, bytes(16)
     with pytest.raises(LinkError):
         client.set_pressure([1.0, 2.0, 3.0])
     ids = [f.msg_id for f in link.sent]
@@ -807,10 +837,11 @@ from softnav.plant.pump import PumpDevice
 from softnav.plant.robot import LinearPlant
 assert False, "asserts run: this is not python -O"
 pump = PumpDevice(3, 100.0, LinearPlant(), pump_params(Config.model_construct()), clock=lambda: 0.0)
-session = pump.handle(P.make_frame(P.PUMP_ADDRESS, 0, P.Hello(nonce=1))).message().session
-pump.handle(P.make_frame(P.PUMP_ADDRESS, 1, P.Arm(), session))
-for seq, u in enumerate(([100.5, 0.0, 0.0], [-1.0, 0.0, 0.0], [float("nan"), 0.0, 0.0]), start=2):
-    frame = P.make_frame(P.PUMP_ADDRESS, seq, P.SetPressure(np.array(u)), session)
+host = P.HostSession(P.PUMP_ADDRESS)
+host.open(pump.handle(host.hello()).message())
+pump.handle(host.request(P.Arm()))
+for u in ([100.5, 0.0, 0.0], [-1.0, 0.0, 0.0], [float("nan"), 0.0, 0.0]):
+    frame = host.request(P.SetPressure(np.array(u)))
     reply = pump.handle(frame).message()
     print(type(reply).__name__, P.ErrorCode(reply.code).name, pump.snapshot().setpoints_kpa.tolist())
 """
