@@ -31,6 +31,15 @@ static void check_frame(const sn_frame_t *f, void *ctx)
         int len = sn_encode_message(&m, payload);
         if (len != (int)f->len || (len && memcmp(payload, f->payload, (size_t)len) != 0)) abort();
     }
+    {
+        /* a frame signed under any key verifies under it, and no longer once a tag byte changes */
+        static const uint8_t key[SN_KEY_SIZE] = {1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16};
+        sn_frame_t g = *f;
+        sn_frame_sign(&g, key);
+        if (!sn_frame_verify(&g, key)) abort();
+        g.tag[f->len % SN_TAG_SIZE] ^= 0x01u;
+        if (sn_frame_verify(&g, key)) abort();
+    }
 }
 
 int LLVMFuzzerTestOneInput(const uint8_t *data, size_t size)
@@ -86,10 +95,11 @@ int main(int argc, char **argv)
                 size_t len, i;
                 f.addr = (uint8_t)next_u32();
                 f.session = (uint16_t)next_u32();
-                f.seq = (uint16_t)next_u32();
+                f.seq = next_u32();
                 f.msg_id = (uint8_t)next_u32();
                 f.len = (uint8_t)(next_u32() % 2u ? next_u32() % 48u : next_u32());
                 for (i = 0; i < f.len; ++i) payload[i] = (uint8_t)next_u32();
+                for (i = 0; i < SN_TAG_SIZE; ++i) f.tag[i] = (uint8_t)next_u32();
                 f.payload = payload;
                 len = sn_encode_frame(&f, input + n, sizeof input - n);
                 if (how == 1 && len) input[n + next_u32() % len] ^= (uint8_t)(1u << (next_u32() % 8u));

@@ -3,10 +3,14 @@
  * Used by tests/firmware/test_c_codec.py to cross-test the C codec against the Python one.
  *
  *   M <max_payload>   re-initialise the parser with this payload bound
+ *   K <key hex>       the session key (16 bytes) the frames' MACs are computed under (default zeros)
  *   P <hex>           feed bytes; per frame found:
- *                       F <addr> <session> <seq> <msg_id> <payload hex|-> D <fields...>   (decoded)
- *                       F <addr> <session> <seq> <msg_id> <payload hex|-> X               (does not decode)
+ *                       F <addr> <session> <seq> <msg_id> <payload hex|-> <tag> <mac> <ok> D <fields...>
+ *                       F <addr> <session> <seq> <msg_id> <payload hex|-> <tag> <mac> <ok> X  (no decode)
+ *                         (tag: the frame's; mac: its tag under the key; ok: sn_frame_verify)
  *                       R <frame hex>  (the decoded message encoded again, D frames only)
+ *   H <host key hex> <device nonce> <session> <boot id> <addr>   H <session key hex>
+ *   B <outlen> <key hex|-> <data hex|->                         B <BLAKE2s digest hex>
  *   X                 flush (idle gap): same output for the frames it releases
  *   S                 S <frames> <garbage_bytes> <bad_length> <bad_crc> <truncated>
  *   G <seed> <count>  count random valid frames: G <frame hex> <msg_id> <fields...>
@@ -22,6 +26,7 @@
 #include <string.h>
 
 static sn_parser_t parser;
+static uint8_t mac_key[SN_KEY_SIZE];
 
 static void print_hex(const uint8_t *b, size_t n)
 {
@@ -39,12 +44,13 @@ static void print_fields(const sn_msg_t *m)
     switch (m->msg_id) {
     case SN_HELLO:
         printf(" %u %lu", m->u.hello.version, (unsigned long)m->u.hello.nonce);
+        for (i = 0; i < SN_HOST_KEY_SIZE; ++i) printf(" %u", m->u.hello.host_key[i]);
         break;
     case SN_HELLO_REPLY: {
         const sn_hello_reply_t *h = &m->u.hello_reply;
-        printf(" %u %u %u %u %lu %lu %ld %lu %lu", h->version, h->kind, h->n_chambers, h->session,
+        printf(" %u %u %u %u %lu %lu %ld %lu %lu %llu", h->version, h->kind, h->n_chambers, h->session,
                (unsigned long)h->boot_id, (unsigned long)h->nonce, (long)h->u_max_pa, (unsigned long)h->slew_pa_s,
-               (unsigned long)h->watchdog_us);
+               (unsigned long)h->watchdog_us, (unsigned long long)h->device_nonce);
         break;
     }
     case SN_SET_PRESSURE:
@@ -81,8 +87,15 @@ static void on_frame(const sn_frame_t *f, void *ctx)
 {
     sn_msg_t m;
     (void)ctx;
-    printf("F %u %u %u %u ", f->addr, f->session, f->seq, f->msg_id);
+    uint8_t mac[SN_TAG_SIZE];
+    printf("F %u %u %lu %u ", f->addr, f->session, (unsigned long)f->seq, f->msg_id);
     print_hex(f->payload, f->len);
+    putchar(' ');
+    print_hex(f->tag, SN_TAG_SIZE);
+    putchar(' ');
+    sn_frame_tag(f, mac_key, mac);
+    print_hex(mac, SN_TAG_SIZE);
+    printf(" %d", sn_frame_verify(f, mac_key));
     if (sn_decode_message(f->msg_id, f->payload, f->len, &m) == 0) {
         uint8_t payload[SN_MAX_PAYLOAD], out[SN_MAX_FRAME];
         sn_frame_t g = *f;
@@ -108,6 +121,18 @@ static int hexval(int c)
     if (c >= 'a' && c <= 'f') return c - 'a' + 10;
     if (c >= 'A' && c <= 'F') return c - 'A' + 10;
     return -1;
+}
+
+/* hex digits into out (at most cap bytes); returns the number of bytes */
+static size_t read_hex(const char *s, uint8_t *out, size_t cap)
+{
+    size_t n = 0;
+    int hi, lo;
+    while (n < cap && s[0] && s[1] && (hi = hexval(s[0])) >= 0 && (lo = hexval(s[1])) >= 0) {
+        out[n++] = (uint8_t)(hi * 16 + lo);
+        s += 2;
+    }
+    return n;
 }
 
 /* xorshift64*: the random messages of G */
@@ -139,6 +164,7 @@ static void generate(uint64_t seed, long count)
         case SN_HELLO:
             m.u.hello.version = (uint8_t)rnd();
             m.u.hello.nonce = rnd();
+            for (i = 0; i < SN_HOST_KEY_SIZE; ++i) m.u.hello.host_key[i] = (uint8_t)rnd();
             break;
         case SN_HELLO_REPLY:
             m.u.hello_reply.version = (uint8_t)rnd();
@@ -150,6 +176,7 @@ static void generate(uint64_t seed, long count)
             m.u.hello_reply.u_max_pa = (int32_t)(rnd() & 0x7FFFFFFFu) - (int32_t)(rnd() & 0x3FFFFFFFu);
             m.u.hello_reply.slew_pa_s = rnd();
             m.u.hello_reply.watchdog_us = rnd();
+            m.u.hello_reply.device_nonce = ((uint64_t)rnd() << 32) | rnd();
             break;
         case SN_SET_PRESSURE:
             m.u.set_pressure.n = (uint8_t)(1 + rnd() % SN_MAX_CHAMBERS);
@@ -192,10 +219,11 @@ static void generate(uint64_t seed, long count)
         len = sn_encode_message(&m, payload);
         f.addr = (uint8_t)rnd();
         f.session = (uint16_t)rnd();
-        f.seq = (uint16_t)rnd();
+        f.seq = rnd();
         f.msg_id = m.msg_id;
         f.len = (uint8_t)len;
         f.payload = payload;
+        for (i = 0; i < SN_TAG_SIZE; ++i) f.tag[i] = (uint8_t)rnd();
         n = sn_encode_frame(&f, out, sizeof out);
         fputs("G ", stdout);
         print_hex(out, n);
@@ -205,10 +233,11 @@ static void generate(uint64_t seed, long count)
     }
 }
 
+static uint8_t bytes[1 << 19];
+
 int main(void)
 {
     static char line[1 << 20];
-    static uint8_t bytes[1 << 19];
     sn_parser_init(&parser, SN_MAX_PAYLOAD);
     while (fgets(line, sizeof line, stdin)) {
         char cmd = line[0];
@@ -222,6 +251,35 @@ int main(void)
             sn_parser_feed(&parser, bytes, n, on_frame, NULL);
         } else if (cmd == 'X') {
             sn_parser_flush(&parser, on_frame, NULL);
+        } else if (cmd == 'K') {
+            read_hex(line + 2, mac_key, sizeof mac_key);
+        } else if (cmd == 'H') {
+            uint8_t host_key[SN_HOST_KEY_SIZE], key[SN_KEY_SIZE];
+            unsigned long long nonce = 0;
+            unsigned session = 0, addr = 0;
+            unsigned long boot = 0;
+            char hexkey[2 * SN_HOST_KEY_SIZE + 1];
+            if (sscanf(line + 2, "%32s %llu %u %lu %u", hexkey, &nonce, &session, &boot, &addr) == 5) {
+                read_hex(hexkey, host_key, sizeof host_key);
+                sn_session_key(key, host_key, (uint64_t)nonce, (uint16_t)session, (uint32_t)boot, (uint8_t)addr);
+                fputs("H ", stdout);
+                print_hex(key, sizeof key);
+                putchar('\n');
+            }
+        } else if (cmd == 'B') {
+            static char keyhex[80], datahex[1 << 19];
+            uint8_t key[32], digest[32];
+            unsigned outlen = 0;
+            size_t keylen, n;
+            if (sscanf(line + 2, "%u %79s %524287s", &outlen, keyhex, datahex) == 3) {
+                keylen = keyhex[0] == '-' ? 0 : read_hex(keyhex, key, sizeof key);
+                n = datahex[0] == '-' ? 0 : read_hex(datahex, bytes, sizeof bytes);
+                if (sn_blake2s(digest, outlen, key, keylen, bytes, n) == 0) {
+                    fputs("B ", stdout);
+                    print_hex(digest, outlen);
+                    putchar('\n');
+                }
+            }
         } else if (cmd == 'M') {
             sn_parser_init(&parser, (uint8_t)atoi(line + 2));
         } else if (cmd == 'S') {

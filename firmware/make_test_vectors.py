@@ -1,4 +1,4 @@
-"""Write the protocol v2 test vectors: ``firmware/test_vectors.txt`` and the table in docs/protocol.md.
+"""Write the protocol v3 test vectors: ``firmware/test_vectors.txt`` and the table in docs/protocol.md.
 
 Each vector is one frame built with the Python codec (softnav/plant/protocol.py) from the
 physical values in its description. ``tests/firmware/test_c_codec.py`` checks every vector
@@ -25,7 +25,12 @@ BEGIN, END = "<!-- test vectors: begin (firmware/make_test_vectors.py) -->", "<!
 
 BOOT = 0xDEADBEEF
 S = 0xBEEF  # the session the HELLO_REPLY opened
+ST = 0x0102  # the tracker's session
+HOST_KEY = bytes(range(16))  # the host's secret in the HELLO: 00 01 .. 0f
+NONCE = 0x0123456789ABCDEF  # the device's nonce in the HELLO_REPLY
 PUMP, TRACKER = P.PUMP_ADDRESS, P.TRACKER_ADDRESS
+K = P.session_key(HOST_KEY, NONCE, S, BOOT, PUMP)  # the pump session's key
+KT = P.session_key(HOST_KEY, NONCE, ST, BOOT, TRACKER)  # the tracker session's key
 
 
 def vectors() -> list[tuple[str, str, P.Frame]]:
@@ -33,71 +38,74 @@ def vectors() -> list[tuple[str, str, P.Frame]]:
     return [
         (
             "hello",
-            "HELLO to the pump, outside a session (0), seq 1: version 2, nonce 0x12345678",
-            P.make_frame(PUMP, 1, P.Hello(2, 0x12345678), 0),
+            "HELLO to the pump, outside a session (0, tag zeros), seq 1: version 3, nonce 0x12345678, "
+            "host key 00 01 .. 0f",
+            P.make_frame(PUMP, 1, P.Hello(3, 0x12345678, HOST_KEY), 0),
         ),
         (
             "hello_reply",
-            "HELLO_REPLY (session field 0, echoed): v2, pump, 3 chambers, session 0xBEEF, boot "
-            "0xDEADBEEF, nonce 0x12345678, u_max 55 kPa, slew 250 kPa/s, watchdog 0.2 s",
-            P.make_frame(PUMP, 1, P.HelloReply(2, 1, 3, S, BOOT, 0x12345678, 55.0, 250.0, 0.2), 0),
+            "HELLO_REPLY (session field 0, echoed): v3, pump, 3 chambers, session 0xBEEF, boot "
+            "0xDEADBEEF, nonce 0x12345678, u_max 55 kPa, slew 250 kPa/s, watchdog 0.2 s, device nonce "
+            "0x0123456789ABCDEF; signed with the session key K",
+            P.make_frame(PUMP, 1, P.HelloReply(3, 1, 3, S, BOOT, 0x12345678, 55.0, 250.0, 0.2, NONCE), 0, K),
         ),
         (
             "error_busy",
-            "ERROR to a second host's HELLO (its session field 0, seq 0x0A0B): BUSY, msg 0x01, boot",
+            "ERROR to a second host's HELLO (its session field 0, seq 0x0A0B; unsigned): BUSY, msg 0x01, boot",
             P.make_frame(PUMP, 0x0A0B, P.Error(int(P.ErrorCode.BUSY), int(P.MsgId.HELLO), BOOT), 0),
         ),
-        ("arm", "ARM in session 0xBEEF, seq 2", P.make_frame(PUMP, 2, P.Arm(), S)),
+        ("arm", "ARM in session 0xBEEF, seq 2, signed with K (so are the pump frames below)", P.make_frame(PUMP, 2, P.Arm(), S, K)),
         (
             "set_pressure",
             "SET_PRESSURE (10, 0, 27.5) kPa, seq 3",
-            P.make_frame(PUMP, 3, P.SetPressure([10.0, 0.0, 27.5]), S),
+            P.make_frame(PUMP, 3, P.SetPressure([10.0, 0.0, 27.5]), S, K),
         ),
         (
             "ack",
             "ACK of SET_PRESSURE (msg 0x04), boot",
-            P.make_frame(PUMP, 3, P.Ack(int(P.MsgId.SET_PRESSURE), BOOT), S),
+            P.make_frame(PUMP, 3, P.Ack(int(P.MsgId.SET_PRESSURE), BOOT), S, K),
         ),
-        ("heartbeat", "HEARTBEAT, seq 4", P.make_frame(PUMP, 4, P.Heartbeat(), S)),
-        ("get_state", "GET_STATE, seq 5", P.make_frame(PUMP, 5, P.GetState(), S)),
+        ("heartbeat", "HEARTBEAT, seq 4", P.make_frame(PUMP, 4, P.Heartbeat(), S, K)),
+        ("get_state", "GET_STATE, seq 5", P.make_frame(PUMP, 5, P.GetState(), S, K)),
         (
             "state",
             "STATE: armed, no fault, measured (9.998, -0.012, 27.5) kPa, setpoints (10, 0, 27.5) kPa, "
             "volumes (20, 0, 55.125) mm^3",
             P.make_frame(
-                PUMP, 5, P.State(BOOT, True, 0, [9.998, -0.012, 27.5], [10.0, 0.0, 27.5], [20.0, 0.0, 55.125]), S
+                PUMP, 5, P.State(BOOT, True, 0, [9.998, -0.012, 27.5], [10.0, 0.0, 27.5], [20.0, 0.0, 55.125]), S, K
             ),
         ),
         (
             "state_invalid",
             "STATE after a sensor fault: disarmed, fault SENSOR (2), chamber 0 reading invalid (NaN)",
-            P.make_frame(PUMP, 6, P.State(BOOT, False, 2, [math.nan, 0.0, 0.0], [0.0] * 3, [0.0] * 3), S),
+            P.make_frame(PUMP, 6, P.State(BOOT, False, 2, [math.nan, 0.0, 0.0], [0.0] * 3, [0.0] * 3), S, K),
         ),
-        ("reset_fault", "RESET_FAULT naming WATCHDOG (3), seq 7", P.make_frame(PUMP, 7, P.ResetFault(3), S)),
-        ("vent", "VENT, seq 8", P.make_frame(PUMP, 8, P.Vent(), S)),
-        ("bye", "BYE, seq 9", P.make_frame(PUMP, 9, P.Bye(), S)),
+        ("reset_fault", "RESET_FAULT naming WATCHDOG (3), seq 7", P.make_frame(PUMP, 7, P.ResetFault(3), S, K)),
+        ("vent", "VENT, seq 8", P.make_frame(PUMP, 8, P.Vent(), S, K)),
+        ("bye", "BYE, seq 9", P.make_frame(PUMP, 9, P.Bye(), S, K)),
         (
             "get_pose",
-            "GET_POSE to the tracker in its session 0x0102, seq 0x0304",
-            P.make_frame(TRACKER, 0x0304, P.GetPose(), 0x0102),
+            "GET_POSE to the tracker in its session 0x0102 (key KT: same host key and device nonce), seq 0x03040506",
+            P.make_frame(TRACKER, 0x03040506, P.GetPose(), ST, KT),
         ),
         (
             "pose",
             "POSE: t 12.345678 s, position (1.5, -2.25, 59.999) mm, axis (0, 0.6, 0.8)",
-            P.make_frame(TRACKER, 0x0304, P.Pose([1.5, -2.25, 59.999], [0.0, 0.6, 0.8], 12.345678), 0x0102),
+            P.make_frame(TRACKER, 0x03040506, P.Pose([1.5, -2.25, 59.999], [0.0, 0.6, 0.8], 12.345678), ST, KT),
         ),
         (
             "pose_invalid",
             "POSE with no valid reading: every field invalid (NaN)",
-            P.make_frame(TRACKER, 0x0305, P.Pose([math.nan] * 3, [math.nan] * 3, math.nan), 0x0102),
+            P.make_frame(TRACKER, 0x03040507, P.Pose([math.nan] * 3, [math.nan] * 3, math.nan), ST, KT),
         ),
     ]
 
 
 def spaced(data: bytes) -> str:
-    """Header / payload / CRC, bytes in hex."""
-    head, payload, crc = data[: P.HEADER_SIZE], data[P.HEADER_SIZE : -P.CRC_SIZE], data[-P.CRC_SIZE :]
-    parts = [head.hex(" "), payload.hex(" ") if payload else "-", crc.hex(" ")]
+    """Header / payload / tag / CRC, bytes in hex."""
+    end = len(data) - P.CRC_SIZE - P.TAG_SIZE
+    head, payload, tag, crc = data[: P.HEADER_SIZE], data[P.HEADER_SIZE : end], data[end:-2], data[-P.CRC_SIZE :]
+    parts = [head.hex(" "), payload.hex(" ") if payload else "-", tag.hex(" "), crc.hex(" ")]
     return " / ".join(parts)
 
 
@@ -106,7 +114,7 @@ def vectors_text() -> str:
 
 
 def doc_block() -> str:
-    rows = [BEGIN, "", "| name | frame | bytes: header / payload / CRC |", "|---|---|---|"]
+    rows = [BEGIN, "", "| name | frame | bytes: header / payload / tag / CRC |", "|---|---|---|"]
     for name, description, frame in vectors():
         rows.append(f"| `{name}` | {description} | `{spaced(P.encode_frame(frame))}` |")
     return "\n".join(rows + ["", END])

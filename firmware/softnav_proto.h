@@ -1,13 +1,21 @@
 /*
- * softnav pump/tracker link, protocol version 2: reference codec and frame parser.
+ * softnav pump/tracker link, protocol version 3: reference codec, frame parser and session MACs.
  *
  * C99, no allocation, no floating point, no libc beyond <stdint.h>/<stddef.h>/<string.h>:
  * fits an AVR (Arduino) or a Cortex-M (STM32). The specification is docs/protocol.md;
  * the Python codec (softnav/plant/protocol.py) is the other implementation, and
  * tests/firmware/test_c_codec.py checks that both agree bit for bit.
  *
- * Frame: A5 | len | addr | session u16 | seq u16 | msg id | payload[len] | CRC-16/MODBUS u16
- * (all little-endian; the CRC covers bytes 1 .. 7+len).
+ * Frame: A5 | len | addr | session u16 | seq u32 | msg id | payload[len] | tag[8] | CRC-16/MODBUS u16
+ * (all little-endian; the tag is the BLAKE2s-64 MAC of bytes 1 .. 9+len under the session key,
+ * zeros outside a session; the CRC covers bytes 1 .. 17+len).
+ *
+ * Random source: the device draws its boot id, each session id and each session's device
+ * nonce from a hardware random number generator (never a seed, never a counter). The codec
+ * itself needs none; the firmware provides
+ *     int sn_random_bytes(uint8_t *out, size_t n);   (0 on success)
+ * declared below, e.g. on the STM32 RNG peripheral or the RP2040 ROSC, and a device that
+ * cannot draw must not open a session.
  */
 #ifndef SOFTNAV_PROTO_H
 #define SOFTNAV_PROTO_H
@@ -19,11 +27,14 @@
 extern "C" {
 #endif
 
-#define SN_PROTOCOL_VERSION 2u
+#define SN_PROTOCOL_VERSION 3u
 #define SN_START_BYTE 0xA5u
-#define SN_HEADER_SIZE 8u
+#define SN_HEADER_SIZE 10u
+#define SN_TAG_SIZE 8u
+#define SN_KEY_SIZE 16u
+#define SN_HOST_KEY_SIZE 16u
 #define SN_CRC_SIZE 2u
-#define SN_FRAME_OVERHEAD (SN_HEADER_SIZE + SN_CRC_SIZE)
+#define SN_FRAME_OVERHEAD (SN_HEADER_SIZE + SN_TAG_SIZE + SN_CRC_SIZE)
 #define SN_MAX_PAYLOAD 255u
 #define SN_MAX_FRAME (SN_FRAME_OVERHEAD + SN_MAX_PAYLOAD)
 #define SN_MAX_CHAMBERS 8u
@@ -64,7 +75,8 @@ enum sn_error_code {
     SN_E_VERSION_MISMATCH = 7,
     SN_E_BUSY = 8,
     SN_E_FAULT_MISMATCH = 9,
-    SN_E_INTERNAL = 10
+    SN_E_INTERNAL = 10,
+    SN_E_STALE = 11
 };
 
 enum sn_fault_code {
@@ -94,14 +106,43 @@ void sn_put_u64(uint8_t *p, uint64_t v);
 typedef struct {
     uint8_t addr;
     uint16_t session;
-    uint16_t seq;
+    uint32_t seq;
     uint8_t msg_id;
     uint8_t len;
     const uint8_t *payload; /* into the parser's buffer (valid during the callback) or the caller's */
+    uint8_t tag[SN_TAG_SIZE];
 } sn_frame_t;
 
 /* Bytes of one frame into out (capacity cap); returns its length, 0 if it does not fit. */
 size_t sn_encode_frame(const sn_frame_t *frame, uint8_t *out, size_t cap);
+
+/* ------------------------------------------------------------- MACs (BLAKE2s) */
+
+/* BLAKE2s (RFC 7693): outlen 1..32, keylen 0..32. */
+typedef struct {
+    uint32_t h[8], t[2];
+    uint8_t b[64];
+    size_t c, outlen;
+} sn_blake2s_t;
+
+int sn_blake2s_init(sn_blake2s_t *s, size_t outlen, const uint8_t *key, size_t keylen);
+void sn_blake2s_update(sn_blake2s_t *s, const uint8_t *in, size_t n);
+void sn_blake2s_final(sn_blake2s_t *s, uint8_t *out);
+int sn_blake2s(uint8_t *out, size_t outlen, const uint8_t *key, size_t keylen, const uint8_t *in, size_t n);
+
+/* The session key: BLAKE2s-128 keyed with the host's secret over
+ * "softnav3" | device_nonce u64 | session u16 | boot_id u32 | addr u8. */
+void sn_session_key(uint8_t key[SN_KEY_SIZE], const uint8_t host_key[SN_HOST_KEY_SIZE], uint64_t device_nonce,
+                    uint16_t session, uint32_t boot_id, uint8_t addr);
+/* The frame's tag under key (its current tag field is ignored). */
+void sn_frame_tag(const sn_frame_t *frame, const uint8_t key[SN_KEY_SIZE], uint8_t tag[SN_TAG_SIZE]);
+/* Set frame->tag under key (NULL: zeros, a frame outside a session). */
+void sn_frame_sign(sn_frame_t *frame, const uint8_t *key);
+/* 1 if frame->tag is the tag of key (constant time), else 0. */
+int sn_frame_verify(const sn_frame_t *frame, const uint8_t key[SN_KEY_SIZE]);
+
+/* Provided by the firmware (not by the codec): n bytes from the hardware random source. */
+int sn_random_bytes(uint8_t *out, size_t n);
 
 typedef struct {
     uint32_t frames, garbage_bytes, bad_length, bad_crc, truncated;
@@ -126,13 +167,14 @@ void sn_parser_flush(sn_parser_t *p, sn_frame_cb cb, void *ctx);
 
 /* -------------------------------------------------------------------- messages */
 
-typedef struct { uint8_t version; uint32_t nonce; } sn_hello_t;
+typedef struct { uint8_t version; uint32_t nonce; uint8_t host_key[SN_HOST_KEY_SIZE]; } sn_hello_t;
 typedef struct {
     uint8_t version, kind, n_chambers;
     uint16_t session;
     uint32_t boot_id, nonce;
     int32_t u_max_pa;
     uint32_t slew_pa_s, watchdog_us;
+    uint64_t device_nonce;
 } sn_hello_reply_t;
 typedef struct { uint8_t n; int32_t setpoint_pa[SN_MAX_CHAMBERS]; } sn_set_pressure_t;
 typedef struct {

@@ -7,10 +7,12 @@ harness of the C parser runs for a bounded 10 s when clang supports -fsanitize=f
 
 from __future__ import annotations
 
+import hashlib
 import shutil
 import struct
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -81,15 +83,18 @@ def harness(harness_exe):
 
 
 def parse_c_output(lines: list[str]) -> list[dict]:
-    """F/R lines -> one dict per frame: header, payload, decoded fields (or None), re-encoding."""
+    """F/R lines -> one dict per frame: header, payload, tag, the C MAC under the harness key and
+    its verdict, decoded fields (or None), re-encoding."""
     frames: list[dict] = []
     for line in lines:
         parts = line.split()
         if parts[0] == "F":
             addr, session, seq, msg_id = (int(x) for x in parts[1:5])
             payload = b"" if parts[5] == "-" else bytes.fromhex(parts[5])
-            fields = tuple(int(x) for x in parts[7:]) if parts[6] == "D" else None
-            frames.append(dict(frame=P.Frame(addr, seq, msg_id, payload, session), fields=fields, again=None))
+            tag, mac, ok = bytes.fromhex(parts[6]), bytes.fromhex(parts[7]), parts[8] == "1"
+            fields = tuple(int(x) for x in parts[10:]) if parts[9] == "D" else None
+            frame = P.Frame(addr, seq, msg_id, payload, session, tag)
+            frames.append(dict(frame=frame, mac=mac, ok=ok, fields=fields, again=None))
         elif parts[0] == "R":
             frames[-1]["again"] = bytes.fromhex(parts[1]) if parts[1] != "-" else b""
     return frames
@@ -108,33 +113,66 @@ def _crc_bitwise(data: bytes) -> int:
     return crc
 
 
-def _by_hand(addr: int, session: int, seq: int, msg_id: int, payload: bytes) -> bytes:
-    body = bytes([len(payload), addr]) + struct.pack("<HHB", session, seq, msg_id) + payload
+def _by_hand(addr: int, session: int, seq: int, msg_id: int, payload: bytes, key: bytes | None = None) -> bytes:
+    """A frame from the spec's layout: the MAC is BLAKE2s-64 keyed with ``key`` over bytes 1 .. 9+n."""
+    covered = bytes([len(payload), addr]) + struct.pack("<HIB", session, seq, msg_id) + payload
+    tag = bytes(8) if key is None else hashlib.blake2s(covered, digest_size=8, key=key).digest()
+    body = covered + tag
     return b"\xa5" + body + struct.pack("<H", _crc_bitwise(body))
 
 
-BOOT, S = 0xDEADBEEF, 0xBEEF
+def _key_by_hand(session: int, addr: int) -> bytes:
+    """The session key from the spec: BLAKE2s-128 keyed with the host key over
+    "softnav3" | device nonce u64 | session u16 | boot id u32 | addr u8."""
+    data = b"softnav3" + struct.pack("<QHIB", NONCE, session, BOOT, addr)
+    return hashlib.blake2s(data, digest_size=16, key=HOST_KEY).digest()
+
+
+BOOT, S, ST = 0xDEADBEEF, 0xBEEF, 0x0102
+HOST_KEY, NONCE = bytes(range(16)), 0x0123456789ABCDEF
+K, KT = _key_by_hand(S, 1), _key_by_hand(ST, 2)
 # every vector's bytes from the spec's tables, the fixed-point values worked out by hand:
 # 55 kPa = 55000 Pa, 250 kPa/s = 250000 Pa/s, 0.2 s = 200000 us, 9.998 kPa = 9998 Pa,
 # -0.012 kPa = -12 Pa, 55.125 mm^3 = 55125 nL, 12.345678 s = 12345678 us, 59.999 mm = 59999 um,
 # 0.6 * 2^30 = 644245094.4 -> 644245094, 0.8 * 2^30 = 858993459.2 -> 858993459
 HAND = {
-    "hello": (1, 0, 1, 0x01, struct.pack("<BI", 2, 0x12345678)),
-    "hello_reply": (1, 0, 1, 0x81, struct.pack("<BBBHIIiII", 2, 1, 3, S, BOOT, 0x12345678, 55000, 250000, 200000)),
-    "error_busy": (1, 0, 0x0A0B, 0xFF, struct.pack("<BBI", 8, 1, BOOT)),
-    "arm": (1, S, 2, 0x02, b""),
-    "set_pressure": (1, S, 3, 0x04, struct.pack("<3i", 10000, 0, 27500)),
-    "ack": (1, S, 3, 0x80, struct.pack("<BI", 4, BOOT)),
-    "heartbeat": (1, S, 4, 0x05, b""),
-    "get_state": (1, S, 5, 0x06, b""),
-    "state": (1, S, 5, 0x86, struct.pack("<BBBI9i", 3, 1, 0, BOOT, 9998, -12, 27500, 10000, 0, 27500, 20000, 0, 55125)),
-    "state_invalid": (1, S, 6, 0x86, struct.pack("<BBBI9i", 3, 0, 2, BOOT, -(2**31), *[0] * 8)),
-    "reset_fault": (1, S, 7, 0x08, bytes([3])),
-    "vent": (1, S, 8, 0x03, b""),
-    "bye": (1, S, 9, 0x09, b""),
-    "get_pose": (2, 0x0102, 0x0304, 0x07, b""),
-    "pose": (2, 0x0102, 0x0304, 0x87, struct.pack("<Q6i", 12345678, 1500, -2250, 59999, 0, 644245094, 858993459)),
-    "pose_invalid": (2, 0x0102, 0x0305, 0x87, struct.pack("<Q6i", 2**64 - 1, *[-(2**31)] * 6)),
+    "hello": (1, 0, 1, 0x01, struct.pack("<BI16s", 3, 0x12345678, HOST_KEY), None),
+    "hello_reply": (
+        1,
+        0,
+        1,
+        0x81,
+        struct.pack("<BBBHIIiIIQ", 3, 1, 3, S, BOOT, 0x12345678, 55000, 250000, 200000, NONCE),
+        K,
+    ),
+    "error_busy": (1, 0, 0x0A0B, 0xFF, struct.pack("<BBI", 8, 1, BOOT), None),
+    "arm": (1, S, 2, 0x02, b"", K),
+    "set_pressure": (1, S, 3, 0x04, struct.pack("<3i", 10000, 0, 27500), K),
+    "ack": (1, S, 3, 0x80, struct.pack("<BI", 4, BOOT), K),
+    "heartbeat": (1, S, 4, 0x05, b"", K),
+    "get_state": (1, S, 5, 0x06, b"", K),
+    "state": (
+        1,
+        S,
+        5,
+        0x86,
+        struct.pack("<BBBI9i", 3, 1, 0, BOOT, 9998, -12, 27500, 10000, 0, 27500, 20000, 0, 55125),
+        K,
+    ),
+    "state_invalid": (1, S, 6, 0x86, struct.pack("<BBBI9i", 3, 0, 2, BOOT, -(2**31), *[0] * 8), K),
+    "reset_fault": (1, S, 7, 0x08, bytes([3]), K),
+    "vent": (1, S, 8, 0x03, b"", K),
+    "bye": (1, S, 9, 0x09, b"", K),
+    "get_pose": (2, ST, 0x03040506, 0x07, b"", KT),
+    "pose": (
+        2,
+        ST,
+        0x03040506,
+        0x87,
+        struct.pack("<Q6i", 12345678, 1500, -2250, 59999, 0, 644245094, 858993459),
+        KT,
+    ),
+    "pose_invalid": (2, ST, 0x03040507, 0x87, struct.pack("<Q6i", 2**64 - 1, *[-(2**31)] * 6), KT),
 }
 
 
@@ -147,7 +185,7 @@ def test_crc_check_value():
     assert _crc_bitwise(b"123456789") == 0x4B37 == P.crc16_modbus(b"123456789")
 
 
-def test_vectors_equal_the_spec_worked_by_hand():
+def test_vectors_equal_the_spec_worked_by_hand():  # the tags by hand too (hashlib's BLAKE2s)
     vectors = _vectors()
     assert set(vectors) == set(HAND)
     for name, parts in HAND.items():
@@ -161,13 +199,16 @@ def test_vectors_file_and_doc_table_are_up_to_date():
     assert out.returncode == 0, out.stdout + out.stderr
     doc = (ROOT / "docs" / "protocol.md").read_text()
     for name, data in _vectors().items():
-        assert data[:8].hex(" ") in doc, name
+        assert data[:10].hex(" ") in doc, name
 
 
 def test_python_decodes_every_vector_to_the_described_values():
     v = _vectors()
-    reply = P.decode_frame(v["hello_reply"]).message()
+    frame = P.decode_frame(v["hello_reply"])
+    reply = frame.message()
     assert (reply.session, reply.u_max_kpa, reply.slew_kpa_s, reply.watchdog_s) == (S, 55.0, 250.0, 0.2)
+    assert reply.device_nonce == NONCE and P.session_key(HOST_KEY, NONCE, S, BOOT, 1) == K
+    assert P.verify(frame, K) and not P.verify(frame, KT)
     state = P.decode_frame(v["state_invalid"]).message()
     assert np.isnan(state.measured_kpa[0]) and state.fault == P.FaultCode.SENSOR
     pose = P.decode_frame(v["pose"]).message()
@@ -176,15 +217,44 @@ def test_python_decodes_every_vector_to_the_described_values():
     assert np.all(np.isnan(P.decode_frame(v["pose_invalid"]).message().position_mm))
 
 
-def test_c_decodes_every_vector(harness):
+def test_c_decodes_and_verifies_every_vector(harness):
     for name, data in _vectors().items():
+        addr, session, seq, msg_id, payload, key = HAND[name]
+        harness.cmd("K " + (key or bytes(16)).hex())
         frames = parse_c_output(harness.cmd("P " + data.hex()))
         assert len(frames) == 1, name
         (got,) = frames
-        addr, session, seq, msg_id, payload = HAND[name]
-        assert got["frame"] == P.Frame(addr, seq, msg_id, payload, session), name
+        assert got["frame"] == P.decode_frame(data), name
+        assert (got["frame"].addr, got["frame"].session, got["frame"].seq, got["frame"].payload) == (
+            addr,
+            session,
+            seq,
+            payload,
+        )
+        assert got["ok"] == (key is not None), name  # the C MAC verifies exactly the signed vectors
         assert got["fields"] == P.wire_fields(msg_id, payload), name  # the integers of the spec's table
         assert got["again"] == data, name
+
+
+def test_c_blake2s_rfc7693_and_hashlib(harness):
+    # RFC 7693, appendix B: BLAKE2s-256("abc")
+    (line,) = harness.cmd("B 32 - 616263")
+    assert line == "B 508c5e8c327c14e2e1a72ba34eeb452f37458b209ed63a294d999b4c86675982"
+    rng = np.random.default_rng(7693)
+    for _ in range(300):  # every key length, digest length and a spread of message lengths (block edges)
+        outlen, keylen = int(rng.integers(1, 33)), int(rng.integers(0, 33))
+        key, data = rng.bytes(keylen), rng.bytes(int(rng.choice([0, 1, 63, 64, 65, 128, int(rng.integers(0, 300))])))
+        (line,) = harness.cmd(f"B {outlen} {key.hex() or '-'} {data.hex() or '-'}")
+        assert line == "B " + hashlib.blake2s(data, digest_size=outlen, key=key).hexdigest()
+
+
+def test_c_session_key_equals_python(harness):
+    rng = np.random.default_rng(31)
+    for _ in range(200):
+        host_key, nonce = rng.bytes(16), int(rng.integers(0, 2**63)) * 2 + int(rng.integers(0, 2))
+        session, boot, addr = int(rng.integers(0, 2**16)), int(rng.integers(0, 2**32)), int(rng.integers(0, 256))
+        (line,) = harness.cmd(f"H {host_key.hex()} {nonce} {session} {boot} {addr}")
+        assert line == "H " + P.session_key(host_key, nonce, session, boot, addr).hex()
 
 
 # ------------------------------------------------------------- random frames, both ways
@@ -206,8 +276,10 @@ def _random_message(rng: np.random.Generator) -> P.Message:
         (lambda: int(rng.integers(0, 2**32))),
     )
     return [
-        lambda: P.Hello(u8(), u32()),
-        lambda: P.HelloReply(u8(), u8(), u8(), u16(), u32(), u32(), *rng.uniform(0, 1000.0, 2), rng.uniform(0, 10)),
+        lambda: P.Hello(u8(), u32(), rng.bytes(16)),
+        lambda: P.HelloReply(
+            u8(), u8(), u8(), u16(), u32(), u32(), *rng.uniform(0, 1000.0, 2), rng.uniform(0, 10), u32() << 32 | u32()
+        ),
         P.Arm,
         P.Vent,
         lambda: P.SetPressure(kpa(n)),
@@ -228,9 +300,15 @@ N_RANDOM = 100_000
 
 def test_python_to_c_random_frames(harness):
     rng = np.random.default_rng(20261216)
+    key = rng.bytes(16)
+    harness.cmd("K " + key.hex())
     frames = [
         P.make_frame(
-            int(rng.integers(0, 256)), int(rng.integers(0, 2**16)), _random_message(rng), int(rng.integers(0, 2**16))
+            int(rng.integers(0, 256)),
+            int(rng.integers(0, 2**32)),
+            _random_message(rng),
+            int(rng.integers(0, 2**16)),
+            key if rng.random() < 0.5 else None,  # signed, or a frame outside a session
         )
         for _ in range(N_RANDOM)
     ]
@@ -243,6 +321,8 @@ def test_python_to_c_random_frames(harness):
     assert len(got) == N_RANDOM
     for sent, back in zip(frames, got):
         assert back["frame"] == sent
+        assert back["mac"] == P.frame_tag(sent, key)  # the C MAC of every frame equals Python's
+        assert back["ok"] == (sent.tag != P.NO_TAG)
         assert back["fields"] == P.wire_fields(sent.msg_id, sent.payload)
         assert back["again"] == P.encode_frame(sent)
 
@@ -258,7 +338,8 @@ def test_c_to_python_random_frames(harness):
         assert frame.msg_id == int(msg_id)
         assert P.wire_fields(frame.msg_id, frame.payload) == tuple(int(x) for x in fields)
         message = frame.message()  # decodes in Python, and encodes back to the same bytes
-        assert P.encode_frame(P.make_frame(frame.addr, frame.seq, message, frame.session)) == data
+        again = replace(P.make_frame(frame.addr, frame.seq, message, frame.session), tag=frame.tag)
+        assert P.encode_frame(again) == data
         seen.add(frame.msg_id)
     assert seen == set(P.MESSAGE_TYPES)
 
@@ -271,7 +352,7 @@ def _corrupted_stream(rng: np.random.Generator, n_pieces: int) -> bytes:
     for _ in range(n_pieces):
         frame = P.encode_frame(
             P.make_frame(
-                int(rng.integers(0, 4)), int(rng.integers(0, 2**16)), _random_message(rng), int(rng.integers(0, 4))
+                int(rng.integers(0, 4)), int(rng.integers(0, 2**32)), _random_message(rng), int(rng.integers(0, 4))
             )
         )
         how = rng.random()
