@@ -308,7 +308,7 @@ def test_second_hello_refused_busy_and_changes_nothing():
     _request(pump, 2, P.SetPressure([10.0, 20.0, 30.0]))
     # another host: HELLO refused; requests with no or a guessed session refused
     assert _code(_request(pump, 100, P.Hello(nonce=2))) == P.ErrorCode.BUSY
-    # (VENT is honoured from anyone: tests/unit/test_sessions_threats.py)
+    # (VENT is honoured from anyone: tests/unit/test_session_threats.py)
     for seq, message in enumerate([P.SetPressure([50.0] * 3), P.Arm(), P.Heartbeat(), P.Bye()], 101):
         for session in (P.NO_SESSION, (owner + 1) & 0xFFFF or 1, owner):  # the owner's id, unsigned
             assert _code(_request(pump, seq, message, session, key=None)) == P.ErrorCode.NO_SESSION
