@@ -54,7 +54,11 @@ def vectors() -> list[tuple[str, str, P.Frame]]:
             "ERROR to a second host's HELLO (its session field 0, seq 0x0A0B; unsigned): BUSY, msg 0x01, boot",
             P.make_frame(PUMP, 0x0A0B, P.Error(int(P.ErrorCode.BUSY), int(P.MsgId.HELLO), BOOT), 0),
         ),
-        ("arm", "ARM in session 0xBEEF, seq 2, signed with K (so are the pump frames below)", P.make_frame(PUMP, 2, P.Arm(), S, K)),
+        (
+            "arm",
+            "ARM in session 0xBEEF, seq 2, signed with K (so are the pump frames below)",
+            P.make_frame(PUMP, 2, P.Arm(), S, K),
+        ),
         (
             "set_pressure",
             "SET_PRESSURE (10, 0, 27.5) kPa, seq 3",

@@ -7,13 +7,13 @@ later request carries the session id and its MAC, and a reply counts only if it 
 the request's address, session id and sequence number, the expected message id (or
 ERROR) and a valid tag under the session key (or, unsigned, an ERROR or the ACK of a
 VENT: the device's answers outside a session, which can only stop this host); anything
-else on the line (another host's traffic, late replies, forgeries) is discarded. A HELLO refused because another host holds the device
-raises :class:`DeviceBusyError` (a :class:`~softnav.errors.SoftnavError`: one line,
-exit code 2). Each request gets a new sequence number; a retry resends the identical
-frame, so a device that did receive the first copy answers the duplicate from its
-reply cache without applying it twice. The clients never flush the port's input
-(on a shared line that would discard another host's replies): stale bytes are parsed
-and dropped by the matching rule.
+else on the line (another host's traffic, late replies, forgeries) is discarded. A
+HELLO refused because another host holds the device raises :class:`DeviceBusyError`
+(a :class:`~softnav.errors.SoftnavError`: one line, exit code 2). Each request gets a
+new sequence number; a retry resends the identical frame, so a device that did receive
+the first copy answers the duplicate from its reply cache without applying it twice.
+The clients never flush the port's input (on a shared line that would discard another
+host's replies): stale bytes are parsed and dropped by the matching rule.
 
 The clients are not thread-safe: one control loop owns them. They send no
 heartbeats on their own; the control loop must, so that the pump's watchdog

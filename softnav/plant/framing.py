@@ -171,7 +171,8 @@ class FramedDevice:
             self._last_seq = frame.seq
             self._reply_key = cast(_Session, self._expired).key
             return self._dispatch(frame)
-        self._event("refused", f"0x{frame.msg_id:02X} in session {frame.session}: not authentic in session {self.session}")
+        detail = f"0x{frame.msg_id:02X} in session {frame.session}: not authentic in session {self.session}"
+        self._event("refused", detail)
         return self._error(P.ErrorCode.NO_SESSION, frame.msg_id)
 
     def _in_session(self, frame: P.Frame) -> P.Message:

@@ -27,7 +27,7 @@ the operating system's random source; the HELLO_REPLY carries the session id and
 with ``host_key``); every later frame of the session, both ways, carries the MAC of
 its bytes under that key. The device never sends ``host_key`` or the key.
 
-Wire units (version 2; no floating point on the wire, so an MCU without an FPU
+Wire units (versions 2 and 3; no floating point on the wire, so an MCU without an FPU
 handles every field with integer arithmetic, and two implementations agree bit
 for bit): pressure i32 in Pa (1 Pa = 0.001 kPa), volume i32 in nL (0.001 mm^3),
 position i32 in um, unit vector components i32 in Q2.30 (2**-30), rates u32 in

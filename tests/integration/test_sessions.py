@@ -413,3 +413,153 @@ def test_track_past_the_port_lock_meets_the_session(track_files, ci_config, tmp_
     assert session == holder.session and armed and setpoints == [12.0, 3.0, 0.0]
     kinds = [e.kind for e in pump.events()]
     assert "alarm" not in kinds and kinds.count("hello") == 1 and kinds.count("arm") == 1
+
+
+# --------------------------------------- a rogue that ignores the lock, against `softnav track`
+
+
+class TapLink:
+    """The device end of a pty that records every byte the device reads (a wiretap on the hosts'
+    transmit line: more than a program on the line sees, which reads only the device's output)."""
+
+    def __init__(self, inner) -> None:
+        self.inner = inner
+        self.rx = bytearray()
+        self.lock = threading.Lock()
+
+    @property
+    def timeout(self):
+        return self.inner.timeout
+
+    @timeout.setter
+    def timeout(self, value):
+        self.inner.timeout = value
+
+    @property
+    def in_waiting(self):
+        return self.inner.in_waiting
+
+    def read(self, size=1):
+        data = self.inner.read(size)
+        with self.lock:
+            self.rx += data
+        return data
+
+    def write(self, data):
+        return self.inner.write(data)
+
+    def reset_input_buffer(self):
+        self.inner.reset_input_buffer()
+
+    def close(self):
+        self.inner.close()
+
+
+def _rogue_takeover(fd: int, tap: TapLink, pump, stop: threading.Event, report: dict) -> None:
+    """Takeover HELLOs with every candidate session id (all 65536, shuffled; the ids and boot id
+    seen on the line first), unsigned and with random tags, and replays of everything the owner
+    sent (its HELLO included); counts the HELLO_REPLYs to its own nonces."""
+    from softnav.plant.link import FdLink
+
+    rng = np.random.default_rng()
+    link = FdLink(fd, timeout=0.002, own=True)
+    parser = P.FrameParser()
+    nonces: set[int] = set()
+    seen_sessions: set[int] = set()
+    sent = replies = replayed = 0
+    order = list(rng.permutation(2**16))
+    while not stop.is_set():
+        for frame in parser.feed(link.read(4096)):  # what the device sends: ids, boot ids
+            seen_sessions.add(frame.session)
+            if frame.msg_id == P.MsgId.HELLO_REPLY and frame.message().nonce in nonces:
+                replies += 1
+        with tap.lock:
+            owner_frames = [f for f in P.FrameParser().feed(bytes(tap.rx)) if f.msg_id != P.MsgId.VENT]
+        guesses = sorted(seen_sessions) + [0, pump.boot_id & 0xFFFF, pump.boot_id >> 16] + order[:64]
+        del order[:64]
+        burst = bytearray()
+        for session in guesses:
+            nonce = int(rng.integers(1, 2**32))
+            nonces.add(nonce)
+            hello = P.make_frame(P.PUMP_ADDRESS, int(rng.integers(0, 2**32)), P.Hello(nonce=nonce), int(session))
+            if rng.random() < 0.5:
+                hello = replace(hello, tag=rng.bytes(8))
+            burst += P.encode_frame(hello)
+            sent += 1
+        for frame in owner_frames[-20:]:  # replays of the owner's latest frames, and of its HELLO
+            burst += P.encode_frame(frame)
+            replayed += 1
+        for frame in owner_frames[:2]:
+            burst += P.encode_frame(frame)
+            replayed += 1
+        link.write(bytes(burst))
+        time.sleep(0.01)
+        if not order:
+            order = list(rng.permutation(2**16))
+    link.close()
+    report.update(sent=sent, replies=replies, replayed=replayed, sessions_seen=len(seen_sessions))
+
+
+@pytest.mark.slow
+def test_rogue_ignoring_the_lock_gets_no_session_and_the_pump_ends_vented(track_files, ci_config, tmp_path):
+    """While `softnav track --port` runs, a program on the line that ignores the port lock sends
+    takeover HELLOs with every session id (and the ids it reads off the line, 0, the boot id) and
+    replays every frame the owner sent: it gets no session; the host stops with the pump vented;
+    a fresh host afterwards finds the pump disarmed at <= 1 kPa (docs/protocol.md, threat model)."""
+    import yaml
+
+    from softnav.plant.fem_plant import FemPlant
+    from softnav.plant.rig import make_devices
+
+    steps = 300
+    cfg = _track_cfg(ci_config, steps)
+    cfg_file = tmp_path / "cfg.yaml"
+    cfg_file.write_text(yaml.safe_dump(cfg.model_dump(mode="json")))
+    pump, tracker = make_devices(cfg, FemPlant.from_file(track_files / "truth.h5"))
+    with PtyPair() as pty:
+        tap = TapLink(pty.master_link())
+        with DeviceServer([pump, tracker], tap, tick_s=TICK_S) as server:
+            host = _softnav(
+                "track", cfg_file, "--lookup", track_files / "lookup.h5", "--port", pty.slave_path,
+                "-o", tmp_path / "run.h5", "--no-progress",
+            )  # fmt: skip
+            deadline = time.monotonic() + 60
+            while not pump.armed:
+                assert host.poll() is None and time.monotonic() < deadline, "the host did not arm the pump"
+                time.sleep(0.02)
+            owner = pump.session
+            stop, report = threading.Event(), {}
+            rogue = threading.Thread(target=_rogue_takeover, args=(os.dup(pty.slave), tap, pump, stop, report))
+            rogue.start()
+            while pump.session == owner and time.monotonic() < deadline + 120:
+                time.sleep(0.002)
+            stop.set()  # the owner's session has ended: the takeover attempts are over
+            rogue.join(10)
+            out, err = host.communicate(timeout=30)
+            t_end = time.monotonic()
+            # a fresh host afterwards (a replayed HELLO of the owner may have opened a session
+            # nobody holds the key of, after the owner's BYE: it expires within the watchdog time)
+            time.sleep(pump.session_timeout_s + 0.05)
+            with open_link(pty.slave_path) as link:
+                fresh = PumpClient(link, retries=3, timeout_s=0.04)
+                fresh.hello()
+                state = fresh.state()
+                fresh.close()
+            events = pump.events()
+    log.info("rogue %s; host exit %d, %s %s; server %s", report, host.returncode, out.strip(), err[-300:], server.stats)
+    assert report["sent"] > 2000 and report["replayed"] > 200  # ids tried, the owner's frames replayed
+    # from the owner's HELLO to the end of its session no other session opened
+    opened = [i for i, e in enumerate(events) if e.kind == "hello"]
+    closed = next(i for i, e in enumerate(events) if e.kind == "session_closed" and f"session {owner}:" in e.detail)
+    assert f"session={owner} " in events[opened[0]].detail and not [i for i in opened if opened[0] < i < closed]
+    log.info("the owner's session ended: %s", events[closed].detail)
+    # nothing but the owner armed the pump (afterwards, the free device may take any HELLO)
+    assert [e.kind for e in events].count("arm") == 1
+    assert any(e.kind == "refused" and "BUSY" in e.detail for e in events)
+    assert any(e.kind == "refused" and "a replay" in e.detail for e in events)
+    # the host stopped with the pump vented (completed, or aborted with a truthful report)
+    assert host.returncode in (0, 1), err
+    assert "completed" in out if host.returncode == 0 else ("pump vented" in err or "not confirmed" in err)
+    vents = [e for e in events if e.kind == "vent" and e.t <= t_end]
+    assert vents and not [e for e in events if e.kind == "alarm" and "INTERNAL" in e.detail]
+    assert not state.armed and np.all(state.measured_kpa <= 1.0), state
