@@ -219,7 +219,8 @@ def test_fault_injection_loop_is_safe(case):
         assert not state.armed and np.all(state.setpoints_kpa == 0)
         assert np.all(pump.true_pressure() == 0)
         last_command = pump.history().command_t.max(initial=-np.inf)
-        assert any(e.kind == "vent" and e.t >= last_command for e in pump.events())
+        if pump.history().armed.any():  # (a storm can stop the first HELLO: then nothing was armed)
+            assert any(e.kind == "vent" and e.t >= last_command for e in pump.events())
     else:
         assert done == N_LOOPS and not state.armed
     if case == "clean":  # no retries needed, bar a rare scheduler stall on a shared machine

@@ -89,7 +89,8 @@ def _rogue(path: str, stop: threading.Event, report: dict) -> None:
                     busy += 1
                 except LinkError:  # host 1 read the refusal's bytes: the line is shared
                     lost += 1
-            for message in (P.SetPressure([U_MAX, 0.0, U_MAX]), P.Vent(), P.Arm(), P.Heartbeat(), P.Bye()):
+            # (not VENT: honoured from anyone, it would end host 1's session; T7 in test_session_threats)
+            for message in (P.SetPressure([U_MAX, 0.0, U_MAX]), P.Arm(), P.Heartbeat(), P.Bye()):
                 session = int(rng.integers(0, 2**16)) if rng.random() < 0.7 else P.NO_SESSION
                 frame = P.make_frame(P.PUMP_ADDRESS, int(rng.integers(0, 2**16)), message, session)
                 link.write(P.encode_frame(frame))  # these it only writes

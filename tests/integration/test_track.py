@@ -265,7 +265,10 @@ def test_track_over_a_faulty_line_completes_or_stops_safe(files, ci_config, case
             info = TRACK.run(cfg, {"lookup": files / "lookup.h5"}, out, RunContext(port=proxy.host_path))
         except track_stage.TrackAborted as exc:
             info = exc.summary
-            assert exc.args[0].startswith("track stopped") and "pump vented" in exc.args[0]
+            assert exc.args[0].startswith("track stopped")
+            # "pump vented" only after an acknowledged vent: over a cut cable none can be
+            truthful = "vent not confirmed: the device watchdog vents within" if case == "cut" else "vented"
+            assert truthful in exc.args[0], exc.args[0]
         time.sleep(cfg.plant.watchdog_s + 0.05)  # a lost vent is covered by the watchdog
         assert not pump.armed and np.all(pump.true_pressure() == 0)
     hist, u_max = pump.history(), cfg.robot.u_max_kpa
