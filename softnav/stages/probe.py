@@ -108,14 +108,15 @@ class ProbeStage(Stage):
             finally:
                 run.vent()
                 end_sessions(pump, tracker)
-        if status != "completed":
+        if status != "completed":  # "pump vented" only after an acknowledged VENT (or BYE)
+            message = f"{message}; {pump.vent_report()}"
             log.warning("probe %s: %s", status, message)
         attrs = {
             "config_sha256": self.config_sha256(cfg),
             "link": link_name,
             "status": status,
             "message": message,
-            "design": cfg.probe.design,
+            "design": "sobol",  # softnav.control.probe.probe_design
             "seed": cfg.probe.seed,
             "simulated": robot is not None,
             "u_max_kpa": u_max,
@@ -177,7 +178,7 @@ class ProbeStage(Stage):
         )
         if status != "completed":
             raise ProbeAborted(
-                f"probe stopped ({attrs['message']}); pump vented; log of {summary.points} points in {target}",
+                f"probe stopped ({attrs['message']}); log of {summary.points} points in {target}",
                 summary,
             )
         return summary

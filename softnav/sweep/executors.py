@@ -17,6 +17,7 @@ import multiprocessing as mp
 import os
 from collections.abc import Iterator
 
+from softnav._optional import require
 from softnav.errors import InputError
 from softnav.sweep.worker import solve_chain
 
@@ -176,7 +177,7 @@ class DaskExecutor:
     name = "dask"
 
     def __init__(self, address: str | None = None, client=None, timeout_s: float = 10.0):
-        from distributed import Client
+        Client = require("dask.distributed", "cluster", "the Dask scheduler (--scheduler)").Client
 
         if client is None:
             try:
@@ -198,7 +199,7 @@ class DaskExecutor:
 
     def wait_any(self, timeout=None):
         """(future, result) of the tasks finished within ``timeout`` s; none if it expires."""
-        from distributed import wait
+        from dask.distributed import wait
 
         try:
             res = wait(list(self.pending), timeout=timeout, return_when="FIRST_COMPLETED")

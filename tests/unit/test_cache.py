@@ -187,7 +187,7 @@ def test_nominal_keys_the_rom_section_only_when_it_builds_a_reduced_model(ci_con
     nominal = STAGES["nominal"]
     online = ci_config.model_copy(update={"controller": ci_config.controller.model_copy(update={"jacobian": "online"})})
     assert "rom" not in nominal.key_sections(ci_config) and "rom" in nominal.key_sections(online)
-    rom2 = online.model_copy(update={"rom": online.rom.model_copy(update={"basis_size": online.rom.basis_size + 1})})
+    rom2 = online.model_copy(update={"rom": online.rom.model_copy(update={"seed": online.rom.seed + 1})})
     assert nominal.key_sections(rom2)["rom"] != nominal.key_sections(online)["rom"]
 
 
@@ -247,3 +247,11 @@ def Config_validate(cfg):
     from softnav.config import Config
 
     return Config.model_validate(json.loads(cfg.model_dump_json()))
+
+
+def test_a_results_folder_that_is_a_file_is_one_line_exit_2(tmp_path, scripted):
+    pipe = _write_pipeline(tmp_path)
+    (tmp_path / "taken").write_text("a file")
+    code, lines = _cli("run", pipe, "--results", tmp_path / "taken")
+    assert code == 2 and len(lines) == 1 and "taken" in lines[0] and "existing file" in lines[0]
+    assert scripted.calls == [] and (tmp_path / "taken").read_text() == "a file"
