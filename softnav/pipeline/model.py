@@ -7,6 +7,7 @@ A pipeline file::
     stages: [mesh, sweep, lookup, track, report]
     results: results/ci            # relative to the working directory
     workers: 2                     # optional: sweep worker processes
+    options: {view: {fps: 10}}     # optional: a stage's options (its Options, checked strictly)
 
 A study file::
 
@@ -28,11 +29,22 @@ import re
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, Strict, StrictStr, ValidationError, field_validator
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    ConfigDict,
+    Field,
+    Strict,
+    StrictStr,
+    ValidationError,
+    ValidationInfo,
+    field_validator,
+)
 
 from softnav.config import PROBLEM_SEP, Config, absolutise_files, format_errors, join_items, read_yaml
 from softnav.errors import ConfigError
 from softnav.stages import PIPELINE_STAGES as STAGE_ORDER  # the one list of stages
+from softnav.stages import STAGES
 
 
 def _known_stage(name: str) -> str:
@@ -64,6 +76,21 @@ class PipelineFile(_File):
     stages: Annotated[tuple[StageName, ...], Field(min_length=1)] = STAGE_ORDER
     results: StrictStr | None = None
     workers: Annotated[int, Strict(), Field(gt=0)] | None = None
+    #: {stage: {option: value}}: the stage's ``Options`` (softnav.stages.base.Stage.parse_options)
+    options: dict[StageName, dict[StrictStr, Any]] = {}
+
+    @field_validator("options")
+    @classmethod
+    def _stage_options(cls, v: dict[str, dict[str, Any]], info: ValidationInfo) -> dict[str, dict[str, Any]]:
+        out = {}
+        for name, values in v.items():
+            if name not in info.data.get("stages", STAGE_ORDER):
+                raise ValueError(f"{name}: options of a stage the pipeline does not run")
+            try:
+                out[name] = STAGES[name].parse_options(values)
+            except ValueError as exc:
+                raise ValueError(f"{name}.{exc}") from None
+        return out
 
 
 class StudyFile(_File):

@@ -17,8 +17,9 @@ import socket
 import time
 from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 from softnav.config import Config, load_config
 from softnav.errors import InputError
@@ -50,6 +51,8 @@ class RunOptions:
     force: bool = False
     force_since: float | None = None  # with force: outputs stamped after this time count as rebuilt (studies)
     config_path: Path | None = None  # the pipeline's config file (None: a study's variant)
+    #: {stage: {option: typed value}}: a pipeline file's ``options`` (Stage.parse_options)
+    stage_options: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
 
     def context(self, base_dir: Path | None = None) -> RunContext:
         """The stages' run context for these options (resume unless forced)."""
@@ -224,12 +227,13 @@ def _run_all(
     for name in _with_implicit(list(stages), registry, cfg):
         stage = registry[name]
         paths = _inputs(stage, cfg, outputs, results, registry)
+        sctx = stage.with_options(ctx, options.stage_options.get(name, {}))
         if cache_root is None:
-            res = run_cached(stage, cfg, paths, results / stage.output, ctx, skip, echo)
+            res = run_cached(stage, cfg, paths, results / stage.output, sctx, skip, echo)
         else:
-            entry = cache_root / name / stage_key(stage, cfg, paths).key
+            entry = cache_root / name / stage_key(stage, cfg, paths, ctx=sctx).key
             with cache_lock(entry, on_wait=echo):
-                res = run_cached(stage, cfg, paths, entry / stage.output, ctx, skip, echo)
+                res = run_cached(stage, cfg, paths, entry / stage.output, sctx, skip, echo)
             _link(entry / stage.output, results / stage.output)
         outputs[name] = res.output
         done[name] = res
@@ -250,7 +254,11 @@ def _overlaid(base: Config, path: Path) -> Config:
 
 
 def pipeline_status(  # noqa: PLR0912 - one branch per reason a stage would run
-    cfg: Config, stages, results: str | Path, registry: Mapping[str, Stage] | None = None
+    cfg: Config,
+    stages,
+    results: str | Path,
+    registry: Mapping[str, Stage] | None = None,
+    stage_options: Mapping[str, Mapping[str, Any]] | None = None,
 ) -> list[tuple[str, str, str]]:
     """``(stage, state, why)`` for each stage a run of ``stages`` would go through, in
     order, without running anything (``softnav run --status``, as ``dvc status``).
@@ -287,7 +295,8 @@ def pipeline_status(  # noqa: PLR0912 - one branch per reason a stage would run
             state, why = "would run", f"no output of {', '.join(missing)} (not in this pipeline)"
         else:
             try:
-                stale = why_stale(results / stage.output, stage_key(stage, cfg, paths))
+                sctx = stage.with_options(RunContext(), (stage_options or {}).get(name, {}))
+                stale = why_stale(results / stage.output, stage_key(stage, cfg, paths, ctx=sctx))
             except InputError as exc:
                 stale = str(exc)
             if stale is not None:
@@ -336,6 +345,7 @@ def run_pipeline(
         progress=progress,
         force=force,
         config_path=Path(config_path),
+        stage_options=pipe.options,
     )
     out = Path(results) if results is not None else default_results
     return run_stages(cfg, pipe.stages, out, registry, options, echo=echo)

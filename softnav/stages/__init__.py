@@ -1,9 +1,10 @@
 """The stages of softnav, in pipeline order: the only list of them.
 
-Each is one object declaring its config sections, input stages and output (see
-:mod:`softnav.stages.base`); ``softnav <stage>`` and ``softnav run`` call the same object.
-``solve`` and ``pump-sim`` are commands, not stages: they write no cached output
-(:mod:`softnav.stages.solve`, :mod:`softnav.stages.pump_sim`).
+Each is one object declaring its config sections, input stages, output, options and
+command line (see :mod:`softnav.stages.base`); ``softnav <stage>`` is generated from it
+(``COMMANDS``) and ``softnav run`` calls the same object. ``solve``, ``pump-sim`` and
+``teleop`` are stages of the same interface that are no pipeline stage (not in ``STAGES``):
+they write no cached output, or are interactive.
 """
 
 from __future__ import annotations
@@ -15,8 +16,10 @@ from softnav.stages.mesh import MeshStage
 from softnav.stages.nominal import NominalStage
 from softnav.stages.open_loop import OpenLoopStage
 from softnav.stages.probe import ProbeStage
+from softnav.stages.pump_sim import PumpSimStage
 from softnav.stages.report import ReportStage
 from softnav.stages.rom import RomStage, TruthRomStage
+from softnav.stages.solve import SolveStage
 from softnav.stages.sweep import SweepStage, TruthStage
 from softnav.stages.teleop import TeleopStage
 from softnav.stages.track import TrackStage
@@ -39,6 +42,8 @@ TELEOP = TeleopStage()  # interactive: a command, not in STAGES (as pump-sim)
 CALIBRATE = CalibrateStage()
 ROM = RomStage()  # the reduced model of the sweep (softnav rom); implicit: track's online Jacobian
 TRUTH_ROM = TruthRomStage()  # the simulated robot's reduced model; implicit: the rom plant
+SOLVE = SolveStage()  # one solve: a command, not in STAGES
+PUMP_SIM = PumpSimStage()  # a service: a command, not in STAGES
 
 #: stage name -> stage, in pipeline order
 #: pipeline order: the simulated robot (truth) and its calibration run (probe, calibrate)
@@ -53,10 +58,17 @@ STAGES: dict[str, Stage] = {
 }
 #: the stages a pipeline or study file may name (implicit ones run when needed)
 PIPELINE_STAGES: tuple[str, ...] = tuple(name for name, s in STAGES.items() if not s.implicit)
+#: command name -> stage: the commands ``softnav <command>`` (softnav.cli builds each from
+#: its stage's declarations), in the order ``softnav --help`` lists them
+COMMANDS: dict[str, Stage] = {
+    s.command or s.name.replace("_", "-"): s
+    for s in (MESH, SOLVE, SWEEP, LOOKUP, CALIBRATE, TRACK, PROBE, PUMP_SIM, REPORT, VIEW, TELEOP, ROM)
+}
 
 __all__ = [
     "STAGES",
     "PIPELINE_STAGES",
+    "COMMANDS",
     "RunContext",
     "Stage",
     "Summary",
@@ -74,4 +86,6 @@ __all__ = [
     "CALIBRATE",
     "ROM",
     "TRUTH_ROM",
+    "SOLVE",
+    "PUMP_SIM",
 ]

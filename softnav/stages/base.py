@@ -13,28 +13,72 @@ declares
 * ``optional_inputs``: the upstream stages it reads only when the same pipeline runs them;
 * ``output``: the name of the file or folder it writes (in a results folder);
 * :meth:`Stage.files`: the files the config refers to that it reads;
+* ``Options``: a frozen dataclass of the stage's own options (``softnav view --fps``),
+  each field declared with :func:`option` (its flags and help); they reach :meth:`Stage.run`
+  in ``ctx.options`` (:meth:`Stage.options_in`), from the command's flags or a pipeline
+  file's ``options: {view: {fps: 10}}`` (:meth:`Stage.parse_options`);
+* the command line of the stage: ``config_help``, ``input_flags`` (a :class:`Flag` per
+  input stage), ``output_flag`` and ``context_flags`` (a :class:`Flag` per
+  :class:`RunContext` setting the command exposes: ``--workers``, ``--port``, ...);
 * :meth:`Stage.run`: ``run(cfg, inputs, output, ctx) -> Summary``, a typed, frozen
   dataclass (never a dict).
 
-The CLI command of a stage and ``softnav run`` call the same object; the list of stages
-exists once, in :mod:`softnav.stages` (``STAGES``). Runtime settings (workers, scheduler,
-port, progress) come in a :class:`RunContext`, never from the config. Adding a stage is
-one new module here plus a CLI command of a few lines (docs/architecture.md).
+The command ``softnav <stage>`` is generated from these declarations (softnav.cli), so it
+and ``softnav run`` call the same object with the same exit codes; the list of stages
+exists once, in :mod:`softnav.stages` (``STAGES``, plus the commands ``COMMANDS`` that are
+no pipeline stage). Runtime settings (workers, scheduler, port, progress) come in a
+:class:`RunContext`, never from the config. Adding a stage is one new module here
+(docs/architecture.md).
 """
 
 from __future__ import annotations
 
+import json
 from abc import ABC, abstractmethod
-from collections.abc import Mapping
-from dataclasses import dataclass
+from collections.abc import Callable, Mapping
+from dataclasses import MISSING, dataclass, field, fields, replace
 from pathlib import Path
-from typing import ClassVar
+from typing import Any, ClassVar
+
+from pydantic import TypeAdapter, ValidationError
 
 from softnav.config import Config, resolve_file
 from softnav.errors import InputError
-from softnav.hashing import content_hash, section_hashes
+from softnav.hashing import content_hash, file_hash, section_hashes
 
-__all__ = ["RunContext", "Stage", "Summary"]
+__all__ = ["Flag", "NoOptions", "RunContext", "Stage", "Summary", "option"]
+
+
+@dataclass(frozen=True)
+class Flag:
+    """One flag of a stage's command.
+
+    Attributes
+    ----------
+    names : tuple of str
+        As Click spells them: ``("--sweep",)``, ``("-o", "--output")``,
+        ``("--progress/--no-progress",)``.
+    help : str
+    default : object
+        The value without the flag; ``...`` (Ellipsis): the flag is required.
+    """
+
+    names: tuple[str, ...]
+    help: str
+    default: Any = None
+
+
+def option(*names: str, help: str, default: Any = MISSING, required: bool = False) -> Any:
+    """A field of a stage's ``Options`` with its command-line flag: ``fps: float | None =
+    option("--fps", help="...", default=None)``. Without ``default`` the field has none (the
+    stage cannot run without it); ``required`` makes the flag required on the command line."""
+    flag = Flag(names, help, ... if required or default is MISSING else default)
+    return field(default=default, metadata={"flag": flag})
+
+
+@dataclass(frozen=True)
+class NoOptions:
+    """The options of a stage that has none."""
 
 
 @dataclass(frozen=True)
@@ -68,6 +112,11 @@ class RunContext:
     config_path : Path or None
         The config file the run was given (None: a config built in memory, e.g. a study's
         variant); ``calibrate`` names it as the ``extends:`` of its overlay.
+    options : object or None
+        The stage's ``Options`` (:meth:`Stage.options_in`; None: their defaults).
+    on_ready : callable or None
+        Called with the address a service serves on, once it does (pump-sim's device path;
+        the CLI prints it on stdout, for scripts).
     """
 
     workers: int | None = None
@@ -81,13 +130,28 @@ class RunContext:
     reset_fault: str | None = None
     open_loop: bool = False
     config_path: Path | None = None
+    options: Any = None
+    on_ready: Callable[[str], None] | None = None
+
+    def __post_init__(self) -> None:
+        if self.workers is not None and self.workers < 0:
+            raise InputError(f"--workers {self.workers}: must be 0 (in-process) or a positive number")
+        if self.scheduler is not None and not self.scheduler.startswith(SCHEDULER_SCHEMES):
+            raise InputError(f"--scheduler {self.scheduler!r}: expected an address like tcp://HOST:PORT")
+
+
+#: the address schemes of a Dask scheduler
+SCHEDULER_SCHEMES = ("tcp://", "tls://", "inproc://", "ucx://")
 
 
 @dataclass(frozen=True)
 class Summary:
-    """What a stage run produced; subclasses add typed fields and :meth:`line`."""
+    """What a stage run produced; subclasses add typed fields and :meth:`line`.
 
-    output: Path
+    ``output`` is None for a command that wrote no file (``solve`` without ``--vtu``,
+    ``pump-sim``)."""
+
+    output: Path | None
 
     def line(self) -> str:
         """One human-readable line (the CLI prints it)."""
@@ -117,6 +181,73 @@ class Stage(ABC):
     #: a config file inside this stage's output that the later stages of a pipeline run
     #: with (``calibrate``: ``calibrated.yaml``, the model fitted to the robot)
     config_output: ClassVar[str | None] = None
+
+    #: the stage's own options (a frozen dataclass of :func:`option` fields)
+    Options: ClassVar[type] = NoOptions
+    #: the command line: ``softnav <command> CONFIG [input flags] [output flag] [options]``
+    command: ClassVar[str | None] = None  # default: the name, "_" -> "-"
+    #: the command's help (its first line is the summary ``softnav --help`` lists)
+    command_help: ClassVar[str] = ""
+    config_help: ClassVar[str] = "Config YAML."
+    #: {input stage: its flag}; a flag with default None is optional on the command line
+    input_flags: ClassVar[dict[str, Flag]] = {}
+    #: the output's flag (None: the command writes no output)
+    output_flag: ClassVar[Flag | None] = Flag(("-o", "--output"), "Output.", ...)
+    #: {RunContext setting: its flag} that the command exposes
+    context_flags: ClassVar[dict[str, Flag]] = {}
+    #: the summary line goes to stderr (the command's stdout is its data: pump-sim's path)
+    summary_on_stderr: ClassVar[bool] = False
+
+    def options_in(self, ctx: RunContext) -> Any:
+        """This stage's options in ``ctx``: the defaults of ``Options`` when ``ctx`` carries
+        none, or another stage's (a stage run inside another: nominal's sweep, track's truth)."""
+        if isinstance(ctx.options, self.Options):
+            return ctx.options
+        try:
+            return self.Options()
+        except TypeError:  # a required option (solve --pressure)
+            raise InputError(f"stage {self.name} needs its options (ctx.options: {self.Options.__name__})") from None
+
+    def parse_options(self, values: Mapping[str, Any]) -> dict[str, Any]:
+        """``values`` (a pipeline file's ``options: {stage: {...}}``, JSON-like) checked
+        strictly against ``Options`` (no coercion between strings, numbers and booleans;
+        a string may name a Path) and typed; a ValueError names the key."""
+        known = [f.name for f in fields(self.Options)]
+        unknown = sorted(set(values) - set(known))
+        if unknown:
+            raise ValueError(
+                f"{unknown[0]}: not an option of stage {self.name} (options: {', '.join(known) or 'none'})"
+            )
+        try:
+            typed: Any = TypeAdapter(self.Options).validate_json(json.dumps(dict(values)), strict=True)
+        except ValidationError as err:
+            e = err.errors()[0]
+            loc, value = ".".join(str(p) for p in e["loc"]), e.get("input")
+            # a rule of the whole (__post_init__) names its flag and value itself
+            where = f"{loc} = {value!r}: " if loc and not isinstance(value, dict) else ""
+            raise ValueError(where + e["msg"].removeprefix("Value error, ")) from None
+        return {k: getattr(typed, k) for k in values}
+
+    def with_options(self, ctx: RunContext, values: Mapping[str, Any]) -> RunContext:
+        """``ctx`` for a run of this stage: its ``Options`` from ``values`` (typed; the
+        defaults for the rest), and the :class:`RunContext` settings of ``context_flags``
+        among ``values`` set (the command's ``--port``, ``--workers``, ...)."""
+        own = {f.name: values[f.name] for f in fields(self.Options) if f.name in values}
+        settings = {k: values[k] for k in self.context_flags if k in values}
+        return replace(ctx, options=self.Options(**own), **settings)
+
+    def options_key(self, ctx: RunContext) -> dict[str, str]:
+        """``{"options": hash}`` of the options in ``ctx`` that differ from their defaults (a
+        file by its content): part of the cache key; {} when all are the defaults."""
+        opts = self.options_in(ctx)
+        values = {f.name: getattr(opts, f.name) for f in fields(opts) if getattr(opts, f.name) != f.default}
+        if not values:
+            return {}
+        return {
+            "options": content_hash(
+                {k: file_hash(v) if isinstance(v, Path) and v.is_file() else str(v) for k, v in values.items()}
+            )
+        }
 
     def inputs_for(self, cfg: Config) -> tuple[str, ...]:
         """The upstream stages whose outputs this stage reads for ``cfg`` (default ``inputs``)."""

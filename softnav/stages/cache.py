@@ -99,8 +99,11 @@ class StageResult:
     fresh: bool = field(default=False)
 
 
-def stage_key(stage: Stage, cfg: Config, inputs: Mapping[str, Path], base_dir: Path | None = None) -> StageKey:
-    """The key of running ``stage`` on ``cfg`` with ``inputs``; missing files are an InputError."""
+def stage_key(
+    stage: Stage, cfg: Config, inputs: Mapping[str, Path], base_dir: Path | None = None, ctx: RunContext | None = None
+) -> StageKey:
+    """The key of running ``stage`` on ``cfg`` with ``inputs`` (and the stage's options in
+    ``ctx``, where they differ from the defaults); missing files are an InputError."""
     hashes = {}
     for name, p in inputs.items():
         if not Path(p).exists():
@@ -110,7 +113,8 @@ def stage_key(stage: Stage, cfg: Config, inputs: Mapping[str, Path], base_dir: P
         if not Path(p).is_file():
             raise InputError(f"{p}: no such file (config {label}, needed by stage {stage.name})")
         hashes[label] = file_hash(p)
-    return StageKey(stage.name, stage.key_sections(cfg), hashes)
+    options = stage.options_key(ctx) if ctx is not None else {}
+    return StageKey(stage.name, stage.key_sections(cfg) | options, hashes)
 
 
 def stamp_path(output: Path) -> Path:
@@ -191,7 +195,7 @@ def run_cached(
     summary of status ``interrupted``) raises :class:`~softnav.errors.Interrupted` (exit
     130), any other incomplete summary :class:`~softnav.errors.StageIncomplete` (exit 1),
     after the stage has kept its partial output."""
-    key = stage_key(stage, cfg, inputs, ctx.base_dir)
+    key = stage_key(stage, cfg, inputs, ctx.base_dir, ctx)
     if skip(output, key.key):
         echo(f"{stage.name}: up to date (skipped)")
         return StageResult(stage.name, "skipped", output, key.key)

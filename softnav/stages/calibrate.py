@@ -21,7 +21,7 @@ import yaml
 
 from softnav.config import Config
 from softnav.errors import InputError
-from softnav.stages.base import RunContext, Stage, Summary, need
+from softnav.stages.base import Flag, RunContext, Stage, Summary, need
 
 __all__ = ["CalibrateStage", "CalibrateSummary"]
 
@@ -59,6 +59,12 @@ class CalibrateStage(Stage):
     #: in a pipeline the stages after calibrate (sweep, lookup, track) run with the config
     #: overlaid with this file's fitted values
     config_output = "calibrated.yaml"
+
+    command_help = "Fit the FEM model and the tracker registration to probe data (docs/calibration.md)."
+    config_help = "Config YAML (robot, solver and calibrate: sections)."
+    input_flags = {"probe": Flag(("--probe",), "probe.h5 of softnav probe.", ...)}
+    output_flag = Flag(("-o", "--output"), "Output folder (calibrated.yaml, calibration.json, fig7).", ...)
+    context_flags = {"progress": Flag(("--progress/--quiet",), "One line per model evaluation on stderr.", True)}
 
     def run(self, cfg: Config, inputs: Mapping[str, Path], output: Path, ctx: RunContext) -> CalibrateSummary:
         from softnav.calibrate.fit import calibrate, probe_set

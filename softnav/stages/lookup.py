@@ -12,7 +12,7 @@ import numpy as np
 
 from softnav.config import Config
 from softnav.errors import InputError
-from softnav.stages.base import RunContext, Stage, Summary, config_files, need
+from softnav.stages.base import Flag, RunContext, Stage, Summary, config_files, need
 
 __all__ = ["LookupStage", "LookupSummary", "check_holds_robot"]
 
@@ -67,6 +67,11 @@ class LookupStage(Stage):
     #: the cavity is known (softnav.control.registration)
     sections = ("cavity", "calibrate.registration_rotation_deg", "calibrate.registration_translation_mm")
     inputs = ("sweep",)
+
+    command_help = "Targeting points: each sample's tip axis intersected with the cavity surface."
+    config_help = "Config YAML (cavity: sphere or STL/OBJ/PLY mesh)."
+    input_flags = {"sweep": Flag(("--sweep",), "sweep.h5 of the controller's model.", ...)}
+    output_flag = Flag(("-o", "--output"), "Output lookup.h5 (the table F and targets s_i).", ...)
 
     def files(self, cfg: Config, base_dir: Path | None = None) -> dict[str, Path]:
         return config_files(cfg, ("cavity.mesh_file",), base_dir)

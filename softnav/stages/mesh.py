@@ -10,7 +10,7 @@ from pathlib import Path
 
 from softnav.config import Config
 from softnav.errors import InputError
-from softnav.stages.base import RunContext, Stage, Summary
+from softnav.stages.base import Flag, RunContext, Stage, Summary
 
 __all__ = ["MeshStage", "MeshSummary"]
 
@@ -40,6 +40,10 @@ class MeshStage(Stage):
     output = "mesh"
     #: what the mesh is built from (not the material, element or u_max)
     sections = ("robot.geometry", "robot.divisions", "robot.wrapping", "robot.min_wall_mm")
+
+    command_help = "Build the all-hexahedral mesh of the N-chamber actuator plus the wrapping trusses."
+    config_help = "Config YAML (robot: geometry, divisions, material, wrapping)."
+    output_flag = Flag(("-o", "--output"), "Output folder: mesh.h5, mesh.vtu, mesh_summary.json.", ...)
 
     def run(self, cfg: Config, inputs: Mapping[str, Path], output: Path, ctx: RunContext) -> MeshSummary:
         from softnav.io import schema

@@ -31,7 +31,7 @@ import numpy as np
 
 from softnav.config import Config
 from softnav.errors import EXIT_INTERRUPTED, SoftnavError
-from softnav.stages.base import RunContext, Stage, Summary
+from softnav.stages.base import Flag, RunContext, Stage, Summary
 
 log = logging.getLogger(__name__)
 
@@ -83,6 +83,24 @@ class ProbeStage(Stage):
     # robot: section (calibrated.yaml) keeps the probe's key
     sections = ("robot.u_max_kpa", "robot.geometry.n_chambers", "plant", "probe", "track")
     inputs = ("truth",)
+
+    command_help = """Calibration run: a space-filling design over [0, u_max]^N, each point held until the
+    tip pose settles (docs/probe.md). Exit codes: 0 completed; 1 stopped early (a device
+    fault, a bad tracker reading: the pump is vented and the partial log written to
+    ``*.aborted.h5``) or a point that did not settle; 2 bad input; 130 Ctrl-C (vented, the
+    partial log written)."""
+    config_help = "Config YAML (robot, plant, probe, track)."
+    input_flags = {
+        "truth": Flag(
+            ("--truth",),
+            "Truth sweep of the simulated robot (default: computed for the plant config, cached beside -o).",
+        )
+    }
+    output_flag = Flag(("-o", "--output"), "Output probe.h5.", ...)
+    context_flags = {
+        "port": Flag(("--port",), "Serial port / URL of the robot (default: simulate in-process)."),
+        "progress": Flag(("--progress/--no-progress",), "Show a progress bar.", True),
+    }
 
     def inputs_for(self, cfg: Config) -> tuple[str, ...]:
         """``truth``, plus ``truth_rom`` with ``plant.model: rom`` (the plant's reduced model)."""

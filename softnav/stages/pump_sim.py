@@ -15,16 +15,16 @@ import logging
 import signal
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
 from softnav.config import Config
-from softnav.stages.base import RunContext
+from softnav.stages.base import Flag, RunContext, Stage, Summary
 
 log = logging.getLogger(__name__)
 
-__all__ = ["serve", "PumpSimSummary"]
+__all__ = ["PumpSimStage", "PumpSimSummary", "serve"]
 
 
 @contextlib.contextmanager
@@ -41,8 +41,9 @@ def _stop_on_sigterm(stop: threading.Event):
 
 
 @dataclass(frozen=True)
-class PumpSimSummary:
-    """Counters of a pump-sim run."""
+class PumpSimSummary(Summary):
+    """Counters of a pump-sim run (``output`` None: it writes no file); serving until
+    stopped (Ctrl-C, SIGTERM) is its completion."""
 
     path: str
     seconds: float
@@ -119,6 +120,7 @@ def serve(
             log.info("pump-sim: interrupted")
     s = server.stats
     return PumpSimSummary(
+        output=None,
         path=path,
         seconds=time.monotonic() - t0,
         frames=s.frames,
@@ -129,3 +131,21 @@ def serve(
         tracker_events=len(tracker.events()),
         truth_sha256=truth_sha,
     )
+
+
+class PumpSimStage(Stage):
+    """The simulated robot as a service (a command, not a pipeline stage: it writes nothing)."""
+
+    name = "pump_sim"
+    output = ""
+    sections = ("robot", "solver", "sweep", "plant")
+    command_help = "Serve the simulated pump and tracker on a pseudo-terminal (prints its path) or a port."
+    config_help = "Config YAML (robot, plant)."
+    input_flags = {"truth": Flag(("--truth",), "Truth sweep (default: computed, cached here).")}
+    output_flag = None
+    context_flags = {"port": Flag(("--port",), "Serve this port instead of a new pty.")}
+    summary_on_stderr = True
+
+    def run(self, cfg: Config, inputs: Mapping[str, Path], output: Path | None, ctx: RunContext) -> PumpSimSummary:
+        """Serve until Ctrl-C or SIGTERM; ``ctx.on_ready`` gets the device path."""
+        return serve(cfg, inputs.get("truth"), ctx, on_ready=ctx.on_ready)

@@ -14,18 +14,14 @@ import sys
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 
 from softnav.config import Config
 from softnav.rom.load import load_rom
-from softnav.stages.base import RunContext, Stage, Summary, need
+from softnav.stages.base import Flag, RunContext, Stage, Summary, need
 
-if TYPE_CHECKING:
-    from softnav.rom.model import RomResult
-
-__all__ = ["RomStage", "RomSummary", "TruthRomStage", "build_rom_file", "load_rom", "rom_solve"]
+__all__ = ["RomStage", "RomSummary", "TruthRomStage", "build_rom_file", "load_rom"]
 
 
 @dataclass(frozen=True)
@@ -74,6 +70,12 @@ class RomStage(Stage):
     sections = ("robot", "solver", "sweep", "rom")
     inputs = ("sweep",)
     implicit = True
+
+    command_help = """Reduced model of the FEM model from a sweep's snapshots: local bases on a lattice of
+    full FEM states, ECSW per box (docs/rom.md)."""
+    config_help = "Config YAML (robot, solver, sweep and rom: sections)."
+    input_flags = {"sweep": Flag(("--sweep",), "sweep.h5 of this config with displacement snapshots.", ...)}
+    output_flag = Flag(("-o", "--output"), "Output rom.h5 (the reduced model).", ...)
 
     def run(self, cfg: Config, inputs: Mapping[str, Path], output: Path, ctx: RunContext) -> RomSummary:
         return build_rom_file(cfg, need(inputs, "sweep", self.name), output, ctx)
@@ -170,57 +172,3 @@ def build_rom_file(cfg: Config, sweep_path: Path, output: Path, ctx: RunContext)
             else f"ECSW {b.errors['box_cells_min']}-{b.errors['box_cells_max']} cells per box (all trusses, faces)"
         ),
     )
-
-
-@dataclass(frozen=True)
-class RomSolveSummary:
-    """A reduced solve (``softnav solve --rom``): the keys of the full solve's JSON plus
-    ``model: "rom"`` and, with ``full_residual``, the full model's residual at the
-    reconstructed state."""
-
-    cfg: Config
-    result: RomResult
-    full_residual: float | None = None
-    full_residual_relative: float | None = None
-
-    @property
-    def converged(self) -> bool:
-        return bool(self.result.converged)
-
-    def as_json(self) -> dict:
-        from softnav.stages.solve import solve_json
-
-        out = solve_json("rom", self.result, self.cfg)
-        if self.full_residual is not None:
-            out.update(full_residual=self.full_residual, full_residual_relative=self.full_residual_relative)
-        return out
-
-    def line(self) -> str:
-        res = self.result
-        if not res.converged:
-            return f"NOT CONVERGED: {res.message}; residual {res.residual:.3g}"
-        out = self.as_json()
-        extra = "" if self.full_residual is None else f", full-model residual {self.full_residual:.3g} N"
-        tip, axis = [round(v, 3) for v in out["tip_position_mm"]], [round(v, 4) for v in out["tip_axis"]]
-        return (
-            f"rom: tip {tip} mm, axis {axis}, "
-            f"bending {out['bending_angle_deg']:.2f} deg, steering {out['steering_angle_deg']:.2f} deg "
-            f"({out['newton_iterations']} Newton iterations, {out['seconds'] * 1e3:.2f} ms{extra})"
-        )
-
-
-def rom_solve(cfg: Config, rom_path: Path, pressure_kpa, full_residual: bool = False) -> RomSolveSummary:
-    """Solve the reduced model of ``cfg`` (rom.h5 at ``rom_path``) from rest at ``pressure_kpa``."""
-    from softnav.stages.solve import check_pressure
-
-    p = check_pressure(cfg, pressure_kpa)
-    rom, model, _ = load_rom(cfg, Path(rom_path))
-    res = rom.newton(cfg.solver).solve(p, with_sensitivity=True)
-    fr = frel = None
-    if full_residual and res.converged:
-        model.set_displacement(rom.displacement(res.q))
-        r, _, loads = model.residual(p * 1e-3, 1.0, tangent=False)
-        fr = float(np.linalg.norm(r))
-        fext = np.linalg.norm(model.f_gravity + sum(pk * 1e-3 * f for pk, f in zip(p, loads)))
-        frel = fr / max(float(fext), 1e-300)
-    return RomSolveSummary(cfg, res, fr, frel)

@@ -1,50 +1,128 @@
 """Command ``solve`` (not a pipeline stage: it writes no cached output): one quasi-static FEM
 solve of ``cfg.robot`` from rest at a pressure vector, with the tip pose and its exact
-sensitivities."""
+sensitivities; with ``--rom`` the reduced model's solve (rom.h5 of ``softnav rom``)."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import json
+from collections.abc import Mapping
+from dataclasses import dataclass, replace
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from softnav.config import Config
 from softnav.errors import InputError
+from softnav.io.meshio_export import write_vtu
+from softnav.rom.load import load_rom
+from softnav.stages.base import Flag, RunContext, Stage, Summary, option
 
-__all__ = ["SolveSummary", "check_pressure", "solve"]
+__all__ = ["SolveOptions", "SolveStage", "SolveSummary", "check_pressure", "rom_solve", "solve"]
 
 
 @dataclass(frozen=True)
-class SolveSummary:
-    """A solve: the FEM result, its model (for the deformed mesh) and :meth:`as_json`."""
+class SolveSummary(Summary):
+    """A solve, of the full FEM model (``model`` its Model, for the truss forces) or of the
+    reduced one (``result`` a RomResult; with ``full_residual`` the full model's residual
+    at the reconstructed state); :meth:`line` is the JSON object with ``as_json_line``.
+
+    ``output`` is the deformed mesh written (``--vtu``), or None."""
 
     cfg: Config
-    result: Any  # softnav.fem.solve.SolveResult
-    model: Any  # softnav.fem.model.Model
+    result: Any  # softnav.fem.solve.SolveResult or softnav.rom.model.RomResult
+    model: Any = None  # softnav.fem.model.Model of a full solve
+    reduced: bool = False
+    full_residual: float | None = None
+    full_residual_relative: float | None = None
+    as_json_line: bool = False
 
     @property
     def converged(self) -> bool:
         return bool(self.result.converged)
 
+    @property
+    def failed(self) -> bool:
+        """Not converged (exit code 1)."""
+        return not self.converged
+
     def as_json(self) -> dict:
-        out = solve_json("fem", self.result, self.cfg)
-        if self.result.converged:
+        out = solve_json("rom" if self.reduced else "fem", self.result, self.cfg)
+        if self.full_residual is not None:
+            out.update(full_residual=self.full_residual, full_residual_relative=self.full_residual_relative)
+        if self.result.converged and self.model is not None:
             forces = _truss_forces(self.model)
             if forces is not None and forces.size:
                 out["truss_force_n"] = [float(forces.min()), float(forces.max())]
         return out
 
     def line(self) -> str:
+        if self.as_json_line:
+            return json.dumps(self.as_json())
         res = self.result
         if not res.converged:
             return f"NOT CONVERGED: {res.message}; residual {res.residual:.3g}"
         out = self.as_json()
+        tip, axis = [round(v, 3) for v in out["tip_position_mm"]], [round(v, 4) for v in out["tip_axis"]]
+        angles = f"bending {out['bending_angle_deg']:.2f} deg, steering {out['steering_angle_deg']:.2f} deg"
+        if not self.reduced:
+            return (
+                f"tip {tip} mm, axis {axis}, {angles} ({res.newton_iterations} Newton iterations, {res.seconds:.2f} s)"
+            )
+        extra = "" if self.full_residual is None else f", full-model residual {self.full_residual:.3g} N"
         return (
-            f"tip {[round(v, 3) for v in out['tip_position_mm']]} mm, axis {[round(v, 4) for v in out['tip_axis']]}, "
-            f"bending {out['bending_angle_deg']:.2f} deg, steering {out['steering_angle_deg']:.2f} deg "
-            f"({res.newton_iterations} Newton iterations, {res.seconds:.2f} s)"
+            f"rom: tip {tip} mm, axis {axis}, {angles} "
+            f"({out['newton_iterations']} Newton iterations, {out['seconds'] * 1e3:.2f} ms{extra})"
         )
+
+
+@dataclass(frozen=True)
+class SolveOptions:
+    """The options of ``softnav solve``."""
+
+    pressure: str = option(
+        "--pressure", "-p", help="Chamber pressures in kPa, comma separated: P1,P2,P3.", default="", required=True
+    )
+    as_json: bool = option("--json", help="Print one JSON object.", default=False)
+    full_residual: bool = option(
+        "--full-residual", help="With --rom: the full model's residual at the reconstructed state.", default=False
+    )
+
+    @property
+    def pressure_kpa(self) -> list[float]:
+        """``pressure`` as numbers; an InputError names the flag."""
+        try:
+            return [float(v) for v in self.pressure.split(",")]
+        except ValueError:
+            raise InputError(f"--pressure {self.pressure!r}: expected comma-separated numbers in kPa") from None
+
+
+class SolveStage(Stage):
+    """One solve from rest (a command, not a pipeline stage: nothing of it is cached)."""
+
+    name = "solve"
+    output = "solve.vtu"
+    sections = ("robot", "solver")
+    Options = SolveOptions
+    command_help = "Solve one quasi-static FEM case from rest; print the tip pose."
+    input_flags = {"rom": Flag(("--rom",), "Solve this reduced model (rom.h5 of `softnav rom`) instead.")}
+    output_flag = Flag(("--vtu",), "Write the deformed mesh (VTU) here.")
+
+    def run(self, cfg: Config, inputs: Mapping[str, Path], output: Path | None, ctx: RunContext) -> SolveSummary:
+        opts: SolveOptions = self.options_in(ctx)
+        p = opts.pressure_kpa
+        rom = inputs.get("rom")
+        if rom is None:
+            res = solve(cfg, p)
+            if output is not None and res.converged:
+                write_vtu(output, res.model.mesh, res.model.u.copy())
+        else:
+            res = rom_solve(cfg, Path(rom), p, full_residual=opts.full_residual)
+            if output is not None and res.converged:
+                reduced, model, _ = load_rom(cfg, Path(rom))
+                write_vtu(output, model.mesh, reduced.displacement(res.result.q))
+        written = output if output is not None and res.converged else None
+        return replace(res, output=written, as_json_line=opts.as_json)
 
 
 def solve_json(model: str, res, cfg: Config) -> dict:
@@ -105,4 +183,19 @@ def solve(cfg: Config, pressure_kpa, with_sensitivity: bool = True) -> SolveSumm
     p = check_pressure(cfg, pressure_kpa)
     model = Model.build(build_mesh(cfg.robot), cfg.robot, cfg.solver)
     res = solve_from_rest(model, p, with_sensitivity=with_sensitivity)
-    return SolveSummary(cfg, res, model)
+    return SolveSummary(None, cfg, res, model)
+
+
+def rom_solve(cfg: Config, rom_path: Path, pressure_kpa, full_residual: bool = False) -> SolveSummary:
+    """Solve the reduced model of ``cfg`` (rom.h5 at ``rom_path``) from rest at ``pressure_kpa``."""
+    p = check_pressure(cfg, pressure_kpa)
+    rom, model, _ = load_rom(cfg, Path(rom_path))
+    res = rom.newton(cfg.solver).solve(p, with_sensitivity=True)
+    fr = frel = None
+    if full_residual and res.converged:
+        model.set_displacement(rom.displacement(res.q))
+        r, _, loads = model.residual(p * 1e-3, 1.0, tangent=False)
+        fr = float(np.linalg.norm(r))
+        fext = np.linalg.norm(model.f_gravity + sum(pk * 1e-3 * f for pk, f in zip(p, loads)))
+        frel = fr / max(float(fext), 1e-300)
+    return SolveSummary(None, cfg, res, reduced=True, full_residual=fr, full_residual_relative=frel)

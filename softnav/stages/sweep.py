@@ -7,7 +7,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from softnav.config import Config
-from softnav.stages.base import RunContext, Stage, Summary
+from softnav.stages.base import Flag, RunContext, Stage, Summary
 from softnav.sweep.engine import SWEEP_SECTIONS
 
 __all__ = ["SweepStage", "SweepSummary", "TruthStage"]
@@ -73,6 +73,20 @@ class SweepStage(Stage):
     name = "sweep"
     output = "sweep.h5"
     sections = SWEEP_SECTIONS
+
+    command_help = """Parallel, resumable FEM sweep over the pressure grid into HDF5.
+
+    Each point starts from a converged neighbour (continuation with the tangent
+    predictor). Finished points are journaled next to OUTPUT, so a killed sweep
+    continues with --resume (the default); --restart discards them.
+    """
+    config_help = "Config YAML (sweep: section)."
+    output_flag = Flag(("-o", "--output"), "Output HDF5 file.", ...)
+    context_flags = {
+        "workers": Flag(("--workers",), "Local worker processes (default: cores)."),
+        "scheduler": Flag(("--scheduler",), "Dask scheduler address tcp://HOST:PORT."),
+        "resume": Flag(("--resume/--restart",), "Continue an interrupted sweep, or start over.", True),
+    }
 
     def run(self, cfg: Config, inputs: Mapping[str, Path], output: Path, ctx: RunContext) -> SweepSummary:
         layers = cfg.sweep.common_levels if cfg.robot.geometry.n_chambers > 2 else None

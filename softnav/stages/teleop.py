@@ -22,11 +22,11 @@ from pathlib import Path
 
 from softnav.config import Config
 from softnav.errors import InputError, SoftnavError
-from softnav.stages.base import RunContext, Stage, Summary, config_files, need
+from softnav.stages.base import Flag, RunContext, Stage, Summary, config_files, need, option
 
 log = logging.getLogger(__name__)
 
-__all__ = ["TeleopStage", "TeleopSummary", "TeleopAborted", "open_source", "display_available"]
+__all__ = ["TeleopOptions", "TeleopStage", "TeleopSummary", "TeleopAborted", "open_source", "display_available"]
 
 
 @dataclass(frozen=True)
@@ -82,13 +82,37 @@ def open_source(spec: str, cfg: Config, cavity, window: bool):
     return ScriptedInput(read_script(path)), live
 
 
+@dataclass(frozen=True)
+class TeleopOptions:
+    """The options of ``softnav teleop``."""
+
+    source: str = option(
+        "--input", help="gamepad, keyboard (window arrows) or CSV time_s,dx,dy.", default="", required=True
+    )
+    window: bool = option("--window/--no-window", help="Live camera window (when a display exists).", default=True)
+
+
 class TeleopStage(Stage):
-    """Tele-operation of the (simulated) robot from an operator input."""
+    """Tele-operation of the (simulated) robot from an operator input (a command, not a
+    pipeline stage: it is interactive)."""
 
     name = "teleop"
     output = "teleop.h5"
     sections = ("robot", "cavity", "controller", "plant", "track", "teleop")
     inputs = ("lookup", "truth")
+
+    Options = TeleopOptions
+    command_help = "Tele-operate the robot: the stick moves the pointing point in the virtual camera image."
+    config_help = "Config YAML (controller, plant, track, teleop)."
+    input_flags = {
+        "lookup": Flag(("--lookup",), "lookup.h5 of the controller's model.", ...),
+        "truth": Flag(("--truth",), "Truth sweep of the simulated robot (default: computed)."),
+    }
+    output_flag = Flag(("-o", "--output"), "Output teleop.h5.", ...)
+    context_flags = {
+        "port": Flag(("--port",), "Serial port / URL of the robot (default: simulate)."),
+        "progress": Flag(("--progress/--no-progress",), "Show a progress bar.", False),
+    }
 
     def files(self, cfg: Config, base_dir: Path | None = None) -> dict[str, Path]:
         return config_files(cfg, ("cavity.mesh_file",), base_dir)
@@ -99,9 +123,6 @@ class TeleopStage(Stage):
         inputs: Mapping[str, Path],
         output: Path,
         ctx: RunContext,
-        *,
-        source: str = "",
-        window: bool = False,
     ) -> TeleopSummary:
         from softnav.control.controller import Controller, controller_params
         from softnav.geometry.cavity import cavity_from_config
@@ -115,7 +136,8 @@ class TeleopStage(Stage):
         table = load_table(lookup_path, cavity)
         controller = Controller(table, cavity, controller_params(cfg))
         _ = (table.target_tree, table.pressure_tree, table.target_bounds, table.coarse_targets)
-        src, live = open_source(source, cfg, cavity, window and display_available())
+        opts: TeleopOptions = self.options_in(ctx)
+        src, live = open_source(opts.source, cfg, cavity, opts.window and display_available())
         # a script ends at its last row's time (on the loop's clock; late steps shift it), a
         # live input at teleop.max_duration_s; the step count only bounds the loop
         duration = min(getattr(src, "duration_s", math.inf), cfg.teleop.max_duration_s)

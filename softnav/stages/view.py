@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import logging
 import os
+import sys
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -20,11 +21,12 @@ from pathlib import Path
 
 from softnav.config import Config
 from softnav.errors import InputError
-from softnav.stages.base import RunContext, Stage, Summary, config_files, need
+from softnav.io.files import check_output
+from softnav.stages.base import Flag, RunContext, Stage, Summary, config_files, need, option
 
 log = logging.getLogger(__name__)
 
-__all__ = ["ViewStage", "ViewSummary", "load_body", "settings_of", "VIDEO_SUFFIXES"]
+__all__ = ["ViewOptions", "ViewStage", "ViewSummary", "load_body", "settings_of", "VIDEO_SUFFIXES"]
 
 VIDEO_SUFFIXES = (".mp4", ".gif")
 
@@ -92,6 +94,19 @@ def load_body(cfg: Config, sweep_path: Path | None):
     return ArcBody(g.length_mm, g.outer_radius_mm, frame=frame)
 
 
+@dataclass(frozen=True)
+class ViewOptions:
+    """The options of ``softnav view`` (and of a pipeline's view stage)."""
+
+    time_s: float | None = option("--time", help="Time (s) of the frame for a .png (default 0).", default=None)
+    pvd: Path | None = option("--pvd", help="Also write a ParaView time series into this folder.", default=None)
+    fps: float | None = option("--fps", help="Frames per second (default: one frame per logged step).", default=None)
+
+    def __post_init__(self) -> None:
+        if self.fps is not None and not self.fps > 0:
+            raise InputError(f"--fps {self.fps}: must be > 0")
+
+
 class ViewStage(Stage):
     """Renders a run: ``output`` .mp4 / .gif (every frame) or .png (the frame at ``time_s``)."""
 
@@ -99,6 +114,17 @@ class ViewStage(Stage):
     output = "view.mp4"
     sections = ("robot", "cavity", "view")
     inputs = ("sweep", "track")
+
+    Options = ViewOptions
+    command_help = "Watch a run: virtual camera view, the deformed body in the cavity, the error trace."
+    config_help = "Config YAML of the run (robot, cavity, view)."
+    input_flags = {
+        "track": Flag(("--track",), "track.h5 (or teleop.h5) of the run.", ...),
+        "sweep": Flag(("--sweep",), "sweep.h5 with stored displacements (the deformed body); without: an arc body."),
+    }
+    output_flag = Flag(("-o", "--output"), "OUT.mp4 / .gif (the run) or OUT.png (a frame).")
+    #: a bar only on a terminal
+    context_flags = {"progress": Flag(("--progress/--no-progress",), "Show a progress bar.", True)}
 
     def files(self, cfg: Config, base_dir: Path | None = None) -> dict[str, Path]:
         return config_files(cfg, ("cavity.mesh_file",), base_dir)
@@ -109,16 +135,16 @@ class ViewStage(Stage):
         inputs: Mapping[str, Path],
         output: Path | None,
         ctx: RunContext,
-        *,
-        time_s: float | None = None,
-        pvd: Path | None = None,
-        fps: float | None = None,
     ) -> ViewSummary:
         from softnav.geometry.cavity import cavity_from_config
         from softnav.io import schema
         from softnav.view.render import Renderer, write_png, write_video
 
         t_start = time.monotonic()
+        opts: ViewOptions = self.options_in(ctx)
+        time_s, fps = opts.time_s, opts.fps
+        pvd = None if opts.pvd is None else check_output(opts.pvd, folder=True, option="--pvd")
+        progress = bool(ctx.progress) and sys.stderr.isatty()
         if output is None and pvd is None:
             raise InputError("view: nothing to write (give -o OUT.mp4/.gif/.png and/or --pvd DIR)")
         suffix = Path(output).suffix.lower() if output is not None else ""
@@ -149,7 +175,7 @@ class ViewStage(Stage):
                     frames = 1
                 else:
                     rate = settings.fps or float(data.attrs.get("rate_hz", 20.0))
-                    write_video(renderer, tmp, rate, progress=bool(ctx.progress))
+                    write_video(renderer, tmp, rate, progress=progress)
                 os.replace(tmp, output)
             finally:
                 tmp.unlink(missing_ok=True)
@@ -158,7 +184,7 @@ class ViewStage(Stage):
             from softnav.view.pvd import write_pvd
             from softnav.view.render import _Bar
 
-            bar = _Bar(bool(ctx.progress), renderer.n_frames, "ParaView series")
+            bar = _Bar(progress, renderer.n_frames, "ParaView series")
             try:
                 pvd_path = Path(write_pvd(Path(pvd), data.steps, cavity, body, renderer.frames, bar)["series"])
             finally:

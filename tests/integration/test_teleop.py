@@ -19,6 +19,7 @@ from softnav.io import schema
 from softnav.plant.synthetic import pcc_sweep_data
 from softnav.stages import LOOKUP, TELEOP
 from softnav.stages.base import RunContext
+from softnav.stages.teleop import TeleopOptions
 
 STIFFER = 1.1
 RATE_HZ = 50.0
@@ -65,8 +66,7 @@ def test_scripted_right_then_up_moves_the_pointing_along_camera_x_then_y(files, 
         cfg,
         {"lookup": files / "lookup.h5", "truth": files / "truth.h5"},
         out,
-        RunContext(),
-        source=str(files / "right_up.csv"),
+        RunContext(options=TeleopOptions(source=str(files / "right_up.csv"), window=False)),
     )
     assert info.status == "completed" and 90 <= info.steps <= 100 and info.held_steps == 0
     assert data_time_ok(out)
@@ -106,9 +106,8 @@ def test_no_input_holds_the_pressures_after_the_deadman_time(files, ci_config, t
     script.write_text("time_s,dx,dy\n0,1,0\n0.5,,\n2.0,,\n")  # input stops at 0.5 s
     cfg = _cfg(ci_config, deadman_s=1.0)
     out = tmp_path / "dead.h5"
-    info = TELEOP.run(
-        cfg, {"lookup": files / "lookup.h5", "truth": files / "truth.h5"}, out, RunContext(), source=str(script)
-    )
+    ctx = RunContext(options=TeleopOptions(source=str(script), window=False))
+    info = TELEOP.run(cfg, {"lookup": files / "lookup.h5", "truth": files / "truth.h5"}, out, ctx)
     data = schema.read_teleop(out)
     s = data.track.steps
     t, status = s["time_s"], np.asarray(s["status"])
@@ -235,9 +234,7 @@ def test_closing_the_window_ends_the_run_and_vents(sdl_dummy, files, ci_config, 
         _cfg(ci_config),
         {"lookup": files / "lookup.h5", "truth": files / "truth.h5"},
         out,
-        RunContext(),
-        source=str(files / "right_up.csv"),
-        window=True,
+        RunContext(options=TeleopOptions(source=str(files / "right_up.csv"), window=True)),
     )
     assert info.status == "input_lost" and "window closed" in info.message
     data = schema.read_teleop(out)

@@ -270,16 +270,14 @@ def test_pvd_round_trips_through_meshio(ci_config, tmp_path):
 
     from softnav.stages import VIEW
     from softnav.stages.base import RunContext
-    from softnav.stages.view import load_body
+    from softnav.stages.view import ViewOptions, load_body
 
     cfg_file = _files(ci_config, tmp_path)
     info = VIEW.run(
         ci_config,
         {"track": tmp_path / "track.h5", "sweep": tmp_path / "sweep.h5"},
         None,
-        RunContext(),
-        pvd=tmp_path / "pv",
-        fps=25.0,
+        RunContext(options=ViewOptions(pvd=tmp_path / "pv", fps=25.0)),
     )
     assert info.pvd == tmp_path / "pv" / "run.pvd" and cfg_file.exists()
     data = schema.read_track(tmp_path / "track.h5")
