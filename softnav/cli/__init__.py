@@ -117,6 +117,11 @@ def _file(name: str, flag: Flag) -> inspect.Parameter:
     return _option(name, Path if flag.default is ... else Path | None, flag)
 
 
+def _reflow(text: str) -> str:
+    """``text`` with each paragraph on one line (the help wraps it to the terminal)."""
+    return "\n\n".join(" ".join(p.split()) for p in inspect.cleandoc(text).split("\n\n"))
+
+
 def stage_command(stage: Stage):
     """The command of ``stage``: ``CONFIG`` plus a flag per input, its output flag, its
     ``Options`` fields and its ``context_flags``, as the stage declares them; it runs the
@@ -147,7 +152,7 @@ def stage_command(stage: Stage):
             raise typer.Exit(130 if getattr(summary, "status", "") == "interrupted" else 1)
 
     command.__signature__ = inspect.Signature(params)
-    command.__doc__ = stage.command_help
+    command.__doc__ = _reflow(stage.command_help)
     return command
 
 

@@ -85,10 +85,11 @@ class ProbeStage(Stage):
     inputs = ("truth",)
 
     command_help = """Calibration run: a space-filling design over [0, u_max]^N, each point held until the
-    tip pose settles (docs/probe.md). Exit codes: 0 completed; 1 stopped early (a device
-    fault, a bad tracker reading: the pump is vented and the partial log written to
-    ``*.aborted.h5``) or a point that did not settle; 2 bad input; 130 Ctrl-C (vented, the
-    partial log written)."""
+    tip pose settles (docs/probe.md).
+
+    Exit codes: 0 completed; 1 stopped early (a device fault, a bad tracker reading: the
+    pump is vented and the partial log written to ``*.aborted.h5``) or a point that did not
+    settle; 2 bad input; 130 Ctrl-C (vented, the partial log written)."""
     config_help = "Config YAML (robot, plant, probe, track)."
     input_flags = {
         "truth": Flag(

@@ -102,7 +102,11 @@ class TeleopStage(Stage):
     inputs = ("lookup", "truth")
 
     Options = TeleopOptions
-    command_help = "Tele-operate the robot: the stick moves the pointing point in the virtual camera image."
+    command_help = """Tele-operate the robot: the stick moves the pointing point in the virtual camera image.
+
+    Exit codes: 0 completed (the script's end, or teleop.max_duration_s); 1 the input or the
+    window lost, or a device fault (the pump vented, the log written); 2 bad input;
+    130 Ctrl-C."""
     config_help = "Config YAML (controller, plant, track, teleop)."
     input_flags = {
         "lookup": Flag(("--lookup",), "lookup.h5 of the controller's model.", ...),
