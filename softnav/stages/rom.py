@@ -18,7 +18,6 @@ from pathlib import Path
 import numpy as np
 
 from softnav.config import Config
-from softnav.rom.load import load_rom
 from softnav.stages.base import Flag, RunContext, Stage, Summary, need
 
 __all__ = ["RomStage", "RomSummary", "TruthRomStage", "build_rom_file", "load_rom"]
@@ -101,6 +100,14 @@ class TruthRomStage(Stage):
         from softnav.plant.fem_plant import plant_config
 
         return build_rom_file(plant_config(cfg), need(inputs, "truth", self.name), output, ctx)
+
+
+def load_rom(cfg: Config, path: Path):
+    """:func:`softnav.rom.load.load_rom`, imported when called: it loads the FEM model (numba,
+    scipy), which the stage declarations, and so ``softnav --help``, do without."""
+    from softnav.rom.load import load_rom as load
+
+    return load(cfg, path)
 
 
 def build_rom_file(cfg: Config, sweep_path: Path, output: Path, ctx: RunContext) -> RomSummary:

@@ -15,8 +15,8 @@ import numpy as np
 from softnav.config import Config
 from softnav.errors import InputError
 from softnav.io.meshio_export import write_vtu
-from softnav.rom.load import load_rom
 from softnav.stages.base import Flag, RunContext, Stage, Summary, option
+from softnav.stages.rom import load_rom
 
 __all__ = ["SolveOptions", "SolveStage", "SolveSummary", "check_pressure", "rom_solve", "solve"]
 
