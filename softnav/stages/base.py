@@ -38,6 +38,7 @@ from abc import ABC, abstractmethod
 from collections.abc import Callable, Mapping
 from dataclasses import MISSING, dataclass, field, fields, replace
 from pathlib import Path
+from types import MappingProxyType
 from typing import Any, ClassVar
 
 from pydantic import TypeAdapter, ValidationError
@@ -46,7 +47,7 @@ from softnav.config import Config, resolve_file
 from softnav.errors import InputError
 from softnav.hashing import content_hash, file_hash, section_hashes
 
-__all__ = ["Flag", "NoOptions", "RunContext", "Stage", "Summary", "option"]
+__all__ = ["Flag", "NoOptions", "RunContext", "Stage", "Summary", "flags", "option"]
 
 
 @dataclass(frozen=True)
@@ -66,6 +67,11 @@ class Flag:
     names: tuple[str, ...]
     help: str
     default: Any = None
+
+
+def flags(**named: Flag) -> Mapping[str, Flag]:
+    """``{name: flag}``, read-only: a stage's ``input_flags`` or ``context_flags``."""
+    return MappingProxyType(named)
 
 
 def option(*names: str, help: str, default: Any = MISSING, required: bool = False) -> Any:
@@ -190,16 +196,16 @@ class Stage(ABC):
     command_help: ClassVar[str] = ""
     config_help: ClassVar[str] = "Config YAML."
     #: {input stage: its flag}; a flag with default None is optional on the command line
-    input_flags: ClassVar[dict[str, Flag]] = {}
+    input_flags: ClassVar[Mapping[str, Flag]] = flags()
     #: the output's flag (None: the command writes no output)
     output_flag: ClassVar[Flag | None] = Flag(("-o", "--output"), "Output.", ...)
     #: {RunContext setting: its flag} that the command exposes
-    context_flags: ClassVar[dict[str, Flag]] = {}
+    context_flags: ClassVar[Mapping[str, Flag]] = flags()
     #: the summary line goes to stderr (the command's stdout is its data: pump-sim's path)
     summary_on_stderr: ClassVar[bool] = False
 
     def options_in(self, ctx: RunContext) -> Any:
-        """This stage's options in ``ctx``: the defaults of ``Options`` when ``ctx`` carries
+        """The stage's options in ``ctx``: the defaults of ``Options`` when ``ctx`` carries
         none, or another stage's (a stage run inside another: nominal's sweep, track's truth)."""
         if isinstance(ctx.options, self.Options):
             return ctx.options

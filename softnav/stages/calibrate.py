@@ -21,7 +21,7 @@ import yaml
 
 from softnav.config import Config
 from softnav.errors import InputError
-from softnav.stages.base import Flag, RunContext, Stage, Summary, need
+from softnav.stages.base import Flag, RunContext, Stage, Summary, flags, need
 
 __all__ = ["CalibrateStage", "CalibrateSummary"]
 
@@ -62,9 +62,9 @@ class CalibrateStage(Stage):
 
     command_help = "Fit the FEM model and the tracker registration to probe data (docs/calibration.md)."
     config_help = "Config YAML (robot, solver and calibrate: sections)."
-    input_flags = {"probe": Flag(("--probe",), "probe.h5 of softnav probe.", ...)}
+    input_flags = flags(probe=Flag(("--probe",), "probe.h5 of softnav probe.", ...))
     output_flag = Flag(("-o", "--output"), "Output folder (calibrated.yaml, calibration.json, fig7).", ...)
-    context_flags = {"progress": Flag(("--progress/--quiet",), "One line per model evaluation on stderr.", True)}
+    context_flags = flags(progress=Flag(("--progress/--quiet",), "One line per model evaluation on stderr.", True))
 
     def run(self, cfg: Config, inputs: Mapping[str, Path], output: Path, ctx: RunContext) -> CalibrateSummary:
         from softnav.calibrate.fit import calibrate, probe_set

@@ -12,7 +12,7 @@ import numpy as np
 
 from softnav.config import Config
 from softnav.errors import InputError
-from softnav.stages.base import Flag, RunContext, Stage, Summary, config_files, need
+from softnav.stages.base import Flag, RunContext, Stage, Summary, config_files, flags, need
 
 __all__ = ["LookupStage", "LookupSummary", "check_holds_robot"]
 
@@ -70,7 +70,7 @@ class LookupStage(Stage):
 
     command_help = "Targeting points: each sample's tip axis intersected with the cavity surface."
     config_help = "Config YAML (cavity: sphere or STL/OBJ/PLY mesh)."
-    input_flags = {"sweep": Flag(("--sweep",), "sweep.h5 of the controller's model.", ...)}
+    input_flags = flags(sweep=Flag(("--sweep",), "sweep.h5 of the controller's model.", ...))
     output_flag = Flag(("-o", "--output"), "Output lookup.h5 (the table F and targets s_i).", ...)
 
     def files(self, cfg: Config, base_dir: Path | None = None) -> dict[str, Path]:

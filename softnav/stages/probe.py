@@ -31,7 +31,7 @@ import numpy as np
 
 from softnav.config import Config
 from softnav.errors import EXIT_INTERRUPTED, SoftnavError
-from softnav.stages.base import Flag, RunContext, Stage, Summary
+from softnav.stages.base import Flag, RunContext, Stage, Summary, flags
 
 log = logging.getLogger(__name__)
 
@@ -91,17 +91,17 @@ class ProbeStage(Stage):
     pump is vented and the partial log written to ``*.aborted.h5``) or a point that did not
     settle; 2 bad input; 130 Ctrl-C (vented, the partial log written)."""
     config_help = "Config YAML (robot, plant, probe, track)."
-    input_flags = {
-        "truth": Flag(
+    input_flags = flags(
+        truth=Flag(
             ("--truth",),
             "Truth sweep of the simulated robot (default: computed for the plant config, cached beside -o).",
         )
-    }
+    )
     output_flag = Flag(("-o", "--output"), "Output probe.h5.", ...)
-    context_flags = {
-        "port": Flag(("--port",), "Serial port / URL of the robot (default: simulate in-process)."),
-        "progress": Flag(("--progress/--no-progress",), "Show a progress bar.", True),
-    }
+    context_flags = flags(
+        port=Flag(("--port",), "Serial port / URL of the robot (default: simulate in-process)."),
+        progress=Flag(("--progress/--no-progress",), "Show a progress bar.", True),
+    )
 
     def inputs_for(self, cfg: Config) -> tuple[str, ...]:
         """``truth``, plus ``truth_rom`` with ``plant.model: rom`` (the plant's reduced model)."""

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from softnav.config import Config
-from softnav.stages.base import Flag, RunContext, Stage, Summary
+from softnav.stages.base import Flag, RunContext, Stage, Summary, flags
 
 log = logging.getLogger(__name__)
 
@@ -141,9 +141,9 @@ class PumpSimStage(Stage):
     sections = ("robot", "solver", "sweep", "plant")
     command_help = "Serve the simulated pump and tracker on a pseudo-terminal (prints its path) or a port."
     config_help = "Config YAML (robot, plant)."
-    input_flags = {"truth": Flag(("--truth",), "Truth sweep (default: computed, cached here).")}
+    input_flags = flags(truth=Flag(("--truth",), "Truth sweep (default: computed, cached here)."))
     output_flag = None
-    context_flags = {"port": Flag(("--port",), "Serve this port instead of a new pty.")}
+    context_flags = flags(port=Flag(("--port",), "Serve this port instead of a new pty."))
     summary_on_stderr = True
 
     def run(self, cfg: Config, inputs: Mapping[str, Path], output: Path | None, ctx: RunContext) -> PumpSimSummary:

@@ -16,7 +16,7 @@ from softnav.hashing import content_hash
 from softnav.io import schema
 from softnav.io.files import write_text
 from softnav.report import stats as stats_mod
-from softnav.stages.base import Flag, RunContext, Stage, Summary, config_files, need
+from softnav.stages.base import Flag, RunContext, Stage, Summary, config_files, flags, need
 
 log = logging.getLogger(__name__)
 
@@ -139,17 +139,15 @@ class ReportStage(Stage):
     calibrated model, open and closed loop, side by side (stats.json ``closed_loop_nominal``,
     ``open_loop_nominal``, ``closed_loop_calibrated``, ``open_loop_calibrated``; fig_models)."""
     config_help = "Config YAML (the one the sweep and the track run used)."
-    input_flags = {
-        "sweep": Flag(("--sweep",), "sweep.h5 (Fig. 6 angle maps, Fig. 7 shapes).", ...),
-        "track": Flag(("--track",), "track.h5 of a run (Figs. 8, 9 and the statistics).", ...),
-        "open_loop": Flag(
-            ("--open-loop-track",), "track.h5 of the open-loop run of the same table (track --open-loop)."
-        ),
-        "nominal": Flag(("--nominal",), "Folder of the nominal model's runs (track.h5, track_open.h5; stage nominal)."),
-        "calibrate": Flag(
+    input_flags = flags(
+        sweep=Flag(("--sweep",), "sweep.h5 (Fig. 6 angle maps, Fig. 7 shapes).", ...),
+        track=Flag(("--track",), "track.h5 of a run (Figs. 8, 9 and the statistics).", ...),
+        open_loop=Flag(("--open-loop-track",), "track.h5 of the open-loop run of the same table (track --open-loop)."),
+        nominal=Flag(("--nominal",), "Folder of the nominal model's runs (track.h5, track_open.h5; stage nominal)."),
+        calibrate=Flag(
             ("--calibration",), "Output folder of softnav calibrate: the track is then the calibrated model's."
         ),
-    }
+    )
     output_flag = Flag(("-o", "--output"), "Output folder: PNG + PDF figures, stats.json, stats.md.", ...)
     solve_missing = True
 

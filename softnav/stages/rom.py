@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from softnav.config import Config
-from softnav.stages.base import Flag, RunContext, Stage, Summary, need
+from softnav.stages.base import Flag, RunContext, Stage, Summary, flags, need
 
 __all__ = ["RomStage", "RomSummary", "TruthRomStage", "build_rom_file", "load_rom"]
 
@@ -73,7 +73,7 @@ class RomStage(Stage):
     command_help = """Reduced model of the FEM model from a sweep's snapshots: local bases on a lattice of
     full FEM states, ECSW per box (docs/rom.md)."""
     config_help = "Config YAML (robot, solver, sweep and rom: sections)."
-    input_flags = {"sweep": Flag(("--sweep",), "sweep.h5 of this config with displacement snapshots.", ...)}
+    input_flags = flags(sweep=Flag(("--sweep",), "sweep.h5 of this config with displacement snapshots.", ...))
     output_flag = Flag(("-o", "--output"), "Output rom.h5 (the reduced model).", ...)
 
     def run(self, cfg: Config, inputs: Mapping[str, Path], output: Path, ctx: RunContext) -> RomSummary:

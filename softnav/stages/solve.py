@@ -15,7 +15,7 @@ import numpy as np
 from softnav.config import Config
 from softnav.errors import InputError
 from softnav.io.meshio_export import write_vtu
-from softnav.stages.base import Flag, RunContext, Stage, Summary, option
+from softnav.stages.base import Flag, RunContext, Stage, Summary, flags, option
 from softnav.stages.rom import load_rom
 
 __all__ = ["SolveOptions", "SolveStage", "SolveSummary", "check_pressure", "rom_solve", "solve"]
@@ -105,7 +105,7 @@ class SolveStage(Stage):
     sections = ("robot", "solver")
     Options = SolveOptions
     command_help = "Solve one quasi-static FEM case from rest; print the tip pose."
-    input_flags = {"rom": Flag(("--rom",), "Solve this reduced model (rom.h5 of `softnav rom`) instead.")}
+    input_flags = flags(rom=Flag(("--rom",), "Solve this reduced model (rom.h5 of `softnav rom`) instead."))
     output_flag = Flag(("--vtu",), "Write the deformed mesh (VTU) here.")
 
     def run(self, cfg: Config, inputs: Mapping[str, Path], output: Path | None, ctx: RunContext) -> SolveSummary:

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from softnav.config import Config
-from softnav.stages.base import Flag, RunContext, Stage, Summary
+from softnav.stages.base import Flag, RunContext, Stage, Summary, flags
 from softnav.sweep.engine import SWEEP_SECTIONS
 
 __all__ = ["SweepStage", "SweepSummary", "TruthStage"]
@@ -82,11 +82,11 @@ class SweepStage(Stage):
     """
     config_help = "Config YAML (sweep: section)."
     output_flag = Flag(("-o", "--output"), "Output HDF5 file.", ...)
-    context_flags = {
-        "workers": Flag(("--workers",), "Local worker processes (default: cores)."),
-        "scheduler": Flag(("--scheduler",), "Dask scheduler address tcp://HOST:PORT."),
-        "resume": Flag(("--resume/--restart",), "Continue an interrupted sweep, or start over.", True),
-    }
+    context_flags = flags(
+        workers=Flag(("--workers",), "Local worker processes (default: cores)."),
+        scheduler=Flag(("--scheduler",), "Dask scheduler address tcp://HOST:PORT."),
+        resume=Flag(("--resume/--restart",), "Continue an interrupted sweep, or start over.", True),
+    )
 
     def run(self, cfg: Config, inputs: Mapping[str, Path], output: Path, ctx: RunContext) -> SweepSummary:
         layers = cfg.sweep.common_levels if cfg.robot.geometry.n_chambers > 2 else None

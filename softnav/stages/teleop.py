@@ -22,7 +22,7 @@ from pathlib import Path
 
 from softnav.config import Config
 from softnav.errors import InputError, SoftnavError
-from softnav.stages.base import Flag, RunContext, Stage, Summary, config_files, need, option
+from softnav.stages.base import Flag, RunContext, Stage, Summary, config_files, flags, need, option
 
 log = logging.getLogger(__name__)
 
@@ -108,15 +108,15 @@ class TeleopStage(Stage):
     window lost, or a device fault (the pump vented, the log written); 2 bad input;
     130 Ctrl-C."""
     config_help = "Config YAML (controller, plant, track, teleop)."
-    input_flags = {
-        "lookup": Flag(("--lookup",), "lookup.h5 of the controller's model.", ...),
-        "truth": Flag(("--truth",), "Truth sweep of the simulated robot (default: computed)."),
-    }
+    input_flags = flags(
+        lookup=Flag(("--lookup",), "lookup.h5 of the controller's model.", ...),
+        truth=Flag(("--truth",), "Truth sweep of the simulated robot (default: computed)."),
+    )
     output_flag = Flag(("-o", "--output"), "Output teleop.h5.", ...)
-    context_flags = {
-        "port": Flag(("--port",), "Serial port / URL of the robot (default: simulate)."),
-        "progress": Flag(("--progress/--no-progress",), "Show a progress bar.", False),
-    }
+    context_flags = flags(
+        port=Flag(("--port",), "Serial port / URL of the robot (default: simulate)."),
+        progress=Flag(("--progress/--no-progress",), "Show a progress bar.", False),
+    )
 
     def files(self, cfg: Config, base_dir: Path | None = None) -> dict[str, Path]:
         return config_files(cfg, ("cavity.mesh_file",), base_dir)

@@ -30,7 +30,7 @@ import numpy as np
 
 from softnav.config import Config, resolve_file
 from softnav.errors import InputError, SoftnavError
-from softnav.stages.base import Flag, RunContext, Stage, Summary, config_files, need
+from softnav.stages.base import Flag, RunContext, Stage, Summary, config_files, flags, need
 
 log = logging.getLogger(__name__)
 
@@ -195,32 +195,32 @@ class TrackStage(Stage):
     2 bad input or a busy device; 3 stopped on a bad tracker reading (stale, jump, NaN);
     130 Ctrl-C. Every stop vents the pump and keeps the log (``*.aborted.h5``)."""
     config_help = "Config YAML (trajectory, controller, plant, track)."
-    input_flags = {
-        "lookup": Flag(("--lookup",), "lookup.h5 of the controller's model.", ...),
-        "truth": Flag(
+    input_flags = flags(
+        lookup=Flag(("--lookup",), "lookup.h5 of the controller's model.", ...),
+        truth=Flag(
             ("--truth",),
             "Truth sweep of the simulated robot (default: computed for the plant config, cached beside -o).",
         ),
-        "rom": Flag(
+        rom=Flag(
             ("--rom",), "rom.h5 of the controller's model (`softnav rom`): needed by controller.jacobian: online."
         ),
-        "truth_rom": Flag(
+        truth_rom=Flag(
             ("--truth-rom",),
             "rom.h5 of the simulated robot with plant.model: rom (default: built from its truth sweep, beside -o).",
         ),
-    }
+    )
     output_flag = Flag(("-o", "--output"), "Output track.h5.", ...)
-    context_flags = {
-        "port": Flag(("--port",), "Serial port / URL of the robot (default: simulate on a pty)."),
-        "trajectory": Flag(("--trajectory",), "CSV x,y,z (mm) replacing the configured path."),
-        "progress": Flag(("--progress/--no-progress",), "Show a progress bar.", True),
-        "reset_fault": Flag(
+    context_flags = flags(
+        port=Flag(("--port",), "Serial port / URL of the robot (default: simulate on a pty)."),
+        trajectory=Flag(("--trajectory",), "CSV x,y,z (mm) replacing the configured path."),
+        progress=Flag(("--progress/--no-progress",), "Show a progress bar.", True),
+        reset_fault=Flag(
             ("--reset-fault",), "Clear this latched pump fault (e.g. WATCHDOG) before arming; never done automatically."
         ),
-        "open_loop": Flag(
+        open_loop=Flag(
             ("--open-loop",), "Feedforward: command the model's inverse, no tracker feedback (docs/probe.md).", False
         ),
-    }
+    )
 
     def inputs_for(self, cfg: Config) -> tuple[str, ...]:
         """``lookup`` and ``truth``, plus ``truth_rom`` (``plant.model: rom``) and ``rom``

@@ -22,7 +22,7 @@ from pathlib import Path
 from softnav.config import Config
 from softnav.errors import InputError
 from softnav.io.files import check_output
-from softnav.stages.base import Flag, RunContext, Stage, Summary, config_files, need, option
+from softnav.stages.base import Flag, RunContext, Stage, Summary, config_files, flags, need, option
 
 log = logging.getLogger(__name__)
 
@@ -118,13 +118,13 @@ class ViewStage(Stage):
     Options = ViewOptions
     command_help = "Watch a run: virtual camera view, the deformed body in the cavity, the error trace."
     config_help = "Config YAML of the run (robot, cavity, view)."
-    input_flags = {
-        "track": Flag(("--track",), "track.h5 (or teleop.h5) of the run.", ...),
-        "sweep": Flag(("--sweep",), "sweep.h5 with stored displacements (the deformed body); without: an arc body."),
-    }
+    input_flags = flags(
+        track=Flag(("--track",), "track.h5 (or teleop.h5) of the run.", ...),
+        sweep=Flag(("--sweep",), "sweep.h5 with stored displacements (the deformed body); without: an arc body."),
+    )
     output_flag = Flag(("-o", "--output"), "OUT.mp4 / .gif (the run) or OUT.png (a frame).")
     #: a bar only on a terminal
-    context_flags = {"progress": Flag(("--progress/--no-progress",), "Show a progress bar.", True)}
+    context_flags = flags(progress=Flag(("--progress/--no-progress",), "Show a progress bar.", True))
 
     def files(self, cfg: Config, base_dir: Path | None = None) -> dict[str, Path]:
         return config_files(cfg, ("cavity.mesh_file",), base_dir)

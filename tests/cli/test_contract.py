@@ -16,7 +16,7 @@ from typer.testing import CliRunner
 from softnav.cli import app, stage_command
 from softnav.errors import SoftnavError
 from softnav.stages import COMMANDS, STAGES, VIEW
-from softnav.stages.base import Flag, RunContext, Stage, Summary, option
+from softnav.stages.base import Flag, RunContext, Stage, Summary, flags, option
 from softnav.stages.cache import run_cached, stage_key
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -98,9 +98,9 @@ def test_every_command_is_a_stage_of_the_one_interface():
 
 def test_generated_commands_keep_the_hand_written_flags():
     cli = typer.main.get_command(app)
-    for name, flags in HAND_WRITTEN.items():
+    for name, expected in HAND_WRITTEN.items():
         cmd = cli.commands[name]  # type: ignore[attr-defined]
-        assert _flags(cmd) == flags, name
+        assert _flags(cmd) == expected, name
         assert [p.name for p in cmd.params if p.param_type_name == "argument"] == ["config"], name
         res = CliRunner().invoke(app, [name, "--help"])
         assert res.exit_code == 0 and (COMMANDS[name].command_help.split()[0] in res.output), name
@@ -137,9 +137,9 @@ class _Echo(Stage):
     name, output, sections, inputs = "echo", "echo.txt", ("robot",), ("sweep",)
     Options = _Options
     command_help = "Echo a level."
-    input_flags = {"sweep": Flag(("--sweep",), "A sweep.", ...)}
+    input_flags = flags(sweep=Flag(("--sweep",), "A sweep.", ...))
     output_flag = Flag(("-o", "--output"), "Output file.", ...)
-    context_flags = {"port": Flag(("--port",), "A port.")}
+    context_flags = flags(port=Flag(("--port",), "A port."))
 
     def run(self, cfg, inputs, output, ctx):
         opts = self.options_in(ctx)
