@@ -30,10 +30,8 @@ from typing import cast
 import numpy as np
 import serial
 
-from softnav.errors import SoftnavError
-
 from . import protocol as P
-from .link import Link
+from .link import DeviceBusyError, DeviceError, Link
 
 __all__ = [
     "DeviceError",
@@ -47,10 +45,6 @@ __all__ = [
 ]
 
 log = logging.getLogger(__name__)
-
-
-class DeviceError(Exception):
-    """Base of the errors a device client raises."""
 
 
 class LinkError(DeviceError):
@@ -72,14 +66,6 @@ class DeviceRefusedError(DeviceError):
         except ValueError:
             name = f"code {code}"
         super().__init__(f"device refused message 0x{msg_id:02X}: {name}")
-
-
-class DeviceBusyError(DeviceError, SoftnavError):
-    """HELLO refused (ERROR BUSY): another host holds a live session on the device.
-
-    Nothing was changed on the device; this host has no session, sends nothing more
-    (``vent()`` without a session is a no-op) and should exit (the CLI: one line, exit 2).
-    """
 
 
 @dataclass

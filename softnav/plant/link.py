@@ -22,9 +22,24 @@ from typing import Protocol, runtime_checkable
 
 import serial
 
+from softnav.errors import SoftnavError
+
 __all__ = ["Link", "open_link", "ExclusiveSerial", "FdLink", "PtyPair", "DEFAULT_BAUDRATE", "TIOCGEXCL"]
 
 log = logging.getLogger(__name__)
+
+
+class DeviceError(Exception):
+    """Base of the errors a device client raises."""
+
+
+class DeviceBusyError(DeviceError, SoftnavError):
+    """HELLO refused (ERROR BUSY): another host holds a live session on the device.
+
+    Nothing was changed on the device; this host has no session, sends nothing more
+    (``vent()`` without a session is a no-op) and should exit (the CLI: one line, exit 2).
+    """
+
 
 DEFAULT_BAUDRATE = 115_200
 
@@ -131,8 +146,6 @@ def open_link(
         link = ExclusiveSerial(url, **kw) if lock else serial.serial_for_url(url, **kw)
     except serial.SerialException as exc:
         if lock and exc.errno in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EBUSY):
-            from .clients import DeviceBusyError
-
             raise DeviceBusyError(
                 f"device busy: port {url} is locked by another host process; nothing was sent to the device"
             ) from None

@@ -31,6 +31,8 @@ import numpy as np
 from softnav.config import Config, resolve_file
 from softnav.errors import InputError, SoftnavError
 from softnav.stages.base import Flag, RunContext, Stage, Summary, config_files, flags, need
+from softnav.stages.rom import TruthRomStage
+from softnav.stages.sweep import TruthStage
 
 log = logging.getLogger(__name__)
 
@@ -118,12 +120,11 @@ def truth_plant(
     process (close it when done)."""
     from softnav.hashing import file_hash
     from softnav.plant.fem_plant import FemPlant
-    from softnav.stages import TRUTH
     from softnav.stages.cache import run_cached
 
     if truth_path is None:
-        truth_path = Path(cache_dir) / TRUTH.output
-        run_cached(TRUTH, cfg, {}, truth_path, ctx)
+        truth_path = Path(cache_dir) / TruthStage.output
+        run_cached(TruthStage(), cfg, {}, truth_path, ctx)
     try:
         plant = FemPlant.from_file(truth_path)
     except InputError:
@@ -144,12 +145,11 @@ def rom_plant(cfg: Config, table, truth_path: Path, cache_dir: Path, ctx: RunCon
     from softnav.hashing import file_hash
     from softnav.plant.fem_plant import plant_config
     from softnav.plant.rom_plant import RomPlant
-    from softnav.stages import TRUTH_ROM
     from softnav.stages.cache import run_cached
 
     if rom_path is None:
-        rom_path = Path(cache_dir) / TRUTH_ROM.output
-        run_cached(TRUTH_ROM, cfg, {"truth": truth_path}, rom_path, ctx)
+        rom_path = Path(cache_dir) / TruthRomStage.output
+        run_cached(TruthRomStage(), cfg, {"truth": truth_path}, rom_path, ctx)
     try:
         rp = RomPlant.from_file(plant_config(cfg), rom_path, table, cfg.plant.rom_tolerance_kpa, blocking)
     except ValueError as exc:
