@@ -36,11 +36,16 @@ from softnav.stages.sweep import TruthStage
 
 log = logging.getLogger(__name__)
 
-__all__ = ["TrackStage", "TrackSummary", "TrackAborted", "truth_plant", "simulated_robot", "reference_path"]
+__all__ = ["TrackAborted", "TrackStage", "TrackSummary", "reference_path", "simulated_robot", "truth_plant"]
 
 
 @dataclass(frozen=True)
 class TrackSummary(Summary):
+    """A track run: ``status`` and ``message`` (how it ended), the steps logged (of them
+    ``approach_steps`` before tracking began), the RMS and maximum pointing error (mm) over
+    the tracking steps as measured and as true, the loop's deadline ``overruns``, the
+    trajectory's ``unreachable_points`` (outside the sampled workspace)."""
+
     name: str
     status: str
     message: str
@@ -55,6 +60,7 @@ class TrackSummary(Summary):
     approach_steps: int = 0
 
     def line(self) -> str:
+        """The status, message and duration, the measured pointing error's RMS and maximum."""
         return (
             f"{self.name}: {self.status} ({self.message}) in {self.seconds:.1f} s; pointing error "
             f"RMS {self.rms_error_mm:.2f} mm, max {self.max_error_mm:.2f} mm -> {self.output}"
@@ -228,11 +234,25 @@ class TrackStage(Stage):
         return self.inputs + model_inputs(cfg)
 
     def files(self, cfg: Config, base_dir: Path | None = None) -> dict[str, Path]:
+        """``cavity.mesh_file`` of a mesh cavity and ``trajectory.csv_file`` of a CSV path."""
         return config_files(cfg, ("cavity.mesh_file", "trajectory.csv_file"), base_dir)
 
     def run(self, cfg: Config, inputs: Mapping[str, Path], output: Path, ctx: RunContext) -> TrackSummary:
+        """Follow the reference path with the controller on ``inputs["lookup"]`` against the
+        robot of ``ctx.port``, else the simulated one (the truth sweep ``inputs["truth"]``, or
+        computed through the cache beside ``output``; on a pty with ``track.realtime``, else on
+        a fake clock), and write track.h5.
+
+        Raises
+        ------
+        TrackAborted
+            The run stopped before the end other than by Ctrl-C; the pump is vented and the
+            log written to ``track.aborted.h5``.
+        InputError
+            A cavity that does not hold the robot, a trajectory of fewer than two points, a
+            table without the sensitivities ``--open-loop`` or the complementary pose filter need.
+        """
         from softnav.control.controller import Controller, controller_params
-        from softnav.control.loop import unreachable_points
         from softnav.geometry.cavity import cavity_from_config
         from softnav.hashing import file_hash
         from softnav.lookup.targets import load_table
@@ -249,25 +269,8 @@ class TrackStage(Stage):
         if n_steps < 1:
             raise InputError("trajectory: needs at least two points")
         controller = Controller(table, cavity, controller_params(cfg))
-        if ctx.open_loop and not table.has_sensitivities:
-            raise InputError(f"{lookup_path}: --open-loop needs the table's sensitivities (dpos_du, daxis_du)")
-        if cfg.track.pose_filter == "complementary" and cfg.track.pose_filter_gain < 1 and not table.has_sensitivities:
-            raise InputError(
-                f"{lookup_path}: track.pose_filter = complementary needs the table's sensitivities "
-                "(dpos_du, daxis_du); set track.pose_filter: none"
-            )
-        # build the lazy indexes now, not inside the first real-time step
-        _ = (table.target_tree, table.pressure_tree, table.target_bounds, table.coarse_targets)
-        import osqp  # noqa: F401  (first import ~30 ms, kept out of the loop)
-
-        unreachable = unreachable_points(ref, table)
-        if unreachable:
-            log.warning(
-                "trajectory: %d of %d points lie outside the sampled workspace (farther from every "
-                "sample's targeting point than 3 sample spacings)",
-                unreachable,
-                len(ref),
-            )
+        _ready_table(cfg, ctx, table, lookup_path)
+        unreachable = _count_unreachable(ref, table)
         truth_sha = ""
         with contextlib.ExitStack() as stack:
             robot, fake = None, None
@@ -322,6 +325,36 @@ class TrackStage(Stage):
                 summary,
             )
         return summary
+
+
+def _ready_table(cfg: Config, ctx: RunContext, table, lookup_path: Path) -> None:
+    """Refuse a table without the sensitivities the run needs (``--open-loop``, the
+    complementary pose filter), and do the loop's first-time work now, not inside its first
+    real-time step: the table's lazy indexes and the import of osqp."""
+    if ctx.open_loop and not table.has_sensitivities:
+        raise InputError(f"{lookup_path}: --open-loop needs the table's sensitivities (dpos_du, daxis_du)")
+    if cfg.track.pose_filter == "complementary" and cfg.track.pose_filter_gain < 1 and not table.has_sensitivities:
+        raise InputError(
+            f"{lookup_path}: track.pose_filter = complementary needs the table's sensitivities "
+            "(dpos_du, daxis_du); set track.pose_filter: none"
+        )
+    _ = (table.target_tree, table.pressure_tree, table.target_bounds, table.coarse_targets)
+    import osqp  # noqa: F401  (first import ~30 ms, kept out of the loop)
+
+
+def _count_unreachable(ref: np.ndarray, table) -> int:
+    """The points of ``ref`` outside the table's sampled workspace, with a warning if any."""
+    from softnav.control.loop import unreachable_points
+
+    unreachable = unreachable_points(ref, table)
+    if unreachable:
+        log.warning(
+            "trajectory: %d of %d points lie outside the sampled workspace (farther from every "
+            "sample's targeting point than 3 sample spacings)",
+            unreachable,
+            len(ref),
+        )
+    return unreachable
 
 
 def model_inputs(cfg: Config) -> tuple[str, ...]:

@@ -26,13 +26,17 @@ from softnav.stages.base import Flag, RunContext, Stage, Summary, config_files, 
 
 log = logging.getLogger(__name__)
 
-__all__ = ["ViewOptions", "ViewStage", "ViewSummary", "load_body", "settings_of", "VIDEO_SUFFIXES"]
+__all__ = ["VIDEO_SUFFIXES", "ViewOptions", "ViewStage", "ViewSummary", "load_body", "settings_of"]
 
 VIDEO_SUFFIXES = (".mp4", ".gif")
 
 
 @dataclass(frozen=True)
 class ViewSummary(Summary):
+    """A render: the frames drawn, the duration, the body's source (the sweep's stored
+    displacements or an arc), ``pvd`` the ParaView series written, ``row`` the log row of a
+    single frame (.png)."""
+
     frames: int
     seconds: float
     body_source: str
@@ -40,12 +44,14 @@ class ViewSummary(Summary):
     row: int | None = None
 
     def line(self) -> str:
+        """The frames (or the one frame's step), the duration, the body's source and the files."""
         what = f"frame of step {self.row}" if self.row is not None else f"{self.frames} frames"
         extra = f" + ParaView series {self.pvd}" if self.pvd is not None else ""
         return f"view: {what} in {self.seconds:.1f} s (body: {self.body_source}) -> {self.output}{extra}"
 
 
 def settings_of(cfg: Config, fps: float | None = None):
+    """The renderer's settings from ``cfg.view``; ``fps`` (``--fps``) replaces ``view.fps``."""
     from softnav.view.render import ViewSettings
 
     v = cfg.view
@@ -94,6 +100,19 @@ def load_body(cfg: Config, sweep_path: Path | None):
     return ArcBody(g.length_mm, g.outer_radius_mm, frame=frame)
 
 
+def _output_suffix(output: Path | None, pvd: Path | None, time_s: float | None) -> str:
+    """The suffix of ``output`` in lower case ("" without one), checked: something to write,
+    a video or .png, and ``--time`` only with a .png."""
+    if output is None and pvd is None:
+        raise InputError("view: nothing to write (give -o OUT.mp4/.gif/.png and/or --pvd DIR)")
+    suffix = Path(output).suffix.lower() if output is not None else ""
+    if output is not None and suffix not in (*VIDEO_SUFFIXES, ".png"):
+        raise InputError(f"-o {output}: expected a .mp4, .gif or .png file")
+    if time_s is not None and output is not None and suffix != ".png":
+        raise InputError(f"--time {time_s}: a single frame needs -o FILE.png (got {output})")
+    return suffix
+
+
 @dataclass(frozen=True)
 class ViewOptions:
     """The options of ``softnav view`` (and of a pipeline's view stage)."""
@@ -127,6 +146,7 @@ class ViewStage(Stage):
     context_flags = flags(progress=Flag(("--progress/--no-progress",), "Show a progress bar.", True))
 
     def files(self, cfg: Config, base_dir: Path | None = None) -> dict[str, Path]:
+        """``cavity.mesh_file`` of a mesh cavity: the camera view is ray cast on it."""
         return config_files(cfg, ("cavity.mesh_file",), base_dir)
 
     def run(
@@ -136,6 +156,16 @@ class ViewStage(Stage):
         output: Path | None,
         ctx: RunContext,
     ) -> ViewSummary:
+        """Render ``inputs["track"]`` (the body from ``inputs["sweep"]`` where given) to the
+        video or the frame ``output`` (written to a hidden sibling and renamed into place)
+        and/or the ParaView series ``--pvd``.
+
+        Raises
+        ------
+        InputError
+            Nothing to write, an ``output`` suffix other than .mp4, .gif, .png, ``--time``
+            without a .png, or a log without steps.
+        """
         from softnav.geometry.cavity import cavity_from_config
         from softnav.io import schema
         from softnav.view.render import Renderer, write_png, write_video
@@ -145,13 +175,7 @@ class ViewStage(Stage):
         time_s, fps = opts.time_s, opts.fps
         pvd = None if opts.pvd is None else check_output(opts.pvd, folder=True, option="--pvd")
         progress = bool(ctx.progress) and sys.stderr.isatty()
-        if output is None and pvd is None:
-            raise InputError("view: nothing to write (give -o OUT.mp4/.gif/.png and/or --pvd DIR)")
-        suffix = Path(output).suffix.lower() if output is not None else ""
-        if output is not None and suffix not in VIDEO_SUFFIXES + (".png",):
-            raise InputError(f"-o {output}: expected a .mp4, .gif or .png file")
-        if time_s is not None and output is not None and suffix != ".png":
-            raise InputError(f"--time {time_s}: a single frame needs -o FILE.png (got {output})")
+        suffix = _output_suffix(output, pvd, time_s)
         track_path = need(inputs, "track", self.name)
         data = schema.read_run(track_path)
         if data.n_steps < 1:
