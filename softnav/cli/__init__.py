@@ -101,6 +101,8 @@ def main(
         False, "--version", help="Print the version and exit.", is_eager=True, callback=_print_version
     ),
 ) -> None:
+    """The options before any command: ``-v`` logs progress details (INFO) to stderr;
+    ``--version`` prints the version and exits."""
     logging.basicConfig(
         level=logging.INFO if verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s"
     )

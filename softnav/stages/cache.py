@@ -42,17 +42,17 @@ from softnav.stages.base import RunContext, Stage, Summary
 log = logging.getLogger(__name__)
 
 __all__ = [
+    "VERSIONS",
     "StageKey",
     "StageResult",
-    "stage_key",
-    "run_cached",
-    "read_stamp",
-    "up_to_date",
-    "stamp_path",
     "completed",
     "invalidate",
+    "read_stamp",
+    "run_cached",
+    "stage_key",
+    "stamp_path",
+    "up_to_date",
     "why_stale",
-    "VERSIONS",
 ]
 
 #: what the code and the file schema are: part of every key, so a release that changes a
@@ -72,11 +72,13 @@ class StageKey:
 
     @property
     def key(self) -> str:
+        """The one hash of the stage name, sections, inputs and versions: a stamp's ``key``."""
         return content_hash(
             {"stage": self.stage, "sections": self.sections, "inputs": self.inputs, "versions": self.versions}
         )
 
     def stamp(self) -> dict:
+        """The stamp of this key; :func:`run_cached` adds ``output_sha256`` and ``seconds``."""
         return {
             "stage": self.stage,
             "key": self.key,
@@ -118,10 +120,12 @@ def stage_key(
 
 
 def stamp_path(output: Path) -> Path:
+    """The stamp beside ``output``: ``<output>.stamp.json``."""
     return output.with_name(output.name + STAMP_SUFFIX)
 
 
 def read_stamp(output: Path) -> dict | None:
+    """The stamp at ``output``, or None when there is none or it is no JSON."""
     try:
         return json.loads(stamp_path(output).read_text())
     except (OSError, ValueError):
@@ -144,6 +148,8 @@ def invalidate(output: Path) -> None:
 
 
 def up_to_date(output: Path, key: str) -> bool:
+    """True when the stamp at ``output`` has ``key`` and the output still hashes to the
+    stamp's ``output_sha256`` (the default ``skip`` of :func:`run_cached`)."""
     st = read_stamp(output)
     return bool(st and st.get("key") == key and output.exists() and file_hash(output) == st.get("output_sha256"))
 

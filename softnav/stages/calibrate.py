@@ -30,6 +30,11 @@ log = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class CalibrateSummary(Summary):
+    """A calibration: the numbers of fit and held-out probe points, ``rms_mm`` the tip
+    position RMS (mm) before and after the fit (``fit_before``, ``fit_after``,
+    ``held_out_before``, ``held_out_after``, None without held-out points; calibration.json
+    has the same), ``seconds`` the fit's duration."""
+
     name: str
     fit_points: int
     held_out_points: int
@@ -37,6 +42,8 @@ class CalibrateSummary(Summary):
     seconds: float
 
     def line(self) -> str:
+        """The point counts and the fit RMS before -> after, with the held-out RMS where
+        points were held out."""
         r = self.rms_mm
         held = (
             f", held-out {r['held_out_before']:.3f} -> {r['held_out_after']:.3f} mm"
@@ -67,6 +74,15 @@ class CalibrateStage(Stage):
     context_flags = flags(progress=Flag(("--progress/--quiet",), "One line per model evaluation on stderr.", True))
 
     def run(self, cfg: Config, inputs: Mapping[str, Path], output: Path, ctx: RunContext) -> CalibrateSummary:
+        """Fit the model to the probe of ``inputs["probe"]`` and replace the folder ``output``
+        with calibration.json, calibrated.yaml (``extends:`` ``ctx.config_path``) and the figure.
+
+        Raises
+        ------
+        InputError
+            The fitted parameters give no valid robot: calibration.json and the figure are
+            written, calibrated.yaml is not.
+        """
         from softnav.calibrate.fit import calibrate, probe_set
         from softnav.calibrate.output import calibrated_overlay, calibration_json, shapes_for_figure
         from softnav.io.files import write_text

@@ -43,6 +43,10 @@ def check_holds_robot(cfg: Config, cavity) -> None:
 
 @dataclass(frozen=True)
 class LookupSummary(Summary):
+    """A table: how many of its ``samples`` hit the cavity surface, miss it (tip inside,
+    axis misses S), have their tip outside the cavity or did not converge; ``cavity_sha256``
+    the cavity the targets were cast on."""
+
     name: str
     samples: int
     hits: int
@@ -52,6 +56,7 @@ class LookupSummary(Summary):
     cavity_sha256: str
 
     def line(self) -> str:
+        """The sample count and the hit, miss, outside and not-converged counts."""
         return (
             f"{self.name}: {self.samples} samples, {self.hits} hits, {self.misses} misses, "
             f"{self.outside} outside, {self.not_converged} not converged -> {self.output}"
@@ -74,9 +79,19 @@ class LookupStage(Stage):
     output_flag = Flag(("-o", "--output"), "Output lookup.h5 (the table F and targets s_i).", ...)
 
     def files(self, cfg: Config, base_dir: Path | None = None) -> dict[str, Path]:
+        """``cavity.mesh_file`` of a mesh cavity: the targets are cast on it."""
         return config_files(cfg, ("cavity.mesh_file",), base_dir)
 
     def run(self, cfg: Config, inputs: Mapping[str, Path], output: Path, ctx: RunContext) -> LookupSummary:
+        """Carry the samples of ``inputs["sweep"]`` into the tracker frame (the config's
+        registration), cast each tip axis onto the cavity and write lookup.h5.
+
+        Raises
+        ------
+        InputError
+            A sweep file without the attributes the table records, or a mesh cavity that
+            does not hold the robot at rest (:func:`check_holds_robot`).
+        """
         from softnav.geometry.cavity import cavity_from_config
         from softnav.io import schema
         from softnav.lookup.targets import CARRIED, compute_targets, samples_sha256, summarise

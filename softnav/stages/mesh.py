@@ -17,6 +17,9 @@ __all__ = ["MeshStage", "MeshSummary"]
 
 @dataclass(frozen=True)
 class MeshSummary(Summary):
+    """A mesh: its element and node counts, the smallest scaled Jacobian, the volume error
+    against the exact geometry (a fraction) and ``mesh_sha256``, the hash mesh.h5 stores."""
+
     name: str
     hexahedra: int
     trusses: int
@@ -26,6 +29,7 @@ class MeshSummary(Summary):
     mesh_sha256: str
 
     def line(self) -> str:
+        """The counts, the mesh quality (min scaled Jacobian, volume error in %) and both files."""
         return (
             f"{self.name}: {self.hexahedra} hexahedra, {self.trusses} trusses, {self.nodes} nodes; "
             f"min scaled Jacobian {self.min_scaled_jacobian:.3f}; volume error {100 * self.volume_error:+.2f}% "
@@ -46,6 +50,14 @@ class MeshStage(Stage):
     output_flag = Flag(("-o", "--output"), "Output folder: mesh.h5, mesh.vtu, mesh_summary.json.", ...)
 
     def run(self, cfg: Config, inputs: Mapping[str, Path], output: Path, ctx: RunContext) -> MeshSummary:
+        """Build the mesh of ``cfg.robot`` and write mesh.h5, mesh.vtu and mesh_summary.json
+        into the folder ``output``.
+
+        Raises
+        ------
+        InputError
+            An inverted element (min scaled Jacobian <= 0), before anything is written.
+        """
         from softnav.io import schema
         from softnav.io.files import write_text
         from softnav.io.meshio_export import write_vtu

@@ -36,6 +36,9 @@ __all__ = ["NominalStage", "NominalSummary"]
 
 @dataclass(frozen=True)
 class NominalSummary(Summary):
+    """The nominal model's RMS pointing error (mm) over the tracking phase, closed and open
+    loop, as the tracker measured it and as it truly was (``true_error_mm``)."""
+
     name: str
     closed_loop_rms_mm: float
     open_loop_rms_mm: float
@@ -43,6 +46,7 @@ class NominalSummary(Summary):
     open_loop_true_rms_mm: float
 
     def line(self) -> str:
+        """The closed- and open-loop RMS errors, each with its true RMS."""
         return (
             f"{self.name} (nominal model): closed loop RMS {self.closed_loop_rms_mm:.2f} mm "
             f"(true {self.closed_loop_true_rms_mm:.2f}), open loop RMS {self.open_loop_rms_mm:.2f} mm "
@@ -78,12 +82,16 @@ class NominalStage(Stage):
         return self.inputs + (("truth_rom",) if cfg.plant.model == "rom" else ())
 
     def files(self, cfg: Config, base_dir: Path | None = None) -> dict[str, Path]:
+        """The config files the stages it runs read (the mesh cavity, the trajectory CSV)."""
         out: dict[str, Path] = {}
         for s in _parts():
             out.update(s.files(cfg, base_dir))
         return out
 
     def run(self, cfg: Config, inputs: Mapping[str, Path], output: Path, ctx: RunContext) -> NominalSummary:
+        """Run sweep, lookup, (with ``controller.jacobian: online``) rom, track and the
+        open-loop track into the folder ``output``, each through the stage cache, against the
+        robot of ``inputs["truth"]``; the summary holds the RMS errors of both tracks."""
         from softnav.stages.cache import run_cached
 
         sweep_st, lookup_st, track_st, open_st = _parts()

@@ -41,4 +41,6 @@ class OpenLoopStage(TrackStage):
     sections = (*TrackStage.sections, "calibrate.hysteresis_kpa")
 
     def run(self, cfg: Config, inputs: Mapping[str, Path], output: Path, ctx: RunContext) -> TrackSummary:
+        """:meth:`TrackStage.run` on :func:`open_loop_config` of ``cfg`` with
+        ``ctx.open_loop``: the controller acts on its model's pose, not the tracker's."""
         return super().run(open_loop_config(cfg), inputs, output, replace(ctx, open_loop=True))

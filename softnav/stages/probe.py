@@ -35,11 +35,15 @@ from softnav.stages.base import Flag, RunContext, Stage, Summary, flags
 
 log = logging.getLogger(__name__)
 
-__all__ = ["ProbeStage", "ProbeSummary", "ProbeAborted"]
+__all__ = ["ProbeAborted", "ProbeStage", "ProbeSummary"]
 
 
 @dataclass(frozen=True)
 class ProbeSummary(Summary):
+    """A probe run: ``status`` "completed" or "aborted" and its ``message``, the design's
+    ``points`` and how many ``settled``, the tracker ``readings`` logged, ``simulated`` True
+    against the simulated robot."""
+
     name: str
     status: str
     message: str
@@ -50,6 +54,7 @@ class ProbeSummary(Summary):
     simulated: bool
 
     def line(self) -> str:
+        """The status and message, the points settled of all, the readings and the duration."""
         return (
             f"{self.name}: probe {self.status} ({self.message}); {self.settled} of {self.points} points "
             f"settled, {self.readings} readings in {self.seconds:.1f} s -> {self.output}"
@@ -108,6 +113,15 @@ class ProbeStage(Stage):
         return self.inputs + (("truth_rom",) if cfg.plant.model == "rom" else ())
 
     def run(self, cfg: Config, inputs: Mapping[str, Path], output: Path, ctx: RunContext) -> ProbeSummary:
+        """Hold each point of the probe design on the robot of ``ctx.port`` (else the
+        simulated one, on a pty with ``probe.realtime``, else on a fake clock) and write probe.h5.
+
+        Raises
+        ------
+        ProbeAborted
+            The run stopped early; the pump is vented and the log written to
+            ``probe.aborted.h5``.
+        """
         from softnav.control.probe import ProbeRun, probe_sequence, run_probe
         from softnav.plant.clients import PumpClient, TrackerClient
         from softnav.stages.track import end_sessions

@@ -56,6 +56,8 @@ class PumpSimSummary(Summary):
     truth_sha256: str
 
     def line(self) -> str:
+        """The serving time, the frames and replies exchanged, the device ticks and the
+        largest gap between two ticks."""
         return (
             f"stopped after {self.seconds:.1f} s: {self.frames} frames, {self.replies} replies, "
             f"{self.ticks} ticks, largest tick gap {self.max_tick_gap_s * 1e3:.1f} ms"

@@ -28,10 +28,14 @@ FIG7_FRACTIONS = ((0.0, 0.0), (0.5, 0.0), (1.0, 0.0), (1.0, 0.5))
 
 @dataclass(frozen=True)
 class ReportSummary(Summary):
+    """A report: ``stats`` the error statistics of the main run's tracking phase (the top
+    level of stats.json: ``error_mean_mm``, ``error_rms_mm``, ``within_10mm_fraction``, ...)."""
+
     name: str
     stats: dict
 
     def line(self) -> str:
+        """The main run's error mean, std, RMS and max, the share within 10 mm and the steps."""
         st = self.stats
         return (
             f"{self.name}: error mean {st['error_mean_mm']:.2f} mm, std {st['error_std_mm']:.2f} mm, "
@@ -41,6 +45,7 @@ class ReportSummary(Summary):
 
 
 def short_title(cfg: Config) -> str:
+    """The figures' title: the config's name and the first 8 digits of its hash."""
     return f"{cfg.name} [{content_hash(cfg)[:8]}]"
 
 
@@ -152,9 +157,20 @@ class ReportStage(Stage):
     solve_missing = True
 
     def files(self, cfg: Config, base_dir: Path | None = None) -> dict[str, Path]:
+        """``cavity.mesh_file`` of a mesh cavity: Fig. 8 draws its surface."""
         return config_files(cfg, ("cavity.mesh_file",), base_dir)
 
     def run(self, cfg: Config, inputs: Mapping[str, Path], output: Path, ctx: RunContext) -> ReportSummary:
+        """Figures 6-9 (and fig_models beside the optional runs), stats.json and stats.md of
+        ``inputs["sweep"]`` and ``inputs["track"]`` into the folder ``output``; with
+        ``inputs["calibrate"]`` the calibration's errors as well.
+
+        Raises
+        ------
+        InputError
+            A sweep of another robot (chamber count, mesh), a track with no tracking step,
+            or an unreadable calibration.json.
+        """
         from softnav.mesh.build import build_mesh
         from softnav.report import figures
 

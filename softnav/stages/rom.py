@@ -25,6 +25,10 @@ __all__ = ["RomStage", "RomSummary", "TruthRomStage", "build_rom_file", "load_ro
 
 @dataclass(frozen=True)
 class RomSummary(Summary):
+    """A reduced model: the size of a cell's basis and the elements, trusses and faces it
+    integrates, the largest tip position and axis errors on the held-out validation points,
+    the lattice's full FEM states and how the cells are sampled (``cells``)."""
+
     name: str
     basis_size: int
     hexes: int
@@ -37,6 +41,7 @@ class RomSummary(Summary):
     cells: str = "every element"
 
     def line(self) -> str:
+        """The lattice, the basis size, the cells, the held-out errors and the build time."""
         return (
             f"{self.name}: local model on a lattice of {self.lattice_nodes} full FEM states (one per rotation "
             f"orbit), cell bases of up to {self.basis_size} modes, {self.cells}; held-out tip error max "
@@ -77,6 +82,7 @@ class RomStage(Stage):
     output_flag = Flag(("-o", "--output"), "Output rom.h5 (the reduced model).", ...)
 
     def run(self, cfg: Config, inputs: Mapping[str, Path], output: Path, ctx: RunContext) -> RomSummary:
+        """rom.h5 of ``cfg`` from the snapshots of ``inputs["sweep"]`` (:func:`build_rom_file`)."""
         return build_rom_file(cfg, need(inputs, "sweep", self.name), output, ctx)
 
 
@@ -91,12 +97,14 @@ class TruthRomStage(Stage):
     implicit = True
 
     def key_sections(self, cfg: Config) -> dict[str, str]:
+        """The ``rom`` stage's sections of ``plant_config(cfg)``, the simulated robot's."""
         from softnav.hashing import section_hashes
         from softnav.plant.fem_plant import plant_config
 
         return section_hashes(plant_config(cfg), RomStage.sections)
 
     def run(self, cfg: Config, inputs: Mapping[str, Path], output: Path, ctx: RunContext) -> RomSummary:
+        """rom.h5 of ``plant_config(cfg)`` from the snapshots of the truth sweep ``inputs["truth"]``."""
         from softnav.plant.fem_plant import plant_config
 
         return build_rom_file(plant_config(cfg), need(inputs, "truth", self.name), output, ctx)

@@ -39,6 +39,7 @@ class SolveSummary(Summary):
 
     @property
     def converged(self) -> bool:
+        """The Newton solve (full or reduced) converged."""
         return bool(self.result.converged)
 
     @property
@@ -47,6 +48,8 @@ class SolveSummary(Summary):
         return not self.converged
 
     def as_json(self) -> dict:
+        """The ``softnav solve --json`` object (:func:`solve_json`), with the full residual of
+        a reduced solve where computed and the truss force range of a converged full solve."""
         out = solve_json("rom" if self.reduced else "fem", self.result, self.cfg)
         if self.full_residual is not None:
             out.update(full_residual=self.full_residual, full_residual_relative=self.full_residual_relative)
@@ -57,6 +60,8 @@ class SolveSummary(Summary):
         return out
 
     def line(self) -> str:
+        """The JSON object (``--json``), or the tip position, axis, angles and Newton
+        iterations, or ``NOT CONVERGED`` with the solver's message and residual."""
         if self.as_json_line:
             return json.dumps(self.as_json())
         res = self.result
@@ -109,6 +114,8 @@ class SolveStage(Stage):
     output_flag = Flag(("--vtu",), "Write the deformed mesh (VTU) here.")
 
     def run(self, cfg: Config, inputs: Mapping[str, Path], output: Path | None, ctx: RunContext) -> SolveSummary:
+        """Solve at ``--pressure`` the full model, or the reduced one of ``inputs["rom"]``;
+        a converged solve writes its deformed mesh to ``output`` (``--vtu``) when given."""
         opts: SolveOptions = self.options_in(ctx)
         p = opts.pressure_kpa
         rom = inputs.get("rom")

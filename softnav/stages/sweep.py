@@ -15,6 +15,10 @@ __all__ = ["SweepStage", "SweepSummary", "TruthStage"]
 
 @dataclass(frozen=True)
 class SweepSummary(Summary):
+    """A sweep: its grid points solved now, resumed from the journal and not converged, the
+    symmetry copies and samples stored, the throughput and the executor's workers and peak
+    memory; ``up_to_date`` when the output was already complete (nothing solved)."""
+
     name: str
     up_to_date: bool
     n_points: int
@@ -31,6 +35,8 @@ class SweepSummary(Summary):
     peak_rss_worker_mb: float = 0.0
 
     def line(self) -> str:
+        """The point counts (now, resumed, not converged), copies, samples and throughput;
+        or that the output was up to date."""
         if self.up_to_date:
             return f"{self.output}: up to date ({self.n_points} points); use --restart to recompute"
         return (
@@ -41,6 +47,7 @@ class SweepSummary(Summary):
 
     @property
     def failed(self) -> bool:
+        """Some grid point did not converge (its samples are stored with ``converged`` 0)."""
         return self.n_failed > 0
 
 
@@ -89,6 +96,9 @@ class SweepStage(Stage):
     )
 
     def run(self, cfg: Config, inputs: Mapping[str, Path], output: Path, ctx: RunContext) -> SweepSummary:
+        """The sweep of ``cfg`` into ``output``; every sector solved (:func:`sector_sweep`) when
+        ``sweep.symmetry_copies`` is off (N > 2) or ``sweep.common_levels`` is set, else
+        :func:`sweep` (the grid over ``sweep.chambers``, rotation copies where configured)."""
         layers = cfg.sweep.common_levels if cfg.robot.geometry.n_chambers > 2 else None
         if (not cfg.sweep.symmetry_copies and cfg.robot.geometry.n_chambers > 2) or layers is not None:
             # no copies (a calibrated model with unequal chamber gains, or by choice): every
@@ -111,6 +121,8 @@ class TruthStage(Stage):
     implicit = True
 
     def key_sections(self, cfg: Config) -> dict[str, str]:
+        """The sweep's sections of ``plant_config(cfg)`` (the simulated robot), plus
+        ``plant.common_levels`` where it is set."""
         from softnav.hashing import content_hash, section_hashes
         from softnav.plant.fem_plant import plant_config
 
@@ -120,6 +132,8 @@ class TruthStage(Stage):
         return keys
 
     def run(self, cfg: Config, inputs: Mapping[str, Path], output: Path, ctx: RunContext) -> SweepSummary:
+        """The sweep of ``plant_config(cfg)``: per sector (:func:`sector_sweep`) when the plant
+        has its own robot (``plant.robot``) or ``plant.common_levels``, else :func:`sweep`."""
         from softnav.plant.fem_plant import plant_config
 
         if cfg.plant.robot is not None or cfg.plant.common_levels is not None:

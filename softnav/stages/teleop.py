@@ -26,11 +26,14 @@ from softnav.stages.base import Flag, RunContext, Stage, Summary, config_files, 
 
 log = logging.getLogger(__name__)
 
-__all__ = ["TeleopOptions", "TeleopStage", "TeleopSummary", "TeleopAborted", "open_source", "display_available"]
+__all__ = ["TeleopAborted", "TeleopOptions", "TeleopStage", "TeleopSummary", "display_available", "open_source"]
 
 
 @dataclass(frozen=True)
 class TeleopSummary(Summary):
+    """A tele-operation: ``status`` and ``message`` (how it ended), the steps logged, of
+    them ``held_steps`` with the dead-man released, the duration and the input's name."""
+
     status: str
     message: str
     steps: int
@@ -39,6 +42,7 @@ class TeleopSummary(Summary):
     source: str
 
     def line(self) -> str:
+        """The input, status, message and duration, and the steps held by the dead-man."""
         return (
             f"teleop ({self.source}): {self.status} ({self.message}) in {self.seconds:.1f} s; "
             f"{self.held_steps} of {self.steps} steps held by the dead-man -> {self.output}"
@@ -119,6 +123,7 @@ class TeleopStage(Stage):
     )
 
     def files(self, cfg: Config, base_dir: Path | None = None) -> dict[str, Path]:
+        """``cavity.mesh_file`` of a mesh cavity: the controller's targets lie on it."""
         return config_files(cfg, ("cavity.mesh_file",), base_dir)
 
     def run(
@@ -128,6 +133,16 @@ class TeleopStage(Stage):
         output: Path,
         ctx: RunContext,
     ) -> TeleopSummary:
+        """Drive the robot of ``ctx.port`` (else the simulated one on a pty) from the input
+        ``--input`` with the controller on ``inputs["lookup"]``, until the script's end or
+        ``teleop.max_duration_s``, and write teleop.h5.
+
+        Raises
+        ------
+        TeleopAborted
+            The run stopped on a device fault, reset or dead link; the pump is vented and
+            the log written.
+        """
         from softnav.control.controller import Controller, controller_params
         from softnav.geometry.cavity import cavity_from_config
         from softnav.hashing import file_hash
