@@ -36,12 +36,12 @@ from . import protocol as P
 from .link import Link
 
 __all__ = [
-    "DeviceError",
-    "LinkError",
-    "DeviceResetError",
-    "DeviceRefusedError",
-    "DeviceBusyError",
     "ClientStats",
+    "DeviceBusyError",
+    "DeviceError",
+    "DeviceRefusedError",
+    "DeviceResetError",
+    "LinkError",
     "PumpClient",
     "TrackerClient",
 ]
@@ -293,6 +293,7 @@ class PumpClient(_Client):
 
     @property
     def n_chambers(self) -> int:
+        """Number of chambers the pump reported in HELLO (DeviceError before :meth:`hello`)."""
         return self._session().n_chambers
 
     @property
@@ -371,6 +372,7 @@ class PumpClient(_Client):
         self._safe(P.SetPressure(u))
 
     def heartbeat(self) -> None:
+        """Send HEARTBEAT: keeps the session open against the pump's watchdog (``watchdog_s``)."""
         self._safe(P.Heartbeat())
 
     def state(self) -> P.State:

@@ -35,7 +35,7 @@ from typing import NamedTuple, Protocol, cast, runtime_checkable
 
 from . import protocol as P
 
-__all__ = ["Clock", "Device", "Event", "FramedDevice", "draw_boot_id", "AFTER_EXPIRY"]
+__all__ = ["AFTER_EXPIRY", "Clock", "Device", "Event", "FramedDevice", "draw_boot_id"]
 
 log = logging.getLogger(__name__)
 
@@ -149,7 +149,7 @@ class FramedDevice:
             self._reply_key = None
             try:
                 reply = self._route(frame)
-            except Exception as exc:  # noqa: BLE001  # any fault of the device code: safe state, then answer
+            except Exception as exc:  # any fault of the device code: safe state, then answer
                 log.exception("device 0x%02X failed on message 0x%02X", self.address, frame.msg_id)
                 self.fail(f"{type(exc).__name__} handling 0x{frame.msg_id:02X}: {exc}")
                 reply = self._error(P.ErrorCode.INTERNAL, frame.msg_id)

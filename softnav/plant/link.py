@@ -9,6 +9,7 @@ context managers.
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import fcntl
 import logging
@@ -22,7 +23,7 @@ from typing import Protocol, runtime_checkable
 
 import serial
 
-__all__ = ["Link", "open_link", "ExclusiveSerial", "FdLink", "PtyPair", "DEFAULT_BAUDRATE", "TIOCGEXCL"]
+__all__ = ["DEFAULT_BAUDRATE", "TIOCGEXCL", "ExclusiveSerial", "FdLink", "Link", "PtyPair", "open_link"]
 
 log = logging.getLogger(__name__)
 
@@ -44,6 +45,7 @@ class ExclusiveSerial(serial.Serial):
     """
 
     def open(self) -> None:
+        """Open the port (pyserial's ``flock`` included), then set ``TIOCEXCL`` where the OS has it."""
         super().open()
         excl = getattr(termios, "TIOCEXCL", None)
         if excl is not None and self.fd is not None:
@@ -53,12 +55,11 @@ class ExclusiveSerial(serial.Serial):
                 log.debug("TIOCEXCL not set on %s: %s", self.port, exc)
 
     def close(self) -> None:
+        """Clear ``TIOCEXCL`` (``TIOCNXCL``), then close the port."""
         nxcl = getattr(termios, "TIOCNXCL", None)
         if self.is_open and self.fd is not None and nxcl is not None:
-            try:
+            with contextlib.suppress(OSError):  # not a tty, or gone (a pulled USB adapter)
                 fcntl.ioctl(self.fd, nxcl)
-            except OSError:  # not a tty, or gone (a pulled USB adapter)
-                pass
         super().close()
 
 
@@ -73,15 +74,25 @@ class Link(Protocol):
     timeout: float | None
 
     @property
-    def in_waiting(self) -> int: ...
+    def in_waiting(self) -> int:
+        """Number of received bytes ready to read without waiting."""
+        ...
 
-    def read(self, size: int = 1) -> bytes: ...
+    def read(self, size: int = 1) -> bytes:
+        """Up to ``size`` bytes: fewer only when ``timeout`` seconds pass first."""
+        ...
 
-    def write(self, data: bytes) -> int | None: ...
+    def write(self, data: bytes) -> int | None:
+        """Send ``data``; returns the number of bytes written, or None where the link does not count."""
+        ...
 
-    def reset_input_buffer(self) -> None: ...
+    def reset_input_buffer(self) -> None:
+        """Discard every received byte not read yet."""
+        ...
 
-    def close(self) -> None: ...
+    def close(self) -> None:
+        """Release the port; the link is not used after."""
+        ...
 
 
 def open_link(
@@ -166,6 +177,7 @@ class FdLink:
 
     @property
     def in_waiting(self) -> int:
+        """Bytes ready to read on ``fd`` (``FIONREAD``)."""
         buf = fcntl.ioctl(self.fd, termios.FIONREAD, b"\0\0\0\0")
         return struct.unpack("i", buf)[0]
 
@@ -208,10 +220,12 @@ class FdLink:
         return written
 
     def reset_input_buffer(self) -> None:
+        """Read and discard what ``fd`` holds now."""
         while self._read_some(4096):
             pass
 
     def close(self) -> None:
+        """Close ``fd`` if the link owns it (``own``); idempotent."""
         if self.own and self.fd >= 0:
             os.close(self.fd)
             self.fd = -1
@@ -248,6 +262,7 @@ class PtyPair:
         return FdLink(self.master, timeout=timeout, own=False)
 
     def close(self) -> None:
+        """Close both descriptors; idempotent."""
         for name in ("master", "slave"):
             fd = getattr(self, name)
             if fd >= 0:

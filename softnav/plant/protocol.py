@@ -51,68 +51,68 @@ from typing import ClassVar
 import numpy as np
 
 __all__ = [
-    "PROTOCOL_VERSION",
-    "START_BYTE",
-    "HEADER_SIZE",
-    "TAG_SIZE",
-    "KEY_SIZE",
-    "HOST_KEY_SIZE",
-    "NO_TAG",
     "CRC_SIZE",
     "FRAME_OVERHEAD",
-    "MAX_PAYLOAD",
-    "MAX_CHAMBERS",
-    "PUMP_ADDRESS",
-    "TRACKER_ADDRESS",
-    "NO_SESSION",
+    "HEADER_SIZE",
+    "HOST_KEY_SIZE",
     "INVALID_I32",
     "INVALID_U64",
-    "PA_PER_KPA",
+    "KEY_SIZE",
+    "MAX_CHAMBERS",
+    "MAX_PAYLOAD",
+    "MESSAGE_TYPES",
     "NL_PER_MM3",
-    "UM_PER_MM",
+    "NO_SESSION",
+    "NO_TAG",
+    "PA_PER_KPA",
+    "PROTOCOL_VERSION",
+    "PUMP_ADDRESS",
     "Q30",
+    "REPLY_TO",
+    "START_BYTE",
+    "TAG_SIZE",
+    "TRACKER_ADDRESS",
+    "UM_PER_MM",
     "US_PER_S",
-    "MsgId",
+    "Ack",
+    "Arm",
+    "Bye",
     "DeviceKind",
+    "Error",
     "ErrorCode",
     "FaultCode",
-    "ProtocolError",
-    "crc16_modbus",
     "Frame",
-    "encode_frame",
-    "decode_frame",
     "FrameParser",
-    "Message",
+    "GetPose",
+    "GetState",
+    "Heartbeat",
     "Hello",
     "HelloReply",
-    "Arm",
-    "Vent",
-    "SetPressure",
-    "Heartbeat",
-    "GetState",
-    "State",
-    "GetPose",
-    "Pose",
-    "ResetFault",
-    "Bye",
-    "Ack",
-    "Error",
-    "MESSAGE_TYPES",
-    "REPLY_TO",
-    "encode_message",
-    "decode_message",
-    "make_frame",
-    "frame_tag",
-    "sign",
-    "verify",
-    "session_key",
-    "new_host_key",
     "HostSession",
-    "wire_fields",
-    "to_fixed",
+    "Message",
+    "MsgId",
+    "Pose",
+    "ProtocolError",
+    "ResetFault",
+    "SetPressure",
+    "State",
+    "Vent",
+    "crc16_modbus",
+    "decode_frame",
+    "decode_message",
+    "encode_frame",
+    "encode_message",
+    "frame_tag",
     "from_fixed",
-    "request_payload_bound",
+    "make_frame",
+    "new_host_key",
     "reply_payload_bound",
+    "request_payload_bound",
+    "session_key",
+    "sign",
+    "to_fixed",
+    "verify",
+    "wire_fields",
 ]
 
 PROTOCOL_VERSION = 3
@@ -512,10 +512,12 @@ class Message:
     MSG_ID: ClassVar[int]
 
     def pack(self) -> bytes:
+        """The payload bytes (little-endian, fixed point); empty for a message without fields."""
         return b""
 
     @classmethod
     def unpack(cls, payload: bytes) -> "Message":
+        """The message of ``payload`` (inverse of :meth:`pack`); ProtocolError if it does not decode."""
         if payload:
             raise ProtocolError(f"{cls.__name__} carries no payload, got {len(payload)} bytes")
         return cls()
@@ -549,10 +551,12 @@ class Hello(Message):
         object.__setattr__(self, "host_key", bytes(self.host_key))
 
     def pack(self) -> bytes:
+        """u8 version, u32 nonce, the 16-byte host key."""
         return self._FMT.pack(self.version, self.nonce, self.host_key)
 
     @classmethod
     def unpack(cls, payload: bytes) -> "Hello":
+        """Inverse of :meth:`pack`; ProtocolError unless the payload is 21 bytes."""
         return cls(*_unpack(cls._FMT, payload, cls.__name__))
 
 
@@ -597,6 +601,7 @@ class HelloReply(Message):
             object.__setattr__(self, name, float(getattr(self, name)))
 
     def pack(self) -> bytes:
+        """The fields in class order; u_max as i32 Pa, slew as u32 Pa/s, watchdog as u32 us."""
         u32 = {"lo": 0, "hi": 2**32 - 1, "invalid": 0}
         return self._FMT.pack(
             self.version,
@@ -613,6 +618,7 @@ class HelloReply(Message):
 
     @classmethod
     def unpack(cls, payload: bytes) -> "HelloReply":
+        """Inverse of :meth:`pack`; ProtocolError unless the payload is 33 bytes."""
         v, kind, n, session, boot, nonce, u_max, slew, wd, dn = _unpack(cls._FMT, payload, cls.__name__)
         u_max_kpa = from_fixed(u_max, PA_PER_KPA)
         return cls(v, kind, n, session, boot, nonce, u_max_kpa, slew / PA_PER_KPA, wd / US_PER_S, dn)
@@ -669,10 +675,12 @@ class ResetFault(Message):
     _FMT: ClassVar[struct.Struct] = struct.Struct("<B")
 
     def pack(self) -> bytes:
+        """u8 fault code."""
         return self._FMT.pack(self.fault)
 
     @classmethod
     def unpack(cls, payload: bytes) -> "ResetFault":
+        """Inverse of :meth:`pack`; ProtocolError unless the payload is 1 byte."""
         return cls(*_unpack(cls._FMT, payload, cls.__name__))
 
 
@@ -697,10 +705,12 @@ class SetPressure(Message):
         object.__setattr__(self, "setpoints_kpa", arr)
 
     def pack(self) -> bytes:
+        """One i32 (Pa) per chamber."""
         return struct.pack(f"<{self.setpoints_kpa.size}i", *_fixed_vec(self.setpoints_kpa, PA_PER_KPA))
 
     @classmethod
     def unpack(cls, payload: bytes) -> "SetPressure":
+        """Inverse of :meth:`pack`; ProtocolError unless 1..MAX_CHAMBERS whole i32."""
         n, rest = divmod(len(payload), 4)
         if rest or not 1 <= n <= MAX_CHAMBERS:
             raise ProtocolError(
@@ -745,9 +755,11 @@ class State(Message):
 
     @property
     def n_chambers(self) -> int:
+        """Number of chambers n."""
         return int(self.measured_kpa.size)
 
     def pack(self) -> bytes:
+        """u8 n, u8 armed, u8 fault, u32 boot id; then n i32 measured (Pa), n setpoints (Pa), n volumes (nL)."""
         n = self.n_chambers
         head = self._HEAD.pack(n, int(self.armed), self.fault, self.boot_id)
         ints = (
@@ -759,6 +771,7 @@ class State(Message):
 
     @classmethod
     def unpack(cls, payload: bytes) -> "State":
+        """Inverse of :meth:`pack`; ProtocolError if the length does not fit n or armed > 1."""
         head = cls._HEAD
         if len(payload) < head.size:
             raise ProtocolError(f"State payload too short: {len(payload)} bytes")
@@ -807,11 +820,13 @@ class Pose(Message):
         return self.t_s
 
     def pack(self) -> bytes:
+        """u64 time (us), 3 i32 position (um), 3 i32 axis (Q2.30)."""
         t = to_fixed(self.t_s, US_PER_S, lo=0, hi=INVALID_U64 - 1, invalid=INVALID_U64)
         return self._FMT.pack(t, *_fixed_vec(self.position_mm, UM_PER_MM), *_fixed_vec(self.axis, Q30))
 
     @classmethod
     def unpack(cls, payload: bytes) -> "Pose":
+        """Inverse of :meth:`pack`; ProtocolError unless the payload is 32 bytes."""
         t, *q = _unpack(cls._FMT, payload, cls.__name__)
         return cls(_float_vec(q[:3], UM_PER_MM), _float_vec(q[3:], Q30), from_fixed(t, US_PER_S, INVALID_U64))
 
@@ -826,10 +841,12 @@ class Ack(Message):
     _FMT: ClassVar[struct.Struct] = struct.Struct("<BI")
 
     def pack(self) -> bytes:
+        """u8 message id, u32 boot id."""
         return self._FMT.pack(self.msg_id, self.boot_id)
 
     @classmethod
     def unpack(cls, payload: bytes) -> "Ack":
+        """Inverse of :meth:`pack`; ProtocolError unless the payload is 5 bytes."""
         return cls(*_unpack(cls._FMT, payload, cls.__name__))
 
 
@@ -844,10 +861,12 @@ class Error(Message):
     _FMT: ClassVar[struct.Struct] = struct.Struct("<BBI")
 
     def pack(self) -> bytes:
+        """u8 error code, u8 message id, u32 boot id."""
         return self._FMT.pack(self.code, self.msg_id, self.boot_id)
 
     @classmethod
     def unpack(cls, payload: bytes) -> "Error":
+        """Inverse of :meth:`pack`; ProtocolError unless the payload is 6 bytes."""
         return cls(*_unpack(cls._FMT, payload, cls.__name__))
 
 
@@ -965,6 +984,7 @@ class HostSession:
         self._hello: Hello | None = None
 
     def next_seq(self) -> int:
+        """The sequence number of the next request; the counter then rises by one (mod 2**32)."""
         seq = self.seq
         self.seq = (self.seq + 1) & 0xFFFFFFFF
         return seq
@@ -997,6 +1017,7 @@ class HostSession:
         self.session = reply.session
 
     def close(self) -> None:
+        """Forget the session and its key (no I/O: BYE is the caller's)."""
         self.session = NO_SESSION
         self.key = None
 

@@ -40,7 +40,7 @@ from . import protocol as P
 from .framing import Clock, FramedDevice, draw_boot_id
 from .robot import RobotPlant
 
-__all__ = ["PumpParams", "PumpHistory", "PumpDevice", "setpoints_in_range", "step_toward", "PV_PERSIST_S"]
+__all__ = ["PV_PERSIST_S", "PumpDevice", "PumpHistory", "PumpParams", "setpoints_in_range", "step_toward"]
 
 log = logging.getLogger(__name__)
 
@@ -112,7 +112,7 @@ class PumpParams:
         if self.sensor_gain is not None and not all(g > 0 for g in self.sensor_gain):
             raise ValueError(f"PumpParams.sensor_gain must be > 0, got {self.sensor_gain}")
         positive = ("watchdog_s", "trip_factor", "max_piston_rate_mm3_s", "slew_kpa_s", "pv_tolerance_kpa")
-        for name in positive + ("sensor_noise_kpa",):
+        for name in (*positive, "sensor_noise_kpa"):
             value = getattr(self, name)
             if not math.isfinite(value) or value < 0 or (name in positive and value == 0):
                 raise ValueError(
@@ -227,10 +227,12 @@ class PumpDevice(FramedDevice):
     # ---- public state
     @property
     def armed(self) -> bool:
+        """Whether actuation is enabled: ARM accepted and no vent since (VENT, session end, fault, reboot)."""
         return self._armed
 
     @property
     def fault(self) -> P.FaultCode:
+        """The latched fault (``FaultCode.NONE`` while none)."""
         return self._fault
 
     def snapshot(self) -> P.State:

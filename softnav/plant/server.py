@@ -30,7 +30,7 @@ from . import protocol as P
 from .framing import Device
 from .link import DEFAULT_BAUDRATE, Link, PtyPair, open_link
 
-__all__ = ["DeviceServer", "ServerStats", "frozen_heap", "serve_pty", "serve_port"]
+__all__ = ["DeviceServer", "ServerStats", "frozen_heap", "serve_port", "serve_pty"]
 
 log = logging.getLogger(__name__)
 
@@ -104,6 +104,7 @@ class DeviceServer:
 
     # ---- lifecycle
     def start(self) -> "DeviceServer":
+        """Start the serving loop and the watchdog thread; returns self (RuntimeError if started twice)."""
         if self._thread is not None:
             raise RuntimeError("server already started")
         self.link.timeout = self.tick_s / 2
@@ -125,6 +126,7 @@ class DeviceServer:
 
     @property
     def running(self) -> bool:
+        """Whether the serving loop's thread is alive."""
         return self._thread is not None and self._thread.is_alive()
 
     def __enter__(self) -> "DeviceServer":
@@ -144,7 +146,7 @@ class DeviceServer:
             self.error = exc
             log.exception("device server loop stopped: link error")
             self._fail_all(f"link error: {exc}")
-        except Exception as exc:  # noqa: BLE001  # a bug of the loop itself: vent, then stop
+        except Exception as exc:  # a bug of the loop itself: vent, then stop
             self.error = exc
             log.exception("device server loop stopped")
             self._fail_all(f"{type(exc).__name__} in the device loop: {exc}")
@@ -155,7 +157,7 @@ class DeviceServer:
             for device in self.devices.values():
                 try:
                     device.check_watchdog()
-                except Exception as exc:  # noqa: BLE001  # the watchdog must never die: vent instead
+                except Exception as exc:  # the watchdog must never die: vent instead
                     log.exception("watchdog check failed")
                     self._fail(device, f"{type(exc).__name__} in the watchdog: {exc}")
             self.stats.watchdog_checks += 1
@@ -164,7 +166,7 @@ class DeviceServer:
         self.stats.device_errors += 1
         try:
             device.fail(detail)
-        except Exception:  # noqa: BLE001  # nothing more a simulator can do; firmware: hardware watchdog reset
+        except Exception:  # nothing more a simulator can do; firmware: hardware watchdog reset
             log.exception("device 0x%02X could not reach its safe state", device.address)
 
     def _fail_all(self, detail: str) -> None:
@@ -189,7 +191,7 @@ class DeviceServer:
         for device in self.devices.values():
             try:
                 device.tick(dt)
-            except Exception as exc:  # noqa: BLE001  # e.g. the plant model raised: vent and latch, keep serving
+            except Exception as exc:  # e.g. the plant model raised: vent and latch, keep serving
                 if self.stats.device_errors < 10:  # a tick failing every 2 ms: the first few in full
                     log.exception("device 0x%02X tick failed", device.address)
                 self._fail(device, f"{type(exc).__name__} in tick: {exc}")
@@ -207,7 +209,7 @@ class DeviceServer:
                 continue
             try:
                 reply = device.handle(frame)
-            except Exception as exc:  # noqa: BLE001  # handle() catches its own; this is a last resort
+            except Exception as exc:  # handle() catches its own; this is a last resort
                 log.exception("device 0x%02X failed on a frame", device.address)
                 self._fail(device, f"{type(exc).__name__} handling a frame: {exc}")
                 continue
@@ -233,9 +235,11 @@ def serve_port(
     path: str, devices: Device | Iterable[Device], baudrate: int = DEFAULT_BAUDRATE, tick_s: float = 0.002
 ) -> Iterator[DeviceServer]:
     """Serve ``devices`` on a serial port or pyserial URL (e.g. one end of a null-modem pair)."""
-    with open_link(path, baudrate=baudrate, timeout=tick_s / 2) as link:
-        with DeviceServer(devices, link, tick_s=tick_s) as server:
-            yield server
+    with (
+        open_link(path, baudrate=baudrate, timeout=tick_s / 2) as link,
+        DeviceServer(devices, link, tick_s=tick_s) as server,
+    ):
+        yield server
 
 
 @contextlib.contextmanager

@@ -52,7 +52,6 @@ def box_orbits(L: int, N: int, rotations: bool) -> list[tuple[int, ...]]:
 def train_box(rom, lo, tol: float, seed: int = 0):
     """(cell ids, weights) of box ``lo`` of a :class:`softnav.rom.local.LocalRom` built
     with every element (module doc)."""
-
     rng = np.random.default_rng([seed, *lo])
     rm, u0, B = rom.cell_model(lo)
     N, n = rom.n_chambers, B.shape[1]
@@ -108,7 +107,6 @@ def _box_task(args):  # pragma: no cover - runs in a worker process
 def train_boxes(cfg, model, lattice, tol: float, progress=None, workers: int = 1) -> dict:
     """rom.h5's box_* arrays: the ECSW sample of every box orbit representative (on
     ``workers`` spawned processes, one BLAS thread each; the same samples whatever the count)."""
-
     progress = progress or (lambda label: None)
     N = model.mesh.n_chambers
     reps = box_orbits(len(lattice.levels_kpa), N, lattice.maps is not None)

@@ -63,11 +63,13 @@ class SnapshotSet:
         self.N = N
 
     def field(self, i: int) -> np.ndarray:
+        """(n, 3) mm: displacement field of row i of ``self.P``, its source snapshot rotated by k chambers."""
         m, k = self.src[i]
         u = np.asarray(self.U0[m], float)
         return u if k == 0 else self._rot(u, self.maps[k], int(k), self.N)
 
     def nearest(self, p: np.ndarray) -> int:
+        """Row of ``self.P`` nearest (Euclidean, kPa) to the pressures p (N,)."""
         return int(np.argmin(np.linalg.norm(self.P - p, axis=1)))
 
 
@@ -278,4 +280,5 @@ def _rom_errors(rom, cfg, states: FemState):
 
 
 def sweep_file_hash(path: Path) -> str:
+    """sha256 (hex) of the sweep file at ``path`` (:func:`softnav.hashing.file_hash`)."""
     return file_hash(path)

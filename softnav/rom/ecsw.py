@@ -19,7 +19,12 @@ import math
 import numpy as np
 
 
-def nnls_sparse(G: np.ndarray, b: np.ndarray, tol: float, max_elements: int | None = None):
+def nnls_sparse(  # noqa: PLR0915  # one active-set loop; its three closures share the Cholesky factor's state
+    G: np.ndarray,
+    b: np.ndarray,
+    tol: float,
+    max_elements: int | None = None,
+):
     """Lawson-Hanson active-set NNLS, stopped at |G w - b| <= tol |b|.
 
     G : (m, E) float; b : (m,) float. Returns (w (E,) float >= 0, relative residual).
@@ -36,7 +41,7 @@ def nnls_sparse(G: np.ndarray, b: np.ndarray, tol: float, max_elements: int | No
     """
     import scipy.linalg as sl
 
-    m, E = G.shape
+    _, E = G.shape
     bb = float(b @ b)
     w = np.zeros(E)
     if bb == 0.0:

@@ -78,7 +78,6 @@ def lattice_orbits(L: int, N: int, rotations: bool) -> list[tuple[int, ...]]:
 def rotate_node(ix, u: np.ndarray, du: np.ndarray, maps, k: int):
     """The lattice node ix rolled by k sectors with its state (ndof,) and sensitivities
     (ndof, N): chamber c's pressure becomes chamber c + k's."""
-
     N = len(ix)
     key = tuple(np.roll(np.asarray(ix), k).tolist())
     if k == 0:
@@ -120,7 +119,6 @@ def _solve_node(model, p, start_u, start_p, pred, snap_u, snap_p):
     """u (ndof,), dU/dp (ndof, N) of the full FEM at p: from a solved neighbour with the
     tangent predictor in one increment (the sweep's continuation), else (or when that
     fails) from (start_u, start_p) in 4 increments; None if that fails too."""
-
     res = None
     if pred is not None:
         model.set_displacement(start_u + (pred @ (p - start_p)).reshape(-1, 3))
@@ -161,7 +159,6 @@ def build_lattice(model, snaps, levels_kpa: np.ndarray, maps, progress=None, cfg
     in the waves before (or the nearest sweep snapshot, if nearer), so the nodes of a wave
     are independent and run on ``workers`` processes (``cfg`` given; one BLAS thread each),
     and the lattice is the same whatever the worker count."""
-
     progress = progress or (lambda label: None)
     N = model.mesh.n_chambers
     todo = lattice_orbits(len(levels_kpa), N, maps is not None)
@@ -225,7 +222,6 @@ def expand_boxes(index, offsets, cells, weights, model, maps) -> dict | None:
     """lower corner -> (cell ids, weights) of every box from the stored orbit
     representatives (rom.h5's box_*), the rotated boxes' samples the rotated cells; None
     when no box has a sample (every cell)."""
-
     if len(index) == 0:
         return None
     cmaps = cell_maps(model.conn, maps) if maps is not None else [np.arange(len(model.conn))]
@@ -318,6 +314,7 @@ class LocalRom:
         return np.asarray(q, float).reshape(-1, 3)
 
     def newton(self, solver) -> "LocalNewton":
+        """The warm-started solver of this model (:class:`LocalNewton`)."""
         return LocalNewton(self, solver)
 
 
@@ -332,6 +329,7 @@ class LocalNewton:
         self.reset()
 
     def reset(self) -> None:
+        """Forget the state: the next solve starts from the corner state of its cell."""
         self.u: np.ndarray | None = None
         self.dU: np.ndarray | None = None
         self.p_kpa = np.zeros(self.rom.n_chambers)
@@ -353,19 +351,20 @@ class LocalNewton:
     def solve(
         self, p_kpa, with_sensitivity: bool = False, predictor: bool = True, increments: int | None = None
     ) -> RomResult:
+        """Solve at p_kpa (N,) kPa in the box holding it, from the current state (retried from
+        the box's nearest corner state if that fails). Converged: ``res.q`` is the full
+        displacement (ndof,) mm, ``res.dq_dp`` (ndof, N) mm/kPa; else ``res.q`` is the last
+        converged displacement (zeros before any)."""
         t0 = time.perf_counter()
         p = np.asarray(p_kpa, float)
         lo, near = self.rom.cell(p)
-        if lo == self._key and self._inner is not None:
-            inner = self._inner
-        else:
-            inner = self._start(lo, near, from_state=True)
+        inner = self._inner if lo == self._key and self._inner is not None else self._start(lo, near, from_state=True)
         res = inner.solve(p, with_sensitivity, predictor, increments)
         if not res.converged and self.u is not None:
             inner = self._start(lo, near, from_state=False)
             res = inner.solve(p, with_sensitivity, predictor, increments)
         if res.converged:
-            rm, u0, B = self.rom.cell_model(lo)
+            _, u0, B = self.rom.cell_model(lo)
             self.u = u0 + B @ res.q
             self.dU = B @ res.dq_dp if res.dq_dp is not None else None
             self.p_kpa, self._key, self._inner = p.copy(), lo, inner

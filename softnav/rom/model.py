@@ -53,6 +53,7 @@ class RomSample:
 
     @property
     def n_elements(self) -> int:
+        """Number of sampled elements: cells, trusses and the faces of every chamber."""
         return int(len(self.hexes) + len(self.trusses) + sum(len(f) for f in self.faces))
 
 

@@ -188,6 +188,7 @@ class SolidFamily(Family):
         self.p = np.zeros(self.E)
 
     def evaluate(self, u, tangent):
+        """Cell forces at u (8E, 3) mm; with ``tangent``, the matrices at the consistent cell pressure."""
         self.r[:] = 0.0
         if tangent:
             self.data[:] = 0.0
@@ -223,6 +224,7 @@ class TrussFamily(Family):
         self.EA = np.ascontiguousarray(np.asarray(model.truss_EA, float)[ids])
 
     def evaluate(self, u, tangent):
+        """Truss forces (tension only) at u (2E, 3) mm; with ``tangent``, their matrices."""
         self.r[:] = 0.0
         if tangent:
             self.data[:] = 0.0
@@ -243,6 +245,7 @@ class FaceFamily(Family):
         self.p_mpa = 0.0
 
     def evaluate(self, u, tangent):
+        """Load per unit pressure at u (4E, 3) mm; with ``tangent``, -p dF/dx at ``self.p_mpa``."""
         self.r[:] = 0.0
         if tangent:
             self.data[:] = 0.0

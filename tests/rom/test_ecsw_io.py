@@ -112,7 +112,7 @@ def test_cli_refuses_a_rom_of_another_config_and_a_sweep_without_snapshots(tmp_p
     cfg = Config.model_validate(ci_config.model_dump())
     sweep = tmp_path / "sweep.h5"
     samples = {
-        name: np.zeros((1,) + tuple(3 if d == "N" else d for d in shape), dtype=dt)
+        name: np.zeros((1, *(3 if d == "N" else d for d in shape)), dtype=dt)
         for name, (dt, shape) in schema.SWEEP_FIELDS.items()
     }
     schema.write_sweep(sweep, schema.SweepData(samples, {"config_sha256": sweep_hash(cfg)}))

@@ -235,7 +235,7 @@ def test_quadratic_faces_are_the_pressure_faces_exactly(local):
     stiffness at states far from the expansion point."""
     from softnav.rom.sampled import FaceFamily, QuadraticFaces
 
-    cfg, _, rom, model = local
+    _, _, rom, model = local
     rm, u0, B = rom.cell_model((1, 2, 0))
     rng = np.random.default_rng(9)
     for k in range(3):
@@ -265,7 +265,7 @@ def test_rom_plant_and_online_jacobian_run_on_the_local_model(hyper):
     plant = RomPlant(rom, cfg.solver, LinearPlant(), tolerance_kpa=0.05)
     path = np.array([[0.0, 0.0, 0.0], [8.0, 2.0, 0.0], [30.0, 6.0, 3.0], [22.0, 34.0, 16.0], [45.0, 20.0, 50.0]])
     for p in path:
-        pos, axis = plant.tip_pose(p)
+        pos, _ = plant.tip_pose(p)
         ref = rom.newton(cfg.solver).solve(p).pose
         assert np.linalg.norm(pos - ref.position_mm) < 2e-3
     assert plant.displacement().shape == model.u.shape

@@ -80,7 +80,7 @@ def test_hyper_reduced_tangent_is_the_derivative_of_its_residual(fem):
     sample = RomSample(*h, *t, [f[0] for f in faces], [f[1] for f in faces])
     rom = ReducedModel(model, Phi, sample)
     q = Phi.T @ states[-1].ravel()
-    R, K, _ = rom.residual(q, P_STAR)
+    _, K, _ = rom.residual(q, P_STAR)
     d = rng.normal(size=len(q))
     eps = 1e-5
     Rp, _, _ = rom.residual(q + eps * d, P_STAR, tangent=False)
