@@ -702,6 +702,29 @@ class Track(_Model):
     max_axis_rate_deg_s: Positive = 600.0
     jump_margin_mm: NonNeg = 5.0
     jump_margin_deg: NonNeg = 3.0
+    # the tracker checked against the model (softnav.control.monitor, docs/track.md "The
+    # tracker against the model"): tracker_noise_mm is the tracker's measured per-reading
+    # position noise (RMS of the 3-D error; stated well above the real noise, the frozen-value
+    # test fires at rest; 0: no frozen-value test); model_error_mm the RMS
+    # of the model's tip-position prediction (softnav calibrate writes its held-out value
+    # to calibrated.yaml; the default is a bound for an uncalibrated model);
+    # model_motion_error the relative error of the model's predicted motion. A reading's
+    # innovation (reading - model at the measured pressures) beyond innovation_gate x its
+    # RMS, a change of the innovation over innovation_window_s beyond innovation_gate x the
+    # noise plus model_motion_error x the predicted motion, frozen_readings readings whose
+    # spread is below the stated noise, or a tracker clock that runs apart from the host's
+    # by more than clock_tolerance_s stop the run (exit 3)
+    tracker_noise_mm: NonNeg = 0.5
+    model_error_mm: Positive = 5.0
+    model_motion_error: Annotated[float, Strict(), Field(ge=0, lt=1, allow_inf_nan=False)] = 0.25
+    innovation_gate: Annotated[float, Strict(), Field(ge=3, allow_inf_nan=False)] = 4.0
+    innovation_window_s: Positive = 0.5
+    frozen_readings: Annotated[int, Strict(), Field(ge=3)] = 10
+    clock_tolerance_s: Positive = 0.25
+    # tracking-error supervisor: the measured pointing error above max_error_mm (or no
+    # pointing) for max_error_s stops the run (status tracking_error, exit 3)
+    max_error_mm: Positive = 25.0
+    max_error_s: Positive = 1.0
 
 
 class Probe(_Model):
@@ -989,6 +1012,16 @@ class Config(_Model):
             problems.append(
                 f"track.timeout_s = {tr.timeout_s}: timeout_s * (1 + retries) = {budget:.3g} s must stay below "
                 f"plant.watchdog_s = {pl.watchdog_s} (a retried setpoint must arrive before the watchdog vents)"
+            )
+        if tr.clock_tolerance_s <= budget:
+            problems.append(
+                f"track.clock_tolerance_s = {tr.clock_tolerance_s}: must exceed timeout_s * (1 + retries) = "
+                f"{budget:.3g} s (a retried GET_POSE is answered with the first attempt's timestamp)"
+            )
+        if tr.innovation_window_s * tr.rate_hz < 5:
+            problems.append(
+                f"track.innovation_window_s = {tr.innovation_window_s}: fewer than 5 readings per window "
+                f"at track.rate_hz = {tr.rate_hz}"
             )
         if c.online_budget_s is not None and c.online_budget_s >= 1.0 / tr.rate_hz:
             problems.append(

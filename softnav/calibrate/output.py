@@ -100,7 +100,9 @@ def calibrated_overlay(cfg: Config, res: Calibration) -> dict:
     """What the calibration fitted, as a config overlay (a nested mapping of only the values
     that differ from ``cfg``): robot.material, robot.wrapping.fibre_modulus_mpa,
     robot.chamber_gains (and sweep.symmetry_copies: false if they differ), the calibrate
-    registration and the play band calibrate.hysteresis_kpa. Every other value is the
+    registration, the play band calibrate.hysteresis_kpa and the prediction RMS
+    track.model_error_mm (held out, else over the fit: the host's tracker checks,
+    softnav.control.monitor). Every other value is the
     config's: the stages after calibrate read the config overlaid with this, never a copy.
     A fitted value that gives no valid config raises ConfigError."""
     new = res.layout.apply(cfg, res.P_final)
@@ -108,6 +110,9 @@ def calibrated_overlay(cfg: Config, res: Calibration) -> dict:
         new = new.model_copy(
             update={"calibrate": new.calibrate.model_copy(update={"hysteresis_kpa": float(res.band[0].band_kpa)})}
         )
+    rms = res.rms.get("held_out_after") or res.rms.get("fit_after")
+    if rms:  # the calibrated model's uncertainty, for the tracker's innovation test
+        new = new.model_copy(update={"track": new.track.model_copy(update={"model_error_mm": float(rms)})})
     overlay = config_overlay(cfg, new)
     overlay_config(cfg, overlay, "the fitted parameters")  # what is written must load
     return overlay

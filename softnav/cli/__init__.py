@@ -229,7 +229,8 @@ def track(
     """Closed-loop figure-eight tracking against the simulated robot over the pump protocol.
 
     Exit codes: 0 completed; 1 stopped by the device or the link (fault, reset, dead link);
-    2 bad input or a busy device; 3 stopped on a bad tracker reading (stale, jump, NaN);
+    2 bad input or a busy device; 3 stopped on a bad tracker reading (stale, jump, NaN,
+    frozen, clock jump, away from the model) or a lasting tracking error;
     130 Ctrl-C. Every stop vents the pump and keeps the log (``*.aborted.h5``)."""
     from softnav.stages import TRACK
     from softnav.stages.track import TrackAborted
@@ -464,7 +465,7 @@ def teleop(
         summary = TELEOP.run(cfg, inputs, _out(output, TELEOP), ctx, source=source, window=window)
     except TeleopAborted as exc:
         typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(1) from None
+        raise typer.Exit(exc.exit_code) from None
     typer.echo(summary.line())
     if summary.status == "interrupted":
         raise typer.Exit(130)

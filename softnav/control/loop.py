@@ -11,12 +11,16 @@ One step ``k`` of the loop (row ``k`` of the log):
    a real check, never an ``assert``) and is sent; the setpoint also feeds the pump's
    watchdog, so a frozen loop trips it.
 
-Before step 2 uses a reading, the host checks it (:class:`PoseChecks`): a non-finite
-pose or timestamp stops the loop with status ``bad_pose``; no new tracker timestamp for
-``track.stale_periods`` periods, ``stale_pose`` (a repeated reading before that holds the
-command, step status ``pose_repeated``); a tip faster than the robot can move between
-two readings, ``pose_jump``. The stop is the safe state of every other abort: vented,
-the log written. A path that starts away from where the robot points is reached first
+Before step 2 uses a reading, the host checks it (:class:`softnav.control.monitor.TrackerMonitor`):
+a non-finite pose or timestamp stops the loop with status ``bad_pose``; no new tracker
+timestamp for ``track.stale_periods`` periods, ``stale_pose`` (a repeated reading before
+that holds the command, step status ``pose_repeated``); a tip faster than the robot can
+move between two readings, ``pose_jump``; a tracker clock running apart from the host's,
+``clock_jump``; readings frozen below the tracker's noise, ``tracker_frozen``; a reading
+too far from the model's pose at the measured pressures, ``innovation``, or drifting away
+from it, ``innovation_drift``; after step 3, a pointing error that stays above
+``track.max_error_mm``, ``tracking_error``. The stop is the safe state of every other
+abort: vented, the log written. A path that starts away from where the robot points is reached first
 by a lead-in (:meth:`ClosedLoop.plan`), its steps logged with status ``approach``.
 
 The loop never opens a port: it is handed clients (softnav.plant.clients) that speak the
@@ -37,6 +41,7 @@ import numpy as np
 
 from softnav.config import Config
 from softnav.control.controller import Controller
+from softnav.control.monitor import POSE_FAULTS, PoseChecks, PoseFault, TrackerMonitor
 from softnav.control.pose_filter import PoseFilter
 from softnav.control.registration import Registration
 from softnav.control.safety import safe_command
@@ -62,90 +67,6 @@ __all__ = [
 APPROACH = "approach"
 #: step status of a repeated tracker reading (the command holds)
 POSE_REPEATED = "pose_repeated"
-#: run statuses of the host-side pose checks (a safe stop, like a device fault)
-POSE_FAULTS = ("bad_pose", "stale_pose", "pose_jump")
-
-
-class PoseFault(Exception):
-    """A tracker reading the host refuses to act on; ``status`` is one of :data:`POSE_FAULTS`."""
-
-    def __init__(self, status: str, message: str) -> None:
-        super().__init__(message)
-        self.status = status
-
-
-@dataclass
-class PoseChecks:
-    """Host-side plausibility of the tracker readings (``cfg.track``).
-
-    A reading is *fresh* when its timestamp is later than the last fresh one's. Checks:
-
-    * non-finite position, axis or timestamp, or an axis that is not a unit vector within
-      10 % -> ``bad_pose``;
-    * no fresh reading for ``stale_periods`` periods (host clock) -> ``stale_pose``;
-    * between two fresh readings ``dt`` apart (tracker clock) the tip moved more than
-      ``max_tip_speed_mm_s * dt + jump_margin_mm`` or the axis turned more than
-      ``max_axis_rate_deg_s * dt + jump_margin_deg`` -> ``pose_jump``. The speeds bound
-      what the pistons can do to the robot, the margins the sensor noise (docs/track.md).
-    """
-
-    period_s: float
-    stale_periods: int
-    max_tip_speed_mm_s: float
-    max_axis_rate_deg_s: float
-    jump_margin_mm: float
-    jump_margin_deg: float
-    _last: tuple | None = None  # (timestamp, position, axis) of the last fresh reading
-    _last_fresh_host: float = float("nan")
-
-    @classmethod
-    def from_config(cls, cfg: Config) -> "PoseChecks":
-        """The checks of the ``track`` section (period, staleness, speed and rate limits)."""
-        tr = cfg.track
-        return cls(
-            1.0 / tr.rate_hz,
-            tr.stale_periods,
-            tr.max_tip_speed_mm_s,
-            tr.max_axis_rate_deg_s,
-            tr.jump_margin_mm,
-            tr.jump_margin_deg,
-        )
-
-    def check(self, pose, now: float) -> bool:
-        """True for a fresh reading, False for a repeated one still within the stale limit;
-        raises :class:`PoseFault` otherwise. ``now`` is the host clock."""
-        p = np.asarray(pose.position_mm, dtype=float)
-        n = np.asarray(pose.axis, dtype=float)
-        ts = float(pose.t_s)
-        if not (np.all(np.isfinite(p)) and np.all(np.isfinite(n)) and math.isfinite(ts)):
-            raise PoseFault("bad_pose", f"non-finite tracker reading: position {p.tolist()}, axis {n.tolist()}, t {ts}")
-        norm = float(np.linalg.norm(n))
-        if abs(norm - 1.0) > 0.1:
-            raise PoseFault("bad_pose", f"tracker axis {n.tolist()} is not a unit vector (|n| = {norm:.3g})")
-        if self._last is not None and ts <= self._last[0]:
-            silent = now - self._last_fresh_host
-            if silent >= self.stale_periods * self.period_s - 1e-9:
-                raise PoseFault(
-                    "stale_pose",
-                    f"no new tracker reading for {silent * 1e3:.0f} ms ({silent / self.period_s:.1f} periods; "
-                    f"limit {self.stale_periods})",
-                )
-            return False
-        if self._last is not None:
-            dt = ts - self._last[0]
-            moved = float(np.linalg.norm(p - self._last[1]))
-            turned = math.degrees(math.acos(float(np.clip(np.dot(n / norm, self._last[2]), -1.0, 1.0))))
-            lim_mm = self.max_tip_speed_mm_s * dt + self.jump_margin_mm
-            lim_deg = self.max_axis_rate_deg_s * dt + self.jump_margin_deg
-            if moved > lim_mm or turned > lim_deg:
-                raise PoseFault(
-                    "pose_jump",
-                    f"tracker pose jumped {moved:.1f} mm / {turned:.1f} deg in {dt * 1e3:.0f} ms "
-                    f"(limits {lim_mm:.1f} mm / {lim_deg:.1f} deg)",
-                )
-        self._last = (ts, p, n / norm)
-        self._last_fresh_host = now
-        return True
 
 
 @dataclass
@@ -270,7 +191,7 @@ class ClosedLoop:
         self._last_sent = self.t0
         self.overruns = 0
         self.n_approach = 0
-        self.checks = PoseChecks.from_config(cfg)
+        self.monitor = TrackerMonitor.from_config(cfg, TrackerMonitor.table_model(controller.table))
         self.registration = Registration.from_config(cfg)
         self.filter: PoseFilter | None = None
         if cfg.track.pose_filter == "complementary" and cfg.track.pose_filter_gain < 1.0:
@@ -298,8 +219,7 @@ class ClosedLoop:
         first point at the path's own median spacing (each chord point carried onto S along
         the ray from the tip), then ``track.approach_settle_steps`` steps on the first point.
         """
-        pose = self._read_pose()
-        state = self.pump.state()
+        pose, state = self.read()
         self._first = (pose, state)
         start = self._pointing(*((pose.position_mm, pose.axis) if self.feedback is None else self.feedback(self.u)))
         tr = self.cfg.track
@@ -347,13 +267,17 @@ class ClosedLoop:
                 self._last_sent = self.clock()
             self.sleep(min(deadline - now, self.heartbeat_s))
 
-    def _read_pose(self):
-        """A tracker reading that passed :class:`PoseChecks`, with its freshness flag set,
-        carried into the robot base frame by the host's registration
-        (:class:`softnav.control.registration.Registration`, identity unless calibrated)."""
-        pose = self.tracker.pose()
-        self._fresh = self.checks.check(pose, self.clock())
-        return self.registration.reading(pose)
+    def read(self):
+        """(pose, pump state): a tracker reading carried into the frame of the model by the
+        host's registration (:class:`softnav.control.registration.Registration`, identity
+        unless calibrated), and the pump state read with it; the pair passed the
+        :class:`~softnav.control.monitor.TrackerMonitor` (freshness flag ``_fresh`` set)."""
+        raw = self.tracker.pose()
+        now = self.clock()
+        state = self.pump.state()
+        pose = self.registration.reading(raw)
+        self._fresh = self.monitor.check(pose, state.measured_kpa, now)
+        return pose, state
 
     def step(self, k: int) -> None:
         """Control step ``k``: read the pose, run the controller towards the next target, send and log."""
@@ -362,11 +286,8 @@ class ClosedLoop:
             (pose, state), self._first = self._first, None
             self._fresh = True
         else:
-            pose = self._read_pose()
-            state = None
+            pose, state = self.read()
         true_pointing = self._true_pointing()
-        if state is None:
-            state = self.pump.state()
         pointing = self._pointing(pose.position_mm, pose.axis)
         target, target_next = self.targets[k], self.targets[k + 1]
         t_c = time.perf_counter()
@@ -400,6 +321,8 @@ class ClosedLoop:
             jacobian_cond=res.cond,
             step_seconds=step_s,
         )
+        if k >= self.n_approach:
+            self.monitor.error(t, float(np.linalg.norm(pointing - target)))
 
     def send(self, u) -> np.ndarray:
         """The host-side safety check (clip to [0, u_max], the previous command for a

@@ -26,7 +26,9 @@ The command (host safety check :func:`softnav.control.safety.safe_command`: neve
 ``probe.settle_tolerance_mm`` and the mean measured pressures by less than
 ``probe.settle_tolerance_kpa``; the recorded values are the means over the last window.
 At ``probe.hold_max_s`` the point is recorded as not settled. Every reading passes the
-host's pose checks (:class:`softnav.control.loop.PoseChecks`).
+host's tracker checks (:class:`softnav.control.monitor.TrackerMonitor`) that need no model:
+a NaN, stale or jumping reading, a clock jump, frozen values stop the run (status
+``aborted``, the log written).
 """
 
 from __future__ import annotations
@@ -40,7 +42,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from softnav.config import Config, Probe
-from softnav.control.loop import PoseChecks
+from softnav.control.monitor import TrackerMonitor
 from softnav.control.safety import safe_command
 from softnav.io import schema
 
@@ -172,15 +174,9 @@ class ProbeRun:
         self.log = ProbeLog(self.n)
         self.period = 1.0 / self.p.sample_hz
         self.heartbeat_s = cfg.plant.watchdog_s / 4.0
-        tr = cfg.track
-        self.checks = PoseChecks(
-            self.period,
-            tr.stale_periods,
-            tr.max_tip_speed_mm_s,
-            tr.max_axis_rate_deg_s,
-            tr.jump_margin_mm,
-            tr.jump_margin_deg,
-        )
+        # the tracker checks of track and teleop without the model (the probe runs before
+        # there is a calibrated one): plausibility, clock, frozen values
+        self.monitor = TrackerMonitor.from_config(cfg, None, self.period)
         self.t0 = self._last_sent = clock()
 
     def start(self) -> None:
@@ -233,8 +229,8 @@ class ProbeRun:
 
     def _read(self, w: _Window, row: int, command, now: float) -> None:
         pose = self.tracker.pose()
-        fresh = self.checks.check(pose, now)
         state = self.pump.state()
+        fresh = self.monitor.check(pose, state.measured_kpa, now)
         if not fresh:  # a repeated reading carries no new information
             return
         t = now - self.t0

@@ -19,7 +19,12 @@ One step ``k`` (row ``k`` of the log), at ``cfg.track.rate_hz``:
 
 Dead-man: no input for ``teleop.deadman_s`` (or a released dead-man button) holds the
 current pressures (status ``deadman``, no controller step); a lost input or window raises
-:class:`InputLost`, which ends the run, and the pump is vented (the caller's ``finally``).
+:class:`InputLost`, which ends the run (status ``input_lost``, exit code 1), and the pump is
+vented (the caller's ``finally``). Every reading passes the track loop's tracker checks
+(:class:`softnav.control.monitor.TrackerMonitor`: a NaN, stale, jumping, frozen or drifting
+reading, a clock jump, a reading away from the model, a pointing error that stays large
+while the operator drives): the run stops with that status, vented, its log written, exit
+code 3.
 The log is the track log (``target_mm`` = the point commanded at the previous step, the one
 the robot should point at now) plus the input and the camera axes per step.
 """
@@ -35,7 +40,7 @@ from pathlib import Path
 import numpy as np
 
 from softnav._optional import require
-from softnav.control.loop import ClosedLoop, TrackLog
+from softnav.control.loop import POSE_REPEATED, ClosedLoop, TrackLog
 from softnav.errors import InputError
 from softnav.geometry.frames import tip_frame
 
@@ -184,9 +189,8 @@ class TeleopLoop:
         t = loop._schedule(k)
         if t >= getattr(self.source, "duration_s", math.inf):
             return False
-        pose = loop.registration.reading(self.tracker.pose())  # the host's registration, as in track
+        pose, state = loop.read()  # the host's registration and tracker checks, as in track
         true_pointing = loop._true_pointing()
-        state = self.pump.state()
         pointing = loop._pointing(pose.position_mm, pose.axis)
         inp = self.source.poll(t)
         if self.window is not None:
@@ -200,19 +204,21 @@ class TeleopLoop:
         target = self._commanded if self._commanded is not None else pointing
         dead = (t - self._last_input) > self.deadman_s or not inp.enabled
         t_c = time.perf_counter()
-        if dead or not np.all(np.isfinite(rot)) or not np.all(np.isfinite(pointing)):
+        repeated = not loop._fresh  # acting on a repeated reading again would double the last step
+        if dead or repeated or not np.all(np.isfinite(rot)) or not np.all(np.isfinite(pointing)):
             if dead and not self._holding:
                 self.log.event(t, "deadman", "no input" if inp.enabled else "dead-man button released")
             self._holding = dead
             command, status, qp, nn, fov, cond = (
                 loop.u.copy(),
-                DEADMAN if dead else "no_pointing",
+                DEADMAN if dead else POSE_REPEATED if repeated else "no_pointing",
                 "",
                 0,
                 math.nan,
                 math.nan,
             )
-            self._commanded = pointing
+            if not repeated:
+                self._commanded = pointing
         else:
             if self._holding:
                 self.log.event(t, "resume", "input again")
@@ -247,6 +253,8 @@ class TeleopLoop:
         self.record.input.append((inp.dx, inp.dy) if inp.present else (math.nan, math.nan))
         self.record.camera_x.append(rot[:, 0])
         self.record.camera_y.append(rot[:, 1])
+        if not dead:  # the supervisor watches the operator's commands, not a held robot
+            loop.monitor.error(t, float(np.linalg.norm(pointing - target)))
         return True
 
     def vent(self) -> None:
@@ -255,9 +263,10 @@ class TeleopLoop:
 
 
 def run_teleop(tl: TeleopLoop, n_steps: int, progress: bool) -> tuple[str, str]:
-    """Run up to ``n_steps`` steps (or to the end of a script); return (status, message). Device errors end the run
-    (as in :func:`softnav.control.loop.run_steps`), a lost input ends it with ``input_lost``."""
-    from softnav.control.loop import _progress
+    """Run up to ``n_steps`` steps (or to the end of a script); return (status, message). Device errors and
+    refused tracker readings end the run (as in :func:`softnav.control.loop.run_steps`), a lost
+    input ends it with ``input_lost``."""
+    from softnav.control.loop import PoseFault, _progress
     from softnav.plant.clients import DeviceRefusedError, DeviceResetError, LinkError
 
     bar = _progress(progress, n_steps)
@@ -273,14 +282,14 @@ def run_teleop(tl: TeleopLoop, n_steps: int, progress: bool) -> tuple[str, str]:
     except KeyboardInterrupt:
         return "interrupted", f"interrupted after {len(tl.log.rows['time_s'])} steps"
     except InputLost as exc:
-        tl.log.event(time.monotonic() - tl.loop.t0, "input_lost", str(exc))
+        tl.log.event(tl.loop.clock() - tl.loop.t0, "input_lost", str(exc))
         return "input_lost", str(exc)
-    except DeviceRefusedError as exc:
-        return "fault", str(exc)
-    except DeviceResetError as exc:
-        return "device_reset", str(exc)
-    except LinkError as exc:
-        return "link_error", str(exc)
+    except PoseFault as exc:
+        tl.log.event(tl.loop.clock() - tl.loop.t0, exc.status, str(exc))
+        return exc.status, str(exc)
+    except (DeviceRefusedError, DeviceResetError, LinkError) as exc:
+        status = "fault" if isinstance(exc, DeviceRefusedError) else "device_reset"
+        return ("link_error" if isinstance(exc, LinkError) else status), str(exc)
     finally:
         bar.close()
 

@@ -46,13 +46,20 @@ class TeleopSummary(Summary):
 
 
 class TeleopAborted(SoftnavError):
-    """The run stopped on a device fault, reset or dead link; the pump is vented, the log written."""
+    """The run stopped on a device fault, reset or dead link, a lost input (exit code 1) or a
+    refused tracker reading (:data:`softnav.control.monitor.POSE_FAULTS`, exit code 3); the
+    pump is vented, the log written."""
 
     exit_code = 1
 
     def __init__(self, message: str, summary: TeleopSummary) -> None:
+        from softnav.control.monitor import POSE_FAULTS
+        from softnav.stages.track import EXIT_POSE
+
         super().__init__(message)
         self.summary = summary
+        if summary.status in POSE_FAULTS:
+            self.exit_code = EXIT_POSE
 
 
 def display_available() -> bool:
@@ -147,7 +154,7 @@ class TeleopStage(Stage):
             src.close()
             if live is not None and live is not src:
                 live.close()
-        if summary.status not in ("completed", "interrupted", "input_lost"):
+        if summary.status not in ("completed", "interrupted"):
             raise TeleopAborted(f"teleop stopped ({summary.status}): {summary.message}", summary)
         return summary
 
@@ -187,6 +194,7 @@ def _run_on_link(cfg, controller, cavity, url, robot, src, live, n_steps, ctx, o
             "rate_hz": tr.rate_hz,
             "u_max_kpa": cfg.robot.u_max_kpa,
             "n_chambers": cfg.robot.geometry.n_chambers,
+            **{f"monitor_{k}": v for k, v in tl.loop.monitor.margins().items()},
         },
     )
     output.parent.mkdir(parents=True, exist_ok=True)

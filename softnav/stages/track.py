@@ -9,8 +9,11 @@ a pseudo-terminal in a background thread.
 
 The run ends after the trajectory (or ``cfg.track.max_steps``), on Ctrl-C (status
 "interrupted"), on a device refusal or fault ("fault"), a device reboot ("device_reset")
-or a dead link ("link_error"), or on a tracker reading the host refuses ("bad_pose",
-"stale_pose", "pose_jump": :class:`softnav.control.loop.PoseChecks`). In every case the
+or a dead link ("link_error"), or on a tracker reading the host refuses (``bad_pose``, ``stale_pose``,
+``pose_jump``, ``clock_jump``, ``tracker_frozen``, ``innovation``, ``innovation_drift``) or
+a pointing error that stays above ``track.max_error_mm`` (``tracking_error``):
+:class:`softnav.control.monitor.TrackerMonitor`, exit code 3; its largest test
+statistics over the run are the ``monitor_*`` attributes of track.h5. In every case the
 pump is vented and the log so far is written; all but "interrupted" raise
 :class:`TrackAborted` after writing it beside the output (``track.aborted.h5``), never
 over a result. See docs/track.md.
@@ -436,6 +439,7 @@ def _run_on_link(
         attrs={
             **attrs,
             **(extra() if extra is not None else {}),
+            **{f"monitor_{k}": v for k, v in loop.monitor.margins().items()},
             "status": status,
             "message": message,
             "rate_hz": tr.rate_hz,

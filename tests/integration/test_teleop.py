@@ -231,14 +231,19 @@ def test_closing_the_window_ends_the_run_and_vents(sdl_dummy, files, ci_config, 
 
     monkeypatch.setattr(teleop_mod.LiveWindow, "update", closing_update)
     out = tmp_path / "closed.h5"
-    info = TELEOP.run(
-        _cfg(ci_config),
-        {"lookup": files / "lookup.h5", "truth": files / "truth.h5"},
-        out,
-        RunContext(),
-        source=str(files / "right_up.csv"),
-        window=True,
-    )
+    from softnav.stages.teleop import TeleopAborted
+
+    with pytest.raises(TeleopAborted) as exc:  # a lost input exits non-zero (1), its log written
+        TELEOP.run(
+            _cfg(ci_config),
+            {"lookup": files / "lookup.h5", "truth": files / "truth.h5"},
+            out,
+            RunContext(),
+            source=str(files / "right_up.csv"),
+            window=True,
+        )
+    info = exc.value.summary
+    assert exc.value.exit_code == 1
     assert info.status == "input_lost" and "window closed" in info.message
     data = schema.read_teleop(out)
     assert data.n_steps < 40 and data.track.steps["time_s"].max() < 0.6  # stopped at the close

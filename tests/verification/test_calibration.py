@@ -144,7 +144,9 @@ def test_calibration_recovers_known_deviations(ci_config, synthetic_probe, tmp_p
     # calibrated.yaml: the fitted values only, over the config (extends:), which loads as a
     # valid config with the same plant and the fitted values in
     written = yaml.safe_load((out / "calibrated.yaml").read_text())
-    assert set(written) <= {"extends", "overlay_of", "robot", "sweep", "calibrate"}
+    assert set(written) <= {"extends", "overlay_of", "robot", "sweep", "calibrate", "track"}
+    # the held-out prediction RMS: the tracker checks' model uncertainty (softnav.control.monitor)
+    assert written["track"] == {"model_error_mm": pytest.approx(rms["held_out_after"])}
     assert "controller" not in written and "plant" not in written and "geometry" not in written["robot"]
     cal = load_config(out / "calibrated.yaml")
     assert section_hashes(cal, ["plant"]) == section_hashes(ci_config, ["plant"])
