@@ -140,11 +140,33 @@ def test_clean_fake_clock_run_has_no_false_alarm_and_keeps_a_margin(files, ci_co
     assert all(0.0 <= v < 0.5 for v in margins.values()), margins
 
 
-@pytest.mark.parametrize("name", list(FAULTS))
+def _stale(onset_s):
+    """From ``onset_s`` on, the last reading before it, timestamp and all (a stalled tracker)."""
+    held: list = []
+
+    def fault(pose, t):
+        if t < onset_s:
+            held[:] = [pose]
+            return None
+        return held[0]
+
+    return fault
+
+
+def _jump(onset_s):
+    """From ``onset_s`` on, the position 20 mm off."""
+    return T.clock_jump(onset_s, 0.0, (20.0, 0.0, 0.0))
+
+
+TELEOP_FAULTS = {**FAULTS, "stale": (_stale, ("stale_pose",)), "jump_20mm": (_jump, ("pose_jump", "innovation"))}
+
+
+@pytest.mark.parametrize("name", list(TELEOP_FAULTS))
 def test_teleop_stops_on_a_rewritten_tracker_within_1_s(files, ci_config, tamper, captured_teleop, name):
-    """Tele-operation against the same faults (real time, a pty): exit 3 within 1 s, teleop.h5
-    written with the event. (On main teleop had no pose checks at all.)"""
-    make, statuses = FAULTS[name]
+    """Tele-operation against the same faults, a stale pose and a 20 mm jump (real time, a
+    pty): exit 3 within 1 s, teleop.h5 written with the event. (On main teleop had no pose
+    checks: a stale pose drove chamber 3 to 55 kPa with exit 0, a 20 mm jump was accepted.)"""
+    make, statuses = TELEOP_FAULTS[name]
     made = tamper(make(ONSET_S))
     cfg = _cfg(ci_config, realtime=True)
     out = files / f"teleop_{name}.h5"
