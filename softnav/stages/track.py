@@ -9,8 +9,11 @@ a pseudo-terminal in a background thread.
 
 The run ends after the trajectory (or ``cfg.track.max_steps``), on Ctrl-C (status
 "interrupted"), on a device refusal or fault ("fault"), a device reboot ("device_reset")
-or a dead link ("link_error"), or on a tracker reading the host refuses ("bad_pose",
-"stale_pose", "pose_jump": :class:`softnav.control.loop.PoseChecks`). In every case the
+or a dead link ("link_error"), or on a tracker reading the host refuses (``bad_pose``, ``stale_pose``,
+``pose_jump``, ``clock_jump``, ``tracker_frozen``, ``innovation``, ``innovation_drift``) or
+a pointing error that stays above ``track.max_error_mm`` (``tracking_error``):
+:class:`softnav.control.monitor.TrackerMonitor`, exit code 3; its largest test
+statistics over the run are the ``monitor_*`` attributes of track.h5. In every case the
 pump is vented and the log so far is written; all but "interrupted" raise
 :class:`TrackAborted` after writing it beside the output (``track.aborted.h5``), never
 over a result. See docs/track.md.
@@ -198,7 +201,8 @@ class TrackStage(Stage):
     command_help = """Closed-loop figure-eight tracking against the simulated robot over the pump protocol.
 
     Exit codes: 0 completed; 1 stopped by the device or the link (fault, reset, dead link);
-    2 bad input or a busy device; 3 stopped on a bad tracker reading (stale, jump, NaN);
+    2 bad input or a busy device; 3 stopped on a bad tracker reading (stale, jump, NaN,
+    frozen, clock jump, away from the model) or a lasting tracking error;
     130 Ctrl-C. Every stop vents the pump and keeps the log (``*.aborted.h5``)."""
     config_help = "Config YAML (trajectory, controller, plant, track)."
     input_flags = flags(
@@ -502,6 +506,7 @@ def _run_on_link(
         attrs={
             **attrs,
             **(extra() if extra is not None else {}),
+            **{f"monitor_{k}": v for k, v in loop.monitor.margins().items()},
             "status": status,
             "message": message,
             "rate_hz": tr.rate_hz,

@@ -223,8 +223,10 @@ def test_every_error_of_a_config_in_one_line(tmp_path):
         ),
         name="cross.yaml",
     )
-    line = _refused(tmp_path, ["mesh", cfg, "-o", tmp_path / "mesh"], f"{cfg}: 3 errors: ")
+    line = _refused(tmp_path, ["mesh", cfg, "-o", tmp_path / "mesh"], f"{cfg}: 4 errors: ")
     assert "controller.h_min = 3" in line and "track.timeout_s = 0.2" in line and "cavity.diameter_mm = 150.0" in line
+    # a retried GET_POSE is answered with its first timestamp: the clock check allows for it
+    assert "track.clock_tolerance_s = 0.25: must exceed timeout_s * (1 + retries) = 0.8 s" in line
 
 
 def test_a_config_that_is_not_utf8_or_unreadable_is_one_line(tmp_path):
