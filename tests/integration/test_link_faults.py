@@ -23,6 +23,7 @@ from softnav.plant.clients import (
     PumpClient,
     TrackerClient,
 )
+from softnav.plant.direct import DirectLink, FakeClock
 from softnav.plant.link import open_link
 from softnav.plant.params import pump_params, tracker_params
 from softnav.plant.pump import PumpDevice
@@ -40,15 +41,21 @@ log = logging.getLogger(__name__)
 U_MAX = 100.0
 WATCHDOG_S = 0.2
 TICK_S = 0.002
-# Scheduling allowance on top of "watchdog_s + one tick" for a shared CI machine.
-JITTER_S = 0.005
+# Real-time slack on top of "watchdog_s + one tick" over real ptys and threads. The exact
+# bound is test_watchdog_vents_within_watchdog_plus_one_tick_on_the_fake_clock's; here the
+# threads wait for a core: on 2 shared cores the vent came 0.1-6 ms past the watchdog at
+# load 2-6, but the device loop's ticks stalled up to 21 ms (and 40 ms under the paper
+# pipeline: frozen_heap in softnav/plant/server.py), so 100 ms is well beyond that noise
+# and still catches a watchdog that never fires or waits for a stalled loop.
+JITTER_S = 0.1
 
 
-def _devices(seed: int = 0):
+def _devices(seed: int = 0, clock=time.monotonic):
     plant = LinearPlant()
     defaults = Config.model_construct()  # the config's default plant section
-    pump = PumpDevice(3, U_MAX, plant, replace(pump_params(defaults), watchdog_s=WATCHDOG_S, seed=seed))
-    tracker = TrackerDevice(plant, pump.true_pressure, tracker_params(defaults))
+    params = replace(pump_params(defaults), watchdog_s=WATCHDOG_S, seed=seed)
+    pump = PumpDevice(3, U_MAX, plant, params, clock=clock)
+    tracker = TrackerDevice(plant, pump.true_pressure, tracker_params(defaults), clock=clock)
     return pump, tracker
 
 
@@ -56,6 +63,36 @@ def _last_alarm_after(pump: PumpDevice, t: float):
     alarms = [e for e in pump.events() if e.kind == "alarm" and e.t >= t]
     assert alarms, "no alarm recorded"
     return alarms[0]
+
+
+def test_watchdog_vents_within_watchdog_plus_one_tick_on_the_fake_clock():
+    """The firmware's rule, exactly: the first watchdog check after ``watchdog_s`` of silence
+    vents, so the alarm comes later than ``watchdog_s`` and at most one tick after it. On
+    the fake clock (the same firmware and client, no thread) no scheduler can blur it."""
+    fake = FakeClock(tick_s=TICK_S)
+    pump, tracker = _devices(clock=fake)
+    fake.devices = [pump, tracker]
+    client = PumpClient(DirectLink([pump, tracker]))
+    for phase_s in (0.0, 0.0007, 0.0013):  # the device's ticks this far behind the last heartbeat
+        client.hello()
+        client.arm()
+        client.set_pressure([30.0, 10.0, 20.0])
+        for _ in range(5):
+            fake.sleep(0.05)
+            client.heartbeat()
+        t_last = fake()
+        client.heartbeat()  # the last sign of life
+        fake.sleep(phase_s)  # one short tick: the later ones fall phase_s off the heartbeat's grid
+        fake.sleep(WATCHDOG_S - TICK_S)
+        assert pump.armed  # not early
+        fake.sleep(3 * TICK_S)
+        assert not pump.armed and pump.fault == P.FaultCode.WATCHDOG
+        alarm = _last_alarm_after(pump, t_last)
+        assert "WATCHDOG" in alarm.detail
+        assert WATCHDOG_S < alarm.t - t_last <= WATCHDOG_S + TICK_S + 1e-12
+        assert np.all(pump.true_pressure() == 0)
+        client.hello()
+        client.reset_fault(P.FaultCode.WATCHDOG)
 
 
 def test_watchdog_vents_within_watchdog_plus_one_tick():
@@ -73,7 +110,9 @@ def test_watchdog_vents_within_watchdog_plus_one_tick():
             t_write = time.monotonic()
             client.heartbeat()  # the last sign of life
             t_reply = time.monotonic()
+            deadline = t_reply + WATCHDOG_S + 5.0  # ends at the vent; the deadline only on a failure
             while client.state().armed:  # GET_STATE does not feed the watchdog (nor keeps the session)
+                assert time.monotonic() < deadline, "the watchdog did not vent"
                 time.sleep(0.001)
             seen.append(time.monotonic() - t_reply)
             alarm = _last_alarm_after(pump, t_write)

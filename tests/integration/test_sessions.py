@@ -40,7 +40,7 @@ log = logging.getLogger(__name__)
 U_MAX = 55.0
 WATCHDOG_S = 0.2
 TICK_S = 0.002
-JITTER_S = 0.005  # scheduling allowance on a shared machine (as in test_link_faults)
+JITTER_S = 0.1  # real-time slack on a shared machine (as in test_link_faults, which says why)
 
 
 def _devices(plant=None, **pump_kw):
@@ -206,9 +206,12 @@ def test_watchdog_thread_vents_while_the_comms_thread_hangs():
             device_link.stall.set()  # the communications thread hangs in its next read
             time.sleep(0.01)
             ticks = server.stats.ticks
-            time.sleep(WATCHDOG_S + 0.15)
+            deadline = t_last + WATCHDOG_S + 5.0  # the wait ends at the alarm; the deadline only on a failure
+            while not (alarms := [e for e in pump.events() if e.kind == "alarm"]) and time.monotonic() < deadline:
+                time.sleep(0.005)
+            assert alarms, "the watchdog thread did not vent"
+            alarm = alarms[0]
             assert server.stats.ticks == ticks  # the communications thread is stuck: no tick ran
-            alarm = next(e for e in pump.events() if e.kind == "alarm")
             device_link.release.set()
     assert "WATCHDOG" in alarm.detail and pump.fault == P.FaultCode.WATCHDOG
     assert np.all(pump.true_pressure() == 0) and not pump.armed

@@ -116,7 +116,9 @@ def test_no_input_holds_the_pressures_after_the_deadman_time(files, ci_config, t
     # held exactly on the steps more than 1 s after the last step with input (the last one
     # before 0.5 s), to the end, with one command
     t_last = t[np.all(np.isfinite(data.teleop["input"]), axis=1)].max()
-    assert 0.5 - 1.5 / RATE_HZ < t_last < 0.5
+    # the steps run in real time: one late by a shared machine's stall (tens of ms) shifts
+    # the rest, so the last step before 0.5 s may be a few periods before it
+    assert 0.4 < t_last < 0.5
     np.testing.assert_array_equal(held, t - t_last > 1.0)
     assert held.sum() >= 10
     cmds = s["command_kpa"][held]

@@ -66,7 +66,8 @@ def _cfg(ci_config, steps: int, **controller):
 
 @pytest.fixture
 def captured(monkeypatch):
-    """The in-process simulated robot of a track run (to check device-side truth)."""
+    """The in-process simulated robot of a track run (to check device-side truth), on a pty
+    or on the fake clock (``track.realtime: false``)."""
     robots = []
     original = track_stage.simulated_robot
 
@@ -83,7 +84,14 @@ def captured(monkeypatch):
 
         return _Wrap()
 
+    def capture_fake(*args, **kwargs):
+        robot, fake = original_fake(*args, **kwargs)
+        robots.append(robot)
+        return robot, fake
+
+    original_fake = track_stage.fake_clock_robot
     monkeypatch.setattr(track_stage, "simulated_robot", capture)
+    monkeypatch.setattr(track_stage, "fake_clock_robot", capture_fake)
     return robots
 
 
@@ -127,7 +135,9 @@ def test_log_has_every_dataset(files, ci_config):
     for name, (_, trailing) in schema.TRACK_FIELDS.items():
         assert data.steps[name].shape == (t,) + tuple(n if d == "N" else d for d in trailing), name
     gaps = np.diff(data.steps["time_s"])  # real time: never faster, late steps shift the rest
-    assert gaps.min() > 0.5 / RATE_HZ - 1e-3 and np.median(gaps) == pytest.approx(1 / RATE_HZ, abs=2e-3)
+    # the median period within 5 ms (a quarter period): a step waits for a core on a shared
+    # machine, by a few ms at load 6 on 2 cores; a loop at the wrong rate is off by more
+    assert gaps.min() > 0.5 / RATE_HZ - 1e-3 and np.median(gaps) == pytest.approx(1 / RATE_HZ, abs=5e-3)
     # diagnostics present on every solved step (cond may be inf: a rank-2 fit when every
     # FOV neighbour shares a chamber at 0 kPa, as on the sweep's sector planes)
     assert data.steps["n_neighbours"].min() > n and not np.any(np.isnan(data.steps["jacobian_cond"]))
@@ -171,8 +181,10 @@ def test_watchdog_trips_when_the_loop_freezes(files, ci_config, captured, monkey
     last_setpoint = [e for e in pump.events() if e.kind == "setpoint" and e.t < alarm.t][-1]
     latency = alarm.t - last_setpoint.t
     logging.getLogger(__name__).info("frozen loop: pump vented %.4f s after the last setpoint", latency)
-    # vents after the watchdog time and within one device tick (plus scheduling slack)
-    assert watchdog < latency < watchdog + 0.002 + 0.05, latency  # 50 ms: shared-machine slack
+    # vents after the watchdog time and within one device tick, plus real-time slack: the
+    # device's threads wait for a core on a shared machine (test_link_faults.JITTER_S says
+    # why 100 ms; the exact bound is checked there on the fake clock)
+    assert watchdog < latency < watchdog + 0.002 + 0.1, latency
     hist = pump.history()
     assert np.all(hist.pressure_kpa[hist.t > alarm.t] == 0)
     assert not out.exists()  # an aborted run never takes the result's place ...
@@ -423,18 +435,20 @@ def test_refused_tracker_reading_stops_safe(files, ci_config, captured, monkeypa
 def test_frozen_tracker_is_vented_within_two_periods(files, ci_config, captured, monkeypatch):
     """The tracker keeps answering with its last reading (same timestamp) from reading 11
     on: two repeated readings hold the command (status pose_repeated), the third, 3 periods
-    after the last new one, stops the loop; the pump is vented within 2 periods of that."""
+    after the last new one, stops the loop; the pump is vented within 2 periods of that.
+    On the fake clock: the rule is the host's, in periods, and no scheduler blurs them."""
     fresh = _faulty_tracker(monkeypatch, 11, lambda r, last: last)
     cfg = _cfg(ci_config, 40)
+    cfg = cfg.model_copy(update={"track": cfg.track.model_copy(update={"realtime": False})})
     exc = _aborted(files, cfg, "stale.h5")
     assert exc.summary.status == "stale_pose" and exc.exit_code == 3
     period = 1.0 / cfg.track.rate_hz
     pump = captured[0].pump
     vent = [e for e in pump.events() if e.kind == "vent" and e.detail == "host"][-1]
-    # the tracker's timestamps and the pump's events share the in-process monotonic clock
+    # the tracker's timestamps and the pump's events share the fake clock
     since = vent.t - (fresh[-1].t_s + 3 * period)
     logging.getLogger(__name__).info("frozen tracker: vented %.4f s after 3 periods without a new reading", since)
-    assert since < 2 * period, since
+    assert -1e-9 < since < 2 * period, since  # not before the 3 periods are up
     data = schema.read_track(exc.summary.output)
     assert list(data.steps["status"][-2:]) == ["pose_repeated"] * 2
     np.testing.assert_array_equal(data.steps["command_kpa"][-1], data.steps["command_kpa"][-3])

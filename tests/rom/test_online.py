@@ -105,7 +105,9 @@ def test_non_blocking_rom_plant_carries_to_first_order_then_serves_the_solve(tin
         pos, _ = plant.tip_pose(p)
         assert np.linalg.norm(pos - _cold(rom, cfg.solver, p).pose.position_mm) < 2e-3
         assert plant.stats()["carried"] >= 1
-    assert served_in < 0.05  # no Newton solve inside the call (a solve here takes longer)
+    # no waiting inside the call: the solver process was only starting (imports, numba, the
+    # model: 10-20 s), so 1 s is far below a wait and far above a shared machine's stalls
+    assert served_in < 1.0
 
 
 def test_online_jacobian_is_the_projected_reduced_sensitivity_and_matches_finite_differences(tiny, tmp_path):
@@ -185,7 +187,7 @@ def test_budgeted_online_jacobian_serves_the_solve_at_its_own_pressures_or_the_n
         online._proc.join(5.0)
         assert online(PATH_KPA[3]) is None and online(PATH_KPA[4]) is None
         assert online.stats()["process_lost_at_step"] == 3
-    assert waited < 0.05
+    assert waited < 1.0  # the process was starting (~10 s): no wait for it (as in the test above)
 
 
 def test_online_budget_must_stay_below_one_control_period():
