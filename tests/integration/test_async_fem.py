@@ -35,6 +35,7 @@ def _wait(provider, u, not_before=None, timeout_s=120.0):
     raise AssertionError(f"no FEM result at {u} within {timeout_s} s")
 
 
+@pytest.mark.slow  # the background FEM process's start (imports, numba, the model) and its solves
 def test_async_sensitivities_equal_a_direct_solve(ci_config):
     """From rest, then warm-started to a second state: the sensitivities the background
     process returns are those of an independent solve from rest at the same pressures."""

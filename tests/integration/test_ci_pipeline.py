@@ -19,10 +19,14 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import pytest
+
 from softnav.pipeline import runner as run_mod
 from softnav.report.stats import compare_stats
 
 ROOT = Path(__file__).resolve().parents[2]
+
+pytestmark = pytest.mark.slow  # ten stages, two sweeps and four closed/open loops in real time: minutes
 
 
 def test_ci_pipeline_reproduces_reference(tmp_path):

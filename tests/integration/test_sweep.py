@@ -181,6 +181,7 @@ def test_rest_chamber_volume_is_the_meshed_prism(ci_sweep):
     assert s["chamber_volume_mm3"][full][0] > 1.1 * exact  # the inflated chamber grows
 
 
+@pytest.mark.slow  # a two-process Dask cluster's start and the whole ci sweep on it
 def test_dask_cluster_equals_local_run(ci_sweep, tmp_path):
     distributed = pytest.importorskip("distributed")
     env = {v: "1" for v in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")}
@@ -199,6 +200,7 @@ def test_dask_cluster_equals_local_run(ci_sweep, tmp_path):
     _same(read_sweep(out), read_sweep(ci_sweep[0]))
 
 
+@pytest.mark.slow  # four `softnav sweep` processes (imports, workers, the ci sweep resumed to its end)
 def test_killed_sweep_resumes_to_the_same_file(ci_sweep, tmp_path):
     """SIGKILL (and one Ctrl-C) at random moments, then --resume: at most the points in
     flight are recomputed and the final file equals the uninterrupted run's."""
@@ -309,7 +311,8 @@ def test_unreachable_scheduler_is_one_clear_error():
 def test_retry_ladder_and_failed_points(ci_sweep, tmp_path, monkeypatch):
     """A point whose continuation fails is retried (alternate neighbour, then from rest)
     and still gives the equilibrium; a point that fails every attempt is stored as not
-    converged, with NaN poses and its residual, and the sweep reports it."""
+    converged, with NaN poses and its residual, and the sweep reports it. On the 3-level grid
+    (0, 27.5, 55 kPa), checked against the ci sweep's solves at the same pressures."""
     from dataclasses import replace
 
     from softnav.sweep import worker
@@ -323,47 +326,68 @@ def test_retry_ladder_and_failed_points(ci_sweep, tmp_path, monkeypatch):
         calls[key] = calls.get(key, 0) + 1
         if key == (27.5, 27.5, 0.0) and calls[key] == 1:
             return replace(res, converged=False, message="injected failure")
-        if key == (55.0, 13.75, 0.0):
+        if key == (55.0, 27.5, 0.0):
             return replace(res, converged=False, residual=1.5, message="injected failure")
         return res
 
     monkeypatch.setattr(worker, "_attempt", flaky)
     out = tmp_path / "retry.h5"
-    summary = SWEEP.run(load_config(CI), {}, out, RunContext(workers=0, resume=False))
+    cfg = load_config(CI)
+    cfg = cfg.model_copy(update={"sweep": cfg.sweep.model_copy(update={"points_per_axis": 3})})
+    summary = SWEEP.run(cfg, {}, out, RunContext(workers=0, resume=False))
     s, ref = read_sweep(out).samples, read_sweep(ci_sweep[0]).samples
-    m_retry = int(np.flatnonzero((s["pressure_kpa"] == [27.5, 27.5, 0]).all(axis=1))[0])
-    m_fail = int(np.flatnonzero((s["pressure_kpa"] == [55.0, 13.75, 0]).all(axis=1))[0])
-    assert calls[(27.5, 27.5, 0.0)] == 2 and calls[(55.0, 13.75, 0.0)] == 3  # ladder: 1 + 2 retries
+
+    def row(samples, p):
+        return int(np.flatnonzero((samples["pressure_kpa"] == p).all(axis=1))[0])
+
+    m_retry, m_fail = row(s, [27.5, 27.5, 0]), row(s, [55.0, 27.5, 0])
+    assert calls[(27.5, 27.5, 0.0)] == 2 and calls[(55.0, 27.5, 0.0)] == 3  # ladder: 1 + 2 retries
     assert s["converged"][m_retry]
-    np.testing.assert_allclose(s["tip_position_mm"][m_retry], ref["tip_position_mm"][m_retry], atol=1e-4)
+    np.testing.assert_allclose(
+        s["tip_position_mm"][m_retry], ref["tip_position_mm"][row(ref, [27.5, 27.5, 0])], atol=1e-4
+    )
     assert not s["converged"][m_fail] and np.isnan(s["tip_position_mm"][m_fail]).all()
     assert s["residual"][m_fail] == 1.5 and summary.n_failed == 1
     copies = s["derived"] & (s["source_index"] == m_fail)
     assert copies.any() and not s["converged"][copies].any()  # its symmetry copies too
     # the row went on from the last converged state: the next point is a normal result
-    m_next = int(np.flatnonzero((s["pressure_kpa"] == [55.0, 27.5, 0]).all(axis=1))[0])
+    m_next = row(s, [55.0, 55.0, 0])
     assert s["converged"][m_next]
-    np.testing.assert_allclose(s["tip_position_mm"][m_next], ref["tip_position_mm"][m_next], atol=1e-4)
+    np.testing.assert_allclose(
+        s["tip_position_mm"][m_next], ref["tip_position_mm"][row(ref, [55.0, 55.0, 0])], atol=1e-4
+    )
 
 
 def test_a_sweep_without_copies_solves_every_sector(tmp_path):
     """symmetry_copies false (a calibrated model with unequal chamber gains): the sweep stage
     solves the sectors (0, 1), (1, 2), (2, 0) itself, so the table still covers every chamber
-    pair, and the directly solved [0, 55, 55] equals the rotated copy of [55, 55, 0] of a
-    symmetric sweep (the ci mesh is symmetric)."""
+    pair, and the directly solved points of chambers 2 and 3 are those of chamber 1 turned by
+    120 and 240 deg about the axis (the ci mesh is 3-fold symmetric)."""
     cfg = load_config(CI)
     cfg = cfg.model_copy(
-        update={"sweep": cfg.sweep.model_copy(update={"levels_kpa": (0.0, 55.0), "symmetry_copies": False})}
+        update={"sweep": cfg.sweep.model_copy(update={"levels_kpa": (0.0, 27.5), "symmetry_copies": False})}
     )
     summary = SWEEP.run(cfg, {}, tmp_path / "sectors.h5", RunContext(workers=0, resume=False))
     s = read_sweep(tmp_path / "sectors.h5").samples
     got = {tuple(p) for p in s["pressure_kpa"]}
-    assert got == {(0, 0, 0), (55, 0, 0), (0, 55, 0), (0, 0, 55), (55, 55, 0), (0, 55, 55), (55, 0, 55)}
+    assert got == {
+        (0, 0, 0),
+        (27.5, 0, 0),
+        (0, 27.5, 0),
+        (0, 0, 27.5),
+        (27.5, 27.5, 0),
+        (0, 27.5, 27.5),
+        (27.5, 0, 27.5),
+    }
     assert not s["derived"].any() and s["converged"].all() and summary.n_failed == 0
-    sym = cfg.model_copy(update={"sweep": cfg.sweep.model_copy(update={"symmetry_copies": True})})
-    SWEEP.run(sym, {}, tmp_path / "sym.h5", RunContext(workers=0, resume=False))
-    r = read_sweep(tmp_path / "sym.h5").samples
-    a = int(np.flatnonzero((s["pressure_kpa"] == [0, 55, 55]).all(axis=1))[0])
-    b = int(np.flatnonzero((r["pressure_kpa"] == [0, 55, 55]).all(axis=1))[0])
-    assert r["derived"][b]
-    np.testing.assert_allclose(s["tip_position_mm"][a], r["tip_position_mm"][b], atol=1e-4)
+    row = {p: int(np.flatnonzero((s["pressure_kpa"] == p).all(axis=1))[0]) for p in got}
+    for k, p, q in (
+        (1, (0, 27.5, 27.5), (27.5, 27.5, 0)),
+        (2, (27.5, 0, 27.5), (27.5, 27.5, 0)),
+        (1, (0, 27.5, 0), (27.5, 0, 0)),
+        (2, (0, 0, 27.5), (27.5, 0, 0)),
+    ):
+        a = 2 * math.pi * k / 3
+        turn = np.array([[math.cos(a), -math.sin(a), 0.0], [math.sin(a), math.cos(a), 0.0], [0.0, 0.0, 1.0]])
+        np.testing.assert_allclose(s["tip_position_mm"][row[p]], turn @ s["tip_position_mm"][row[q]], atol=1e-4)
+        np.testing.assert_allclose(s["tip_axis"][row[p]], turn @ s["tip_axis"][row[q]], atol=1e-6)

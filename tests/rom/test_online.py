@@ -60,6 +60,7 @@ def _cold(rom, solver, p):
     return res
 
 
+@pytest.mark.slow  # the tiny model's sweep and reduced model (module fixture): ~5 s idle
 def test_rom_plant_pose_is_the_reduced_solution_from_rest_along_a_warm_sequence(tiny):
     """The plant solves warm-started along the path; each pose equals an independent
     reduced solve from rest at the same pressures (the same equilibrium, to the Newton
@@ -110,6 +111,7 @@ def test_non_blocking_rom_plant_carries_to_first_order_then_serves_the_solve(tin
     assert served_in < 1.0
 
 
+@pytest.mark.slow  # the tiny model's sweep and reduced model (module fixture): ~5 s idle
 def test_online_jacobian_is_the_projected_reduced_sensitivity_and_matches_finite_differences(tiny, tmp_path):
     """One control step in ``online`` mode: its Jacobian is analytic_jacobian (the analytic
     mode's camera projection) of the reduced model's sensitivities at the current pressures,
@@ -252,6 +254,7 @@ def test_rom_without_symmetry_copies_uses_no_rotations(ci_config):
     assert len(interior_points(55.0, 3, 3, orbits=False)) == 27 and len(interior_points(55.0, 3, 3)) == 11
 
 
+@pytest.mark.slow  # six stages (two sweeps, two reduced models, lookup, track) end to end
 def test_fake_clock_track_with_the_rom_plant_and_the_online_jacobian(tmp_path):
     """softnav run's stages on the tiny model with both live models (fake clock, 40 steps):
     the implicit rom and truth_rom stages run, track.h5 records the plant's true pose
@@ -274,6 +277,7 @@ def test_fake_clock_track_with_the_rom_plant_and_the_online_jacobian(tmp_path):
     assert np.all(np.isfinite(data.steps["true_error_mm"]))
 
 
+@pytest.mark.slow  # three stages (a sweep, its reduced model, probe) end to end
 def test_fake_clock_probe_runs_against_the_rom_plant(tmp_path):
     """probe reads truth_rom with plant.model: rom (its inputs_for), so the calibration run
     meets the same simulated robot as track."""

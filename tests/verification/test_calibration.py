@@ -24,6 +24,16 @@ def _tight(cfg, **cal):
     return cfg.model_copy(update={"solver": solver, "calibrate": cfg.calibrate.model_copy(update=cal)})
 
 
+# The fast lane differences one chamber-geometry column of each kind (each column: two
+# robots re-meshed and solved); the slow lane every column.
+SHAPE_ONE_PER_KIND = (
+    "chamber_2_inner_radius_mm",  # chamber 2: near the slack switch at these pressures
+    "chamber_1_wall_mm",
+    "chamber_3_centre_radius_mm",
+    "chamber_angle_contrast_1",
+)
+
+
 def test_sensitivities_match_central_differences_of_whole_solves(ci_config):
     cfg = _tight(
         ci_config,
@@ -69,7 +79,11 @@ def test_sensitivities_match_central_differences_of_whole_solves(ci_config):
     assert np.abs(pred.dpos[:, :, i_mu]).max() > 1.0
 
 
-def test_shape_sensitivities_match_central_differences_of_whole_solves(ci_config):
+@pytest.mark.parametrize(
+    "chosen",
+    [pytest.param(SHAPE_ONE_PER_KIND, id="one_per_kind"), pytest.param(None, id="all", marks=pytest.mark.slow)],
+)
+def test_shape_sensitivities_match_central_differences_of_whole_solves(ci_config, chosen):
     """The chamber-geometry columns (semi-analytic shape derivative: the residual
     differenced at fixed u between meshes built at theta +- h) against whole FEM solves of
     re-meshed robots. At [40, 10, 25] kPa chamber 2's rings sit near the slack switch, the
@@ -85,7 +99,7 @@ def test_shape_sensitivities_match_central_differences_of_whole_solves(ci_config
     x0 = np.zeros(L.size)
     pred = fwd.evaluate(L.P(x0), L.dP_dx(x0))
     h = 1e-4  # mm (radii, wall) or deg (angle contrasts) of the re-meshed robots
-    for j in range(L.size):
+    for j in range(L.size) if chosen is None else [L.x_names.index(n) for n in chosen]:
         e = h * np.eye(L.size)[j]
         pp, pm = fwd.evaluate(L.P(x0 + e)), fwd.evaluate(L.P(x0 - e))
         assert pp.converged.all() and pm.converged.all()

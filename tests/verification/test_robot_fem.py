@@ -32,18 +32,22 @@ def rot(k, n=3):
     return np.array([[math.cos(a), -math.sin(a), 0], [math.sin(a), math.cos(a), 0], [0, 0, 1]])
 
 
-def test_single_chamber_solves_are_rotations(ci_model):
-    p = 30.0
-    res = [solve_from_rest(ci_model, np.roll([p, 0, 0], k)) for k in range(3)]
+@pytest.fixture(scope="module")
+def single_chamber(ci_model):
+    """Solves from rest with chamber k (k = 0, 1, 2) alone at 30 kPa."""
+    return [solve_from_rest(ci_model, np.roll([30.0, 0, 0], k)) for k in range(3)]
+
+
+def test_single_chamber_solves_are_rotations(single_chamber):
+    res = single_chamber
     assert all(r.converged for r in res)
     for k in (1, 2):
         assert np.allclose(res[k].pose.position_mm, rot(k) @ res[0].pose.position_mm, atol=1e-6)
         assert np.allclose(res[k].pose.axis, rot(k) @ res[0].pose.axis, atol=1e-8)
 
 
-def test_bends_away_from_pressurised_chamber(ci_model, ci_config):
-    for k in range(3):
-        r = solve_from_rest(ci_model, np.roll([25.0, 0, 0], k))
+def test_bends_away_from_pressurised_chamber(single_chamber):
+    for k, r in enumerate(single_chamber):
         chamber_dir = rot(k)[:2, 0]
         tip_xy = r.pose.position_mm[:2]
         assert tip_xy @ chamber_dir < -0.5  # mm, away from chamber k
