@@ -11,8 +11,6 @@ import numpy as np
 import pytest
 import yaml
 
-pytestmark = pytest.mark.slow
-
 ROOT = Path(__file__).resolve().parents[2]
 LEVELS = [0.0, 0.1, 0.3, 0.6, 1.0]
 
@@ -51,6 +49,7 @@ def _full(cfg, p):
     return res.pose
 
 
+@pytest.mark.slow  # the local model's lattice sweep (module fixture)
 def test_local_model_is_exact_at_its_lattice_states(local):
     from softnav.rom.local import LocalRom
 
@@ -64,6 +63,7 @@ def test_local_model_is_exact_at_its_lattice_states(local):
         assert np.linalg.norm(res.pose.position_mm - ref.position_mm) < 1e-3
 
 
+@pytest.mark.slow  # the local model's lattice sweep (module fixture)
 def test_local_model_matches_the_full_fem_between_lattice_states(local):
     """Random pressures (not lattice nodes) against full solves from rest. The bound is
     about 3x the one measured on this 5-level lattice (max 0.018 mm, 0.024 deg over these
@@ -83,6 +83,7 @@ def test_local_model_matches_the_full_fem_between_lattice_states(local):
     assert max(axes) < 0.05, axes
 
 
+@pytest.mark.slow  # the local model's lattice sweep (module fixture)
 def test_warm_path_across_cells_gives_the_cold_solution(local):
     """The Galerkin solution in a cell does not depend on where the Newton started: a warm
     path crossing cell boundaries ends where a solve from the cell's corner state does."""
@@ -101,6 +102,7 @@ def test_warm_path_across_cells_gives_the_cold_solution(local):
     np.testing.assert_allclose(res.q, cold.q, atol=1e-6)
 
 
+@pytest.mark.slow  # the local model's lattice sweep (module fixture)
 def test_local_sensitivities_match_finite_differences_of_its_solves(local):
     cfg, _, rom, _ = local
     p = np.array([21.0, 8.0, 40.0])
@@ -116,6 +118,7 @@ def test_local_sensitivities_match_finite_differences_of_its_solves(local):
         np.testing.assert_allclose(res.dpos_du[:, k], fd, rtol=2e-3, atol=1e-4)
 
 
+@pytest.mark.slow  # the local model's lattice sweep (module fixture)
 def test_cli_solve_with_a_local_rom_gives_the_full_solve_keys(local):
     import json
 
@@ -134,6 +137,7 @@ def test_cli_solve_with_a_local_rom_gives_the_full_solve_keys(local):
     assert len(got["dpos_du_mm_per_kpa"]) == 3 and got["full_residual"] > 0
 
 
+@pytest.mark.slow  # the local model's lattice sweep (module fixture)
 def test_local_rom_file_is_refused_for_another_lattice(local, tmp_path):
     from softnav.config import Config
     from softnav.errors import InputError
@@ -158,6 +162,7 @@ def test_bad_lattice_levels_name_the_key(levels):
         Config.model_validate(raw)
 
 
+@pytest.mark.slow  # the local model's lattice sweep (module fixture)
 def test_lattice_is_the_same_on_one_and_two_workers(local):
     """The waves give every node the same start whatever the worker count."""
     from softnav.rom.build import SnapshotSet, read_snapshots, rotation_copies
@@ -197,6 +202,7 @@ def hyper(local, tmp_path_factory):
     return cfg, rom, full, model
 
 
+@pytest.mark.slow  # the local model's lattice sweep (module fixture)
 def test_box_ecsw_samples_few_cells_and_stays_near_every_cell(hyper):
     """The hyper-reduced model against the same boxes with every cell (what it
     approximates): measured 0.004-0.011 mm over these points with 305-346 of the 552
@@ -214,6 +220,7 @@ def test_box_ecsw_samples_few_cells_and_stays_near_every_cell(hyper):
     assert max(errs) < 0.05, errs
 
 
+@pytest.mark.slow  # the local model's lattice sweep (module fixture)
 def test_rotated_box_samples_give_the_rotated_solution(hyper):
     """Box (0, 0, 1)'s sample is box (1, 0, 0)'s rotated (cell maps): the solution at the
     rolled pressures is the rotated solution, tip position R_k x."""
@@ -229,6 +236,7 @@ def test_rotated_box_samples_give_the_rotated_solution(hyper):
         np.testing.assert_allclose(b.axis, R @ a.axis, atol=1e-8)
 
 
+@pytest.mark.slow  # the local model's lattice sweep (module fixture)
 def test_quadratic_faces_are_the_pressure_faces_exactly(local):
     """The follower load on bilinear faces is quadratic in the positions and the 2 x 2 Gauss
     rule integrates it exactly: the polynomial equals the faces' own load and load
@@ -253,6 +261,7 @@ def test_quadratic_faces_are_the_pressure_faces_exactly(local):
             np.testing.assert_allclose(Kb, Ka, rtol=1e-9, atol=1e-12 * np.abs(Ka).max())
 
 
+@pytest.mark.slow  # the local model's lattice sweep (module fixture)
 def test_rom_plant_and_online_jacobian_run_on_the_local_model(hyper):
     """The live parts take the local model as they take the global one: the plant's warm
     sequence across boxes gives the model's cold solves, its displacement is a full field,
