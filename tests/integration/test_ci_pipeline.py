@@ -34,6 +34,8 @@ from softnav.stages.cache import read_stamp
 
 ROOT = Path(__file__).resolve().parents[2]
 
+pytestmark = pytest.mark.slow  # ten stages, two sweeps and four closed/open loops in real time: minutes
+
 
 @pytest.fixture(scope="module")
 def ci_run(tmp_path_factory):
@@ -42,7 +44,6 @@ def ci_run(tmp_path_factory):
     return results, run_mod.run_pipeline(ROOT / "pipelines" / "ci.yaml", results=results, echo=lambda s: None)
 
 
-@pytest.mark.slow
 def test_ci_pipeline_reproduces_reference(ci_run):
     tmp_path, done = ci_run
     assert list(done) == [
@@ -103,7 +104,6 @@ def test_ci_pipeline_reproduces_reference(ci_run):
         assert (tmp_path / "report" / f"{fig}.pdf").read_bytes()[:4] == b"%PDF"
 
 
-@pytest.mark.slow
 def test_a_gain_change_then_ctrl_c_is_rerun_never_up_to_date(ci_run, tmp_path):
     """The review's measurement on the real pipeline: change controller.gain, Ctrl-C (SIGINT)
     1.5 s into the nominal stage: the run stops with 130 (no report), the interrupted

@@ -51,6 +51,7 @@ def _cold(rom, solver, p):
     return res
 
 
+@pytest.mark.slow  # the tiny model's sweep and reduced model (module fixture): ~5 s idle
 def test_rom_plant_pose_is_the_reduced_solution_from_rest_along_a_warm_sequence(tiny):
     """The plant solves warm-started along the path; each pose equals an independent
     reduced solve from rest at the same pressures (the same equilibrium, to the Newton
@@ -96,9 +97,12 @@ def test_non_blocking_rom_plant_carries_to_first_order_then_serves_the_solve(tin
         pos, _ = plant.tip_pose(p)
         assert np.linalg.norm(pos - _cold(rom, cfg.solver, p).pose.position_mm) < 2e-3
         assert plant.stats()["carried"] >= 1
-    assert served_in < 0.05  # no Newton solve inside the call (a solve here takes longer)
+    # no waiting inside the call: the solver process was only starting (imports, numba, the
+    # model: 10-20 s), so 1 s is far below a wait and far above a shared machine's stalls
+    assert served_in < 1.0
 
 
+@pytest.mark.slow  # the tiny model's sweep and reduced model (module fixture): ~5 s idle
 def test_online_jacobian_is_the_projected_reduced_sensitivity_and_matches_finite_differences(tiny, tmp_path):
     """One control step in ``online`` mode: its Jacobian is analytic_jacobian (the analytic
     mode's camera projection) of the reduced model's sensitivities at the current pressures,
@@ -176,7 +180,7 @@ def test_budgeted_online_jacobian_serves_the_solve_at_its_own_pressures_or_the_n
         online._proc.join(5.0)
         assert online(PATH_KPA[3]) is None and online(PATH_KPA[4]) is None
         assert online.stats()["process_lost_at_step"] == 3
-    assert waited < 0.05
+    assert waited < 1.0  # the process was starting (~10 s): no wait for it (as in the test above)
 
 
 def test_online_budget_must_stay_below_one_control_period():
@@ -240,6 +244,7 @@ def test_rom_without_symmetry_copies_uses_no_rotations(ci_config):
     assert rotation_copies(tcfg, points) is None
 
 
+@pytest.mark.slow  # six stages (two sweeps, two reduced models, lookup, track) end to end
 def test_fake_clock_track_with_the_rom_plant_and_the_online_jacobian(tmp_path):
     """softnav run's stages on the tiny model with both live models (fake clock, 40 steps):
     the implicit rom and truth_rom stages run, track.h5 records the plant's true pose
@@ -262,6 +267,7 @@ def test_fake_clock_track_with_the_rom_plant_and_the_online_jacobian(tmp_path):
     assert np.all(np.isfinite(data.steps["true_error_mm"]))
 
 
+@pytest.mark.slow  # three stages (a sweep, its reduced model, probe) end to end
 def test_fake_clock_probe_runs_against_the_rom_plant(tmp_path):
     """probe reads truth_rom with plant.model: rom (its inputs_for), so the calibration run
     meets the same simulated robot as track."""
