@@ -1,21 +1,47 @@
-"""The simulated device's largest tick gap in a real-time track, with the loaded heap frozen
-(``softnav.plant.server.frozen_heap``, what every real-time run does) against the same run
-with the freeze switched off, alternating, each run in a fresh process (as ``softnav track``
-runs: whether a full collection falls inside the run depends on the process's history).
+"""The simulated device's largest tick gap: under floods on the line, and in a real-time track.
 
-    python benchmarks/bench_tick.py --dir RESULTS [--config CONFIG] [--runs 2]
+**Floods** (the default):
+
+    python benchmarks/bench_tick.py [--runs 3] [--json results/reference/benchmarks/tick_flood.json]
+
+A pump (``PumpDevice`` on a ``LinearPlant``, 2 ms tick, sensor checks on) is served on a pty
+while another process floods the line: 1 MB of random bytes ("junk"), or 50,000 well-formed
+frames the pump refuses (HEARTBEATs with random session ids and tags: ERROR 6 each,
+"refused"); the flooder drains the replies. Three servers, alternating in each run:
+
+* ``own_thread``: the device's tick on its own thread, the interpreter's switch interval at
+  a quarter tick (``softnav.plant.server.DeviceServer`` as it is);
+* ``default_switch``: the same thread layout at CPython's 5 ms switch interval;
+* ``inline`` (the baseline): the ticks run in the communications thread between reads, as
+  the server did before (a busy line delays the trip).
+
+Printed per run and variant: the largest tick gap and the 99.9th percentile (over every tick
+from the flood's first byte to its last reply), the ticks later than two periods, and the
+flood's duration. The last line is one JSON object (also written to ``--json``): per flood
+and variant the largest gap and the largest 99.9th percentile over the runs, and their ratios
+inline / own_thread (``ratio_inline``, ``ratio_inline_p999``).
+
+**Track** (``--track``): the largest tick gap of a real-time track, with the loaded heap
+frozen (``softnav.plant.server.frozen_heap``, what every real-time run does) against the same
+run with the freeze switched off, alternating, each run in a fresh process (as ``softnav
+track`` runs: whether a full collection falls inside the run depends on the process's
+history).
+
+    python benchmarks/bench_tick.py --track [--dir RESULTS] [--config CONFIG] [--runs 2]
 
 ``RESULTS`` is a ``softnav run`` results folder of ``CONFIG`` holding lookup.h5 and
 truth_sweep.h5, and with ``plant.model: rom`` / ``controller.jacobian: online`` also
 truth_rom.h5 / rom.h5 (the paper figures in the README: the paper config with
 ``plant.model: rom``, ``controller.jacobian: online``, whose builds
-take ~45 min of both cores). Default: configs/ci.yaml, whose results folder is made first
-(``softnav run pipelines/ci_scaled.yaml`` builds it in results/ci_scaled, ~20 s).
-
+take ~45 min of both cores). ``--track`` without ``--dir``: configs/ci.yaml, whose results
+folder is made first (``softnav run pipelines/ci_scaled.yaml`` builds it in
+results/ci_scaled, ~20 s).
 Each run is the track stage at the config's own settings (real time, 2 ms tick); the figure
 is ``device_max_tick_gap_s`` of its track.h5. The last line is one JSON object:
 gap_frozen_ms, gap_unfrozen_ms (max over the runs), their per-run lists and the ratio
-unfrozen / frozen. Run it on an otherwise idle machine: a loaded one widens both.
+unfrozen / frozen.
+
+Run either on an otherwise idle machine: a loaded one widens every gap.
 """
 
 from __future__ import annotations
@@ -27,9 +53,167 @@ import os
 import subprocess
 import sys
 import tempfile
+import threading
+import time
 from pathlib import Path
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parents[1]
+TICK_S = 0.002
+JUNK_BYTES = 1 << 20
+REFUSED_FRAMES = 50_000
+VARIANTS = ("inline", "default_switch", "own_thread")
+
+
+# ------------------------------------------------------------------------- floods
+def flood_bytes(kind: str) -> bytes:
+    """The flood: 1 MB of random bytes, or 50k HEARTBEATs the pump refuses (random session, tag)."""
+    from softnav.plant import protocol as P
+
+    rng = np.random.default_rng(7)
+    if kind == "junk":
+        return rng.bytes(JUNK_BYTES)
+    sessions = rng.integers(1, 0x10000, REFUSED_FRAMES)
+    frames = []
+    for i, session in enumerate(sessions):
+        frame = P.Frame(P.PUMP_ADDRESS, i + 1, P.MsgId.HEARTBEAT, b"", int(session), rng.bytes(P.TAG_SIZE))
+        frames.append(P.encode_frame(frame))
+    return b"".join(frames)
+
+
+def flood_child(kind: str, path: str) -> None:
+    """Write the flood to the pty slave ``path`` (blocking writes), draining the replies."""
+    data = flood_bytes(kind)
+    fd = os.open(path, os.O_RDWR | os.O_NOCTTY)
+    done = threading.Event()
+
+    def drain() -> None:
+        os.set_blocking(fd, False)
+        while not done.is_set():
+            try:
+                os.read(fd, 65536)
+            except BlockingIOError:
+                time.sleep(0.0005)
+
+    reader = threading.Thread(target=drain, daemon=True)
+    reader.start()
+    view, sent = memoryview(data), 0
+    while sent < len(view):
+        try:
+            sent += os.write(fd, view[sent : sent + 4096])
+        except BlockingIOError:
+            time.sleep(0.0002)
+    time.sleep(0.2)  # the device's last replies
+    done.set()
+    os.close(fd)
+
+
+def _server_class(variant: str):
+    """The server under test, recording every tick gap; ``inline``: the old loop (ticks in the
+    communications thread), ``default_switch``: no change to the switch interval."""
+    from softnav.plant import server as S
+
+    class Recording(S.DeviceServer):
+        gaps: list[float]
+
+        def _tick_all(self, dt: float) -> None:
+            super()._tick_all(dt)
+            self.gaps.append(dt)
+
+        def start(self):
+            self.gaps = []
+            super().start()
+            if variant != "own_thread":  # CPython's default, as before the server held it lower
+                sys.setswitchinterval(0.005)
+            return self
+
+    class Inline(Recording):
+        def _run_ticks(self) -> None:  # no tick thread: the ticks come from the loop below
+            return
+
+        def _run(self) -> None:
+            last_tick = last_byte = self._clock()
+            while not self._stop.is_set():
+                last_byte = self._receive(last_byte)
+                now = self._clock()
+                if now - last_tick >= self.tick_s:
+                    self._tick_all(now - last_tick)
+                    last_tick = now
+
+    return Inline if variant == "inline" else Recording
+
+
+def flood_once(kind: str, variant: str) -> dict[str, float]:
+    """Serve a pump on a pty, flood it from another process; the tick gaps while it lasts."""
+    from softnav.config import Config
+    from softnav.plant.link import PtyPair
+    from softnav.plant.params import pump_params
+    from softnav.plant.pump import PumpDevice
+    from softnav.plant.robot import LinearPlant
+
+    pump = PumpDevice(3, 55.0, LinearPlant(), pump_params(Config.model_construct()))
+    with PtyPair() as pty:
+        server = _server_class(variant)(pump, pty.master_link(), tick_s=TICK_S)
+        with server:
+            time.sleep(0.3)  # settle
+            child = subprocess.Popen([sys.executable, __file__, "--flood-child", kind, pty.slave_path])
+            start = len(server.gaps)
+            t0 = time.monotonic()
+            child.wait(timeout=600)
+            duration = time.monotonic() - t0
+            gaps = np.array(server.gaps[start:]) * 1e3
+            frames = server.stats.frames
+    return {
+        "max_ms": float(gaps.max()),
+        "p999_ms": float(np.percentile(gaps, 99.9)),
+        "late_ticks": int(np.sum(gaps > 2 * TICK_S * 1e3)),
+        "ticks": int(gaps.size),
+        "duration_s": duration,
+        "frames": frames,
+    }
+
+
+def run_floods(runs: int, json_path: Path | None) -> None:
+    results: dict[str, dict[str, list[dict[str, float]]]] = {k: {v: [] for v in VARIANTS} for k in ("junk", "refused")}
+    for i in range(runs):
+        for kind in results:
+            for variant in VARIANTS:
+                r = flood_once(kind, variant)
+                results[kind][variant].append(r)
+                print(
+                    f"run {i + 1} {kind:>7} {variant:>14}: largest tick gap {r['max_ms']:6.2f} ms, "
+                    f"99.9 % {r['p999_ms']:5.2f} ms, {r['late_ticks']:4d} of {r['ticks']} ticks > 2 periods, "
+                    f"flood {r['duration_s']:.2f} s ({r['frames']} frames parsed, load {os.getloadavg()[0]:.2f})",
+                    flush=True,
+                )
+    summary: dict[str, object] = {"tick_ms": TICK_S * 1e3, "junk_bytes": JUNK_BYTES, "refused_frames": REFUSED_FRAMES}
+    for kind, by_variant in results.items():
+        worst = {v: max(r["max_ms"] for r in rs) for v, rs in by_variant.items()}
+        p999 = {v: max(r["p999_ms"] for r in rs) for v, rs in by_variant.items()}
+        summary[kind] = {
+            **{f"gap_{v}_ms": worst[v] for v in VARIANTS},
+            **{f"p999_{v}_ms": p999[v] for v in VARIANTS},
+            "ratio_inline": worst["inline"] / worst["own_thread"],
+            "ratio_inline_p999": p999["inline"] / p999["own_thread"],
+            "runs": by_variant,
+        }
+    summary["python"] = sys.version.split()[0]
+    summary["cpus"] = os.cpu_count()
+    if json_path is not None:
+        json_path.parent.mkdir(parents=True, exist_ok=True)
+        json_path.write_text(json.dumps(summary, indent=1) + "\n")
+    print(
+        json.dumps(
+            {
+                k: {kk: vv for kk, vv in v.items() if kk != "runs"} if isinstance(v, dict) else v
+                for k, v in summary.items()
+            }
+        )
+    )
+
+
+# -------------------------------------------------------------------------- track
 
 
 def track_once(cfg_path: Path, folder: Path, out: Path) -> None:
@@ -63,11 +247,20 @@ def main() -> None:
     ap.add_argument("--config", type=Path, default=ROOT / "configs" / "ci.yaml")
     ap.add_argument("--dir", type=Path, default=None, help="results folder of the config (default: ci_scaled's)")
     ap.add_argument("--runs", type=int, default=2, help="runs per variant")
+    ap.add_argument("--track", action="store_true", help="the track benchmark (the freeze), not the floods")
+    ap.add_argument("--json", type=Path, default=None, help="also write the floods' summary here")
     ap.add_argument("--child", choices=["frozen", "unfrozen"], default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--flood-child", nargs=2, default=None, help=argparse.SUPPRESS)
     ap.add_argument("--out", type=Path, default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
+    if args.flood_child is not None:
+        flood_child(*args.flood_child)
+        return
     if args.child is not None:
         child(args.child, args.config, args.dir, args.out)
+        return
+    if not (args.track or args.dir is not None):
+        run_floods(args.runs, args.json)
         return
 
     from softnav.io import schema

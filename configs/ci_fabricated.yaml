@@ -89,6 +89,10 @@ plant:
       wrap_pitch_mm: 1.0
     u_max_kpa: 55.0
   deviations: {}                   # the documented defaults (softnav.config.RigDeviations)
+  # the pump's pressure sensors' stated tolerance (|reading - true| over [0, u_max]): the
+  # drawn sensor errors reach 1.10 kPa (chamber 1: gain 0.985, offset -0.29 kPa); pump and
+  # host hold readings <= u_max - 1.5 kPa, so the true pressure stays <= u_max
+  sensor_tolerance_kpa: 1.5
   # the truth is solved on every sector (no symmetry copies): 3 x 7 x 7 points
   points_per_axis: 7
   # common-mode layers (every chamber pressurised; docs/probe.md "The truth sweep"): the

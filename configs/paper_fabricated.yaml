@@ -83,6 +83,10 @@ plant:
       wrap_pitch_mm: 1.0
     u_max_kpa: 55.0
   deviations: {}                   # the documented defaults (softnav.config.RigDeviations)
+  # the pump's pressure sensors' stated tolerance (|reading - true| over [0, u_max]): the
+  # drawn sensor errors reach 1.10 kPa (chamber 1: gain 0.985, offset -0.29 kPa); pump and
+  # host hold readings <= u_max - 1.5 kPa, so the true pressure stays <= u_max
+  sensor_tolerance_kpa: 1.5
   # every sector solved (no symmetry copies): 3 x 13 x 13 = 507 points, about half the
   # model's 31 x 31 sweep (interpolation error of this grid: docs/probe.md)
   points_per_axis: 13

@@ -606,6 +606,11 @@ class Plant(_Model):
     ``pv_tolerance_kpa`` is how far a reading may sit from the pressure the piston volume
     implies before SENSOR_PV latches (default 5 kPa: 100 x the sensor noise, about 9 % of
     u_max); ``tracker_timeout_s`` closes a tracker session with no request for that long.
+    ``sensor_tolerance_kpa`` is the pump's pressure sensors' stated tolerance (a datasheet's
+    total error band: ``|reading - true| <= it`` over [0, u_max]); the pump and the host hold
+    the sensor-read pressure at most ``robot.u_max_kpa - sensor_tolerance_kpa``
+    (:func:`pressure_ceiling_kpa`), so that the true pressure stays <= u_max. None: 0, an
+    ideal sensor. The simulated pump refuses sensor errors (``deviations``) beyond it.
 
     ``model`` (docs/rom.md): ``table`` interpolates the truth sweep (FemPlant); ``rom`` solves
     the plant's own reduced model (the ``truth_rom`` stage: ``softnav rom`` of the plant's
@@ -622,6 +627,7 @@ class Plant(_Model):
     sensor_noise_kpa: NonNeg = 0.05
     slew_kpa_s: Positive = 250.0
     pv_tolerance_kpa: Positive = 5.0
+    sensor_tolerance_kpa: NonNeg | None = None
     tracker_timeout_s: Positive = 1.0
     position_noise_mm: NonNeg = 0.5
     axis_noise_deg: NonNeg = 0.3
@@ -649,7 +655,7 @@ class Plant(_Model):
     def _dump(self, handler):
         # unset new keys stay out of dumps: existing configs keep their section hashes
         d = handler(self)
-        for key in ("robot", "deviations", "common_levels"):
+        for key in ("robot", "deviations", "common_levels", "sensor_tolerance_kpa"):
             if d.get(key) is None:
                 d.pop(key, None)
         if self.model == "table":
@@ -1002,6 +1008,10 @@ class Config(_Model):
                 f"plant.tracker_timeout_s = {pl.tracker_timeout_s}: must exceed two control periods "
                 f"(2 / track.rate_hz = {2.0 / tr.rate_hz:.3g} s): the loop reads one pose per period"
             )
+        if pl.sensor_tolerance_kpa is not None and pl.sensor_tolerance_kpa >= umax:
+            problems.append(
+                f"plant.sensor_tolerance_kpa = {pl.sensor_tolerance_kpa}: must be below robot.u_max_kpa = {umax}"
+            )
         if pl.pv_tolerance_kpa <= 6.0 * pl.sensor_noise_kpa:
             problems.append(
                 f"plant.pv_tolerance_kpa = {pl.pv_tolerance_kpa}: must exceed 6 x plant.sensor_noise_kpa "
@@ -1062,6 +1072,13 @@ class Config(_Model):
 _TYPE_ERRORS = {"float_type", "int_type", "bool_type", "string_type", "int_from_float"}
 _KINDS = {bool: "a boolean", int: "an integer", float: "a number", str: "a string"}
 _KEYED = re.compile(r"^[A-Za-z_][\w.]*(?= = |: )")
+
+
+def pressure_ceiling_kpa(cfg: Config) -> float:
+    """The highest pressure the host commands and the pump holds, on the pump sensors' scale:
+    ``robot.u_max_kpa`` less the sensors' stated tolerance ``plant.sensor_tolerance_kpa``, so
+    that the true pressure stays <= u_max."""
+    return cfg.robot.u_max_kpa - (cfg.plant.sensor_tolerance_kpa or 0.0)
 
 
 def _items(e) -> list[str]:

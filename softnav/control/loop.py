@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from softnav.config import Config
+from softnav.config import Config, pressure_ceiling_kpa
 from softnav.control.controller import Controller
 from softnav.control.pose_filter import PoseFilter
 from softnav.control.registration import Registration
@@ -262,7 +262,7 @@ class ClosedLoop:
         self.ref = self.targets = np.asarray(ref, dtype=float)
         self.pump, self.tracker, self.robot, self.log = pump, tracker, robot, log_
         self.clock = clock
-        self.u_max = cfg.robot.u_max_kpa
+        self.u_max = pressure_ceiling_kpa(cfg)  # u_max less the pressure sensors' tolerance
         self.dt = 1.0 / cfg.track.rate_hz
         self.heartbeat_s = cfg.plant.watchdog_s / 4.0
         self.u = np.zeros(cfg.robot.geometry.n_chambers)

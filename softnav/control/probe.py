@@ -39,7 +39,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from softnav.config import Config, Probe
+from softnav.config import Config, Probe, pressure_ceiling_kpa
 from softnav.control.loop import PoseChecks
 from softnav.control.safety import safe_command
 from softnav.io import schema
@@ -167,7 +167,7 @@ class ProbeRun:
         self.pump, self.tracker, self.robot = pump, tracker, robot
         self.clock, self.sleep = clock, sleep
         self.n = cfg.robot.geometry.n_chambers
-        self.u_max = cfg.robot.u_max_kpa
+        self.u_max = pressure_ceiling_kpa(cfg)  # u_max less the pressure sensors' tolerance
         self.u = np.zeros(self.n)
         self.log = ProbeLog(self.n)
         self.period = 1.0 / self.p.sample_hz

@@ -121,7 +121,8 @@ class FramedDevice:
         self._clock = clock
         self._lock = threading.RLock()
         self._events: deque[Event] = deque(maxlen=max_events)
-        self._last: tuple[tuple[int, int, bytes], P.Message] | None = None
+        # the last in-session request and its reply, for a retry (None reply: read again)
+        self._last: tuple[tuple[int, int, bytes], P.Message | None] | None = None
         self.boot_id = 0
         self.session = P.NO_SESSION
         self._open: _Session | None = None
@@ -183,7 +184,11 @@ class FramedDevice:
             # a retry whose reply was lost: the same reply, applied once, and no liveness (the
             # original fed the watchdog when it came; a replay of it must not keep a pump armed)
             self._event("duplicate", f"seq={frame.seq} msg=0x{frame.msg_id:02X}")
-            return self._last[1]
+            cached = self._last[1]
+            if cached is None:  # a reading from before a fault latched: read the state now
+                cached = self._dispatch(frame)
+                self._last = (key, cached)
+            return cached
         if frame.seq <= self._last_seq:
             if frame.msg_id == P.MsgId.VENT and self.vent_from_anyone:
                 self._reply_key = None
@@ -193,6 +198,18 @@ class FramedDevice:
         reply = self._dispatch(frame)
         self._last = (key, reply)
         return reply
+
+    def _retry_after_latch(self, code: P.ErrorCode) -> None:
+        """A fault just latched (and vented): a retry of the last request must not be answered
+        from before it. A cached ACK (but VENT's, still true) becomes ERROR ``code``; a cached
+        reading (STATE, POSE) is read again when the retry comes; ERRORs stay."""
+        if self._last is None:
+            return
+        key, reply = self._last
+        if isinstance(reply, P.Ack) and reply.msg_id != P.MsgId.VENT:
+            self._last = (key, self._error(code, reply.msg_id))
+        elif reply is not None and not isinstance(reply, (P.Ack, P.Error)):
+            self._last = (key, None)
 
     def _stale(self, frame: P.Frame) -> P.Message:
         self._event("refused", f"0x{frame.msg_id:02X} seq {frame.seq} not above {self._last_seq} (a replay)")

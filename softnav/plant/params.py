@@ -62,6 +62,7 @@ def pump_params(cfg: Config) -> PumpParams:
         slew_kpa_s=p.slew_kpa_s,
         pv_tolerance_kpa=p.pv_tolerance_kpa,
         seed=p.seed,
+        sensor_tolerance_kpa=p.sensor_tolerance_kpa or 0.0,
     )
 
 

@@ -13,7 +13,9 @@ What the firmware does, whatever the host sends (``docs/protocol.md``):
   ``OUT_OF_RANGE`` otherwise; these are real checks, not ``assert`` (``python -O``
   keeps them);
 * **slew limit**: the pressure target follows an accepted setpoint at most
-  ``slew_kpa_s`` per second (both directions; a vent is immediate);
+  ``slew_kpa_s`` per second (both directions; a vent is immediate), and never above the
+  ceiling ``u_max_kpa - sensor_tolerance_kpa`` on the sensors' scale (the true pressure
+  stays <= u_max for any sensor within its stated tolerance);
 * **watchdog**: a session with no ``HEARTBEAT`` / accepted ``SET_PRESSURE`` (or ARM,
   RESET_FAULT, HELLO) for ``watchdog_s`` is closed; if armed, the pump vents and
   latches ``WATCHDOG``. The check runs on the server's own watchdog thread, every
@@ -21,7 +23,12 @@ What the firmware does, whatever the host sends (``docs/protocol.md``):
 * **fault latch**: an over-pressure, an invalid (non-finite) reading, a reading
   inconsistent with the piston volume (P-V check, ``SENSOR_PV``) or an exception in
   the device code (``INTERNAL``) vents and latches a fault; the first fault stands
-  until a ``RESET_FAULT`` naming it.
+  until a ``RESET_FAULT`` naming it. The vent needs no P-V model (valves open, pistons
+  home), so it succeeds when the model is what failed; a retried request whose original
+  was acknowledged before the latch is answered FAULT_LATCHED, never the cached ACK.
+
+The dynamics and the checks run in :meth:`PumpDevice.tick`, which the server calls from its
+own tick thread (:mod:`.server`), never from the communications thread.
 
 The chamber physics comes from a :class:`~softnav.plant.robot.RobotPlant`.
 """
@@ -89,6 +96,11 @@ class PumpParams:
         so the pump reaches the pressure its sensor reads as the setpoint: the true pressure
         is ``(setpoint - offset) / gain``, and the P-V check compares readings in sensor
         units. None: an ideal sensor (gain 1, offset 0).
+    sensor_tolerance_kpa : float
+        The pressure sensors' stated tolerance: ``|reading - true| <= sensor_tolerance_kpa``
+        over ``[0, u_max]`` (a datasheet's total error band). The pump holds at most
+        ``u_max - sensor_tolerance_kpa`` on its sensors' scale, so the true pressure stays
+        <= u_max; a simulated sensor whose calibration error exceeds it is refused.
     """
 
     watchdog_s: float
@@ -103,6 +115,7 @@ class PumpParams:
     max_events: int = 100_000
     sensor_gain: tuple[float, ...] | None = None
     sensor_offset_kpa: tuple[float, ...] | None = None
+    sensor_tolerance_kpa: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("sensor_gain", "sensor_offset_kpa"):
@@ -112,7 +125,7 @@ class PumpParams:
         if self.sensor_gain is not None and not all(g > 0 for g in self.sensor_gain):
             raise ValueError(f"PumpParams.sensor_gain must be > 0, got {self.sensor_gain}")
         positive = ("watchdog_s", "trip_factor", "max_piston_rate_mm3_s", "slew_kpa_s", "pv_tolerance_kpa")
-        for name in positive + ("sensor_noise_kpa",):
+        for name in positive + ("sensor_noise_kpa", "sensor_tolerance_kpa"):
             value = getattr(self, name)
             if not math.isfinite(value) or value < 0 or (name in positive and value == 0):
                 raise ValueError(
@@ -222,6 +235,13 @@ class PumpDevice(FramedDevice):
         if self._gain.shape != (self.n_chambers,) or self._offset.shape != (self.n_chambers,):
             raise ValueError(f"PumpParams.sensor_gain / sensor_offset_kpa: need {self.n_chambers} values each")
         self._pv_bad_s = 0.0
+        #: the pistons' home, where the chambers hold atmosphere (the P-V model once, at power-up)
+        self._vent_volumes = np.array(plant.volume_from_pressure(np.zeros(self.n_chambers)), dtype=float)
+        self.sensor_tolerance_kpa = float(params.sensor_tolerance_kpa)
+        self._check_sensor_tolerance()
+        #: the highest pressure the pump holds, on its sensors' scale: u_max less the sensors'
+        #: stated tolerance, so that the true pressure stays <= u_max (a setpoint above is clamped)
+        self.ceiling_kpa = self.u_max_kpa - self.sensor_tolerance_kpa
         self._boot()
 
     # ---- public state
@@ -265,6 +285,19 @@ class PumpDevice(FramedDevice):
             np.array([c[1] for c in commands], dtype=float).reshape(len(commands), n),
         )
 
+    def _check_sensor_tolerance(self) -> None:
+        """The simulated sensors' calibration error over [0, u_max] within their stated tolerance."""
+        if not self.sensor_tolerance_kpa < self.u_max_kpa:
+            raise ValueError(f"sensor_tolerance_kpa = {self.sensor_tolerance_kpa} must be below u_max {self.u_max_kpa}")
+        # reading - true = (gain - 1) p + offset: linear in p, largest at p = 0 or u_max
+        error = np.maximum(np.abs(self._offset), np.abs((self._gain - 1.0) * self.u_max_kpa + self._offset))
+        if np.any(error > self.sensor_tolerance_kpa):
+            raise ValueError(
+                f"the pressure sensors read up to {error.max():.4g} kPa off the true pressure over [0, "
+                f"{self.u_max_kpa}] kPa (gain {self._gain.tolist()}, offset {self._offset.tolist()}): above "
+                f"their stated tolerance sensor_tolerance_kpa = {self.sensor_tolerance_kpa}"
+            )
+
     def true_from_reading(self, reading_kpa: np.ndarray) -> np.ndarray:
         """The true pressures (n,) kPa at which the sensors read ``reading_kpa`` (n,)."""
         return (np.asarray(reading_kpa, dtype=float) - self._offset) / self._gain
@@ -290,16 +323,24 @@ class PumpDevice(FramedDevice):
             raise ValueError(f"dt must be finite and >= 0, got {dt}")
         with self._lock:
             self.check_watchdog()
-            self._target = step_toward(self._target, self._setpoints, self.params.slew_kpa_s * dt)
-            # armed, the pistons hold what the sensors read as the target; disarmed the vent
-            # valve is open: atmosphere (true 0 kPa) whatever the sensors' offsets
-            true_target = self.true_from_reading(self._target) if self._armed else np.zeros(self.n_chambers)
-            target_v = self._plant.volume_from_pressure(true_target)
-            max_step = self.params.max_piston_rate_mm3_s * dt
-            self._volumes = step_toward(self._volumes, np.asarray(target_v, dtype=float), max_step)
-            self._sense()
+            if self._armed:  # the pistons hold what the sensors read as the target, at most the ceiling
+                self._move_pistons(dt)
+            else:  # the vent valve is open: atmosphere (true 0 kPa), whatever the P-V model
+                self._volumes = self._vent_volumes.copy()
+                self._pressure = np.zeros(self.n_chambers)
+            self._read_sensors()
             self._record()  # the reading that may trip is kept, then the vent's row
             self._check_sensors(dt)
+
+    def _move_pistons(self, dt: float) -> None:
+        """Slew the target toward the setpoints, move the pistons toward the volume that holds it."""
+        self._target = np.minimum(
+            step_toward(self._target, self._setpoints, self.params.slew_kpa_s * dt), self.ceiling_kpa
+        )
+        target_v = self._plant.volume_from_pressure(self.true_from_reading(self._target))
+        max_step = self.params.max_piston_rate_mm3_s * dt
+        self._volumes = step_toward(self._volumes, np.asarray(target_v, dtype=float), max_step)
+        self._pressure = np.array(self._plant.pressure_from_volume(self._volumes), dtype=float)
 
     def fail(self, detail: str) -> None:
         """An exception escaped the device code: vent and latch INTERNAL."""
@@ -314,18 +355,16 @@ class PumpDevice(FramedDevice):
         self._clear_session()
         self._setpoints = np.zeros(self.n_chambers)
         self._target = np.zeros(self.n_chambers)
-        self._volumes = self._zero_volume()
+        self._volumes = self._vent_volumes.copy()
+        self._pressure = np.zeros(self.n_chambers)
         self._pv_bad_s = 0.0
         self._alive()
-        self._sense()
+        self._read_sensors()
         self._event("boot", f"boot_id={self.boot_id}")
         self._record()
 
-    def _zero_volume(self) -> np.ndarray:
-        return np.array(self._plant.volume_from_pressure(np.zeros(self.n_chambers)), dtype=float)
-
-    def _sense(self) -> None:
-        self._pressure = np.array(self._plant.pressure_from_volume(self._volumes), dtype=float)
+    def _read_sensors(self) -> None:
+        """The sensor readings (n,) of the true pressures ``_pressure``: calibration error, noise, failures."""
         noise = self._rng.normal(0.0, self.params.sensor_noise_kpa, self.n_chambers)
         measured = self._gain * self._pressure + self._offset + noise
         stuck = ~np.isnan(self._stuck)
@@ -354,7 +393,8 @@ class PumpDevice(FramedDevice):
             self._latch(P.FaultCode.OVERPRESSURE, f"measured {measured.tolist()} > trip {self.trip_kpa}")
             return
         # P-V plausibility: the pistons' displaced volume implies a pressure through the P-V curve
-        implied = self._gain * np.asarray(self._plant.pressure_from_volume(self._volumes), dtype=float) + self._offset
+        # (evaluated by the tick that moved them; vented: atmosphere), read by a sensor
+        implied = self._gain * self._pressure + self._offset
         gap = np.abs(measured - implied)
         if np.all(gap <= self.params.pv_tolerance_kpa):
             self._pv_bad_s = 0.0
@@ -387,6 +427,7 @@ class PumpDevice(FramedDevice):
             return  # the first fault stands
         self._fault = fault
         self._pv_bad_s = 0.0
+        self._retry_after_latch(P.ErrorCode.FAULT_LATCHED)
         log.warning("pump fault %s: %s", fault.name, detail)
         self._event("alarm", f"{fault.name}: {detail}")
         self._vent(f"fault {fault.name}")
@@ -395,8 +436,11 @@ class PumpDevice(FramedDevice):
         self._armed = False
         self._setpoints = np.zeros(self.n_chambers)
         self._target = np.zeros(self.n_chambers)
-        self._volumes = self._zero_volume()  # vent valve open: chambers at atmosphere
-        self._sense()
+        # the vent valve open: chambers at atmosphere, pistons home. No P-V model here: a vent
+        # must succeed when the model is what failed
+        self._volumes = self._vent_volumes.copy()
+        self._pressure = np.zeros(self.n_chambers)
+        self._read_sensors()
         self._event("vent", reason)
         self._record()
 
@@ -454,10 +498,11 @@ class PumpDevice(FramedDevice):
             return self._error(P.ErrorCode.FAULT_LATCHED, P.MsgId.SET_PRESSURE)
         if not self._armed:
             return self._error(P.ErrorCode.NOT_ARMED, P.MsgId.SET_PRESSURE)
-        self._setpoints = u.copy()
+        self._setpoints = np.minimum(u, self.ceiling_kpa)  # the true pressure stays <= u_max
         self._alive()
         self._commands.append((self._clock(), u.copy()))
-        self._event("setpoint", str(u.tolist()))
+        clamped = "" if np.all(u <= self.ceiling_kpa) else f" (held at most {self.ceiling_kpa} kPa)"
+        self._event("setpoint", f"{u.tolist()}{clamped}")
         self._record()
         return self._ack(P.MsgId.SET_PRESSURE)
 

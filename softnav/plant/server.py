@@ -1,12 +1,21 @@
 """Device side of the link: parse frames, dispatch by address, tick in real time.
 
-:class:`DeviceServer` runs two threads. The communications thread reads the line,
+:class:`DeviceServer` runs three threads. The communications thread reads the line,
 hands each valid frame to the logical device whose address it carries (pump
-``0x01``, tracker ``0x02``; frames to other addresses get no reply), writes the
-replies and ticks every device's dynamics on the monotonic clock. The watchdog
-thread, on its own timer, closes sessions that went quiet (the pump vents), so a
-communications thread stuck in a read or a write cannot keep a pump pressurised
-(the firmware requirement in docs/protocol.md: an independent timer interrupt).
+``0x01``, tracker ``0x02``; frames to other addresses get no reply) and writes the
+replies. The tick thread advances every device's dynamics and safety checks (slew
+limit, pistons, sensors, trip, P-V plausibility) on its own deadline, every ``tick_s``
+of the monotonic clock, whatever arrives on the line: a flood of junk or of refused
+frames keeps the communications thread busy, never the trip (the firmware's timer
+interrupt; ``benchmarks/bench_tick.py`` measures the largest tick gap under floods).
+The watchdog thread, on a third timer, closes sessions that went quiet (the pump
+vents), so neither a communications thread stuck in a read or a write nor a stuck
+tick can keep a pump pressurised (docs/protocol.md: an independent timer interrupt).
+
+The threads share one interpreter: while a server runs, the interpreter's thread switch
+interval is held at a quarter tick (``sys.setswitchinterval``; CPython's default, 5 ms,
+lets a busy communications thread hold the tick thread off for 2.5 ticks), restored when
+the last server stops.
 
 Any exception out of a device's ``handle`` or ``tick`` is caught: the device goes
 to its safe state (``fail``: the pump vents and latches INTERNAL) and the loop goes
@@ -19,6 +28,8 @@ from __future__ import annotations
 import contextlib
 import gc
 import logging
+import os
+import sys
 import threading
 import time
 from collections.abc import Iterable, Iterator
@@ -44,6 +55,8 @@ class ServerStats:
     unknown_address: int = 0
     ticks: int = 0
     max_tick_gap_s: float = 0.0
+    #: ticks that came more than two tick periods after the one before
+    late_ticks: int = 0
     device_errors: int = 0
     watchdog_checks: int = 0
 
@@ -71,7 +84,7 @@ class DeviceServer:
         The device end of the line (pty master ``FdLink``, a serial port, ...).
         Its read timeout should be short (the loop sets it to ``tick_s / 2``).
     tick_s : float
-        Period of the device ticks (dynamics, watchdog, trips).
+        Period of the device ticks (dynamics, watchdog, trips), on the tick thread.
     idle_flush_s : float
         After this long without a byte, a held partial frame is declared
         truncated and rescanned (see ``FrameParser.flush``).
@@ -100,6 +113,7 @@ class DeviceServer:
         self.parser = P.FrameParser(max_payload=bound)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        self._ticker: threading.Thread | None = None
         self._watchdog: threading.Thread | None = None
 
     # ---- lifecycle
@@ -107,19 +121,25 @@ class DeviceServer:
         if self._thread is not None:
             raise RuntimeError("server already started")
         self.link.timeout = self.tick_s / 2
+        _hold_switch_interval(self.tick_s / 4)
         self._thread = threading.Thread(target=self._run, name="softnav-device-server", daemon=True)
+        self._ticker = threading.Thread(target=self._run_ticks, name="softnav-device-tick", daemon=True)
         self._watchdog = threading.Thread(target=self._run_watchdog, name="softnav-device-watchdog", daemon=True)
         self._watchdog.start()
+        self._ticker.start()
         self._thread.start()
         return self
 
     def stop(self, timeout: float = 2.0) -> None:
         """Stop the loop; raise RuntimeError if the loop had died of an error."""
         self._stop.set()
-        for thread in (self._thread, self._watchdog):
+        started = self._thread is not None
+        for thread in (self._thread, self._ticker, self._watchdog):
             if thread is not None:
                 thread.join(timeout)
-        self._thread = self._watchdog = None
+        self._thread = self._ticker = self._watchdog = None
+        if started:
+            _release_switch_interval()
         if self.error is not None:
             raise RuntimeError("device server loop failed") from self.error
 
@@ -135,11 +155,11 @@ class DeviceServer:
 
     # ---- loop
     def _run(self) -> None:
+        """The communications thread: read, parse, dispatch, reply."""
         try:
-            last_tick = last_byte = self._clock()
+            last_byte = self._clock()
             while not self._stop.is_set():
                 last_byte = self._receive(last_byte)
-                last_tick = self._maybe_tick(last_tick)
         except (OSError, serial.SerialException) as exc:
             self.error = exc
             log.exception("device server loop stopped: link error")
@@ -151,6 +171,7 @@ class DeviceServer:
 
     def _run_watchdog(self) -> None:
         """The watchdog on its own timer: every tick, each device closes a quiet session."""
+        _timer_priority()
         while not self._stop.wait(self.tick_s):
             for device in self.devices.values():
                 try:
@@ -181,11 +202,26 @@ class DeviceServer:
             self._dispatch(self.parser.flush())
         return last_byte
 
-    def _maybe_tick(self, last_tick: float) -> float:
-        now = self._clock()
-        dt = now - last_tick
-        if dt < self.tick_s:
-            return last_tick
+    def _run_ticks(self) -> None:
+        """The tick thread: every ``tick_s`` (a deadline, not a sleep after the work), tick each device."""
+        _timer_priority()
+        try:
+            last = self._clock()
+            deadline = last + self.tick_s
+            while not self._stop.is_set():
+                wait = deadline - self._clock()
+                if wait > 0 and self._stop.wait(wait):
+                    return
+                now = self._clock()
+                self._tick_all(now - last)
+                last = now
+                deadline = max(deadline + self.tick_s, now)  # a late tick does not bunch the next ones
+        except Exception as exc:  # noqa: BLE001  # a bug of the tick loop itself: vent, then stop
+            self.error = exc
+            log.exception("device tick loop stopped")
+            self._fail_all(f"{type(exc).__name__} in the tick loop: {exc}")
+
+    def _tick_all(self, dt: float) -> None:
         for device in self.devices.values():
             try:
                 device.tick(dt)
@@ -195,7 +231,7 @@ class DeviceServer:
                 self._fail(device, f"{type(exc).__name__} in tick: {exc}")
         self.stats.ticks += 1
         self.stats.max_tick_gap_s = max(self.stats.max_tick_gap_s, dt)
-        return now
+        self.stats.late_ticks += int(dt > 2.0 * self.tick_s)
 
     def _dispatch(self, frames: list[P.Frame]) -> None:
         for frame in frames:
@@ -270,3 +306,38 @@ def frozen_heap() -> Iterator[None]:
 
 
 _FROZEN: list = []  # frozen_heap's depth
+
+
+def _timer_priority() -> None:
+    """Run the calling thread (the tick or the watchdog thread) at the lowest real-time priority
+    (``SCHED_FIFO`` 1) where the OS allows it, as the firmware's timer interrupts preempt its
+    main loop: on a loaded machine the scheduler then wakes the tick on time. Where it is
+    not allowed (no privilege, another OS), the thread stays at normal priority."""
+    setter = getattr(os, "sched_setscheduler", None)
+    if setter is None:
+        return
+    try:
+        setter(0, os.SCHED_FIFO, os.sched_param(1))  # 0: the calling thread (Linux)
+    except (OSError, AttributeError) as exc:
+        log.debug("device timer thread at normal priority: %s", exc)
+
+
+_SWITCH: list[float] = []  # the interpreter's switch interval before the first running server
+
+
+def _hold_switch_interval(interval_s: float) -> None:
+    """Lower the interpreter's thread switch interval to ``interval_s`` (never raise it)
+    while a server runs: a thread waiting for the interpreter gets it within that long."""
+    if not _SWITCH:
+        _SWITCH.append(sys.getswitchinterval())
+    else:
+        _SWITCH.append(_SWITCH[-1])
+    sys.setswitchinterval(min(sys.getswitchinterval(), interval_s))
+
+
+def _release_switch_interval() -> None:
+    """Undo one ``_hold_switch_interval``; the last running server restores the old interval."""
+    if _SWITCH:
+        previous = _SWITCH.pop()
+        if not _SWITCH:
+            sys.setswitchinterval(previous)

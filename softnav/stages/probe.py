@@ -29,7 +29,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from softnav.config import Config
+from softnav.config import Config, pressure_ceiling_kpa
 from softnav.errors import EXIT_INTERRUPTED, SoftnavError
 from softnav.stages.base import RunContext, Stage, Summary
 
@@ -94,7 +94,7 @@ class ProbeStage(Stage):
         from softnav.stages.track import end_sessions
 
         output = Path(output)
-        n, u_max = cfg.robot.geometry.n_chambers, cfg.robot.u_max_kpa
+        n, u_max = cfg.robot.geometry.n_chambers, pressure_ceiling_kpa(cfg)
         points, phases = probe_sequence(n, u_max, cfg.probe)
         t_start = time.monotonic()
         tr = cfg.track

@@ -20,7 +20,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
-from softnav.config import Config
+from softnav.config import Config, pressure_ceiling_kpa
 from softnav.errors import InputError, SoftnavError
 from softnav.stages.base import RunContext, Stage, Summary, config_files, need
 
@@ -166,7 +166,7 @@ def _run_on_link(cfg, controller, cavity, url, robot, src, live, n_steps, ctx, o
     log_ = TrackLog(cfg.robot.geometry.n_chambers)
     tr = cfg.track
     with open_link(url) as link:
-        pump = PumpClient(link, tr.retries, tr.timeout_s, u_max_kpa=cfg.robot.u_max_kpa)
+        pump = PumpClient(link, tr.retries, tr.timeout_s, u_max_kpa=pressure_ceiling_kpa(cfg))
         tracker = TrackerClient(link, tr.retries, tr.timeout_s)
         tl = TeleopLoop(cfg, controller, cavity, pump, tracker, robot, log_, src, live)
         try:

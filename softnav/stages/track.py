@@ -28,7 +28,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from softnav.config import Config, resolve_file
+from softnav.config import Config, pressure_ceiling_kpa, resolve_file
 from softnav.errors import InputError, SoftnavError
 from softnav.stages.base import RunContext, Stage, Summary, config_files, need
 
@@ -396,7 +396,7 @@ def _run_on_link(
     log_ = TrackLog(cfg.robot.geometry.n_chambers)
     tr = cfg.track
     with open_link(url) if fake is None else contextlib.nullcontext(robot.server) as link:
-        pump = PumpClient(link, tr.retries, tr.timeout_s, u_max_kpa=cfg.robot.u_max_kpa)
+        pump = PumpClient(link, tr.retries, tr.timeout_s, u_max_kpa=pressure_ceiling_kpa(cfg))
         tracker = TrackerClient(link, tr.retries, tr.timeout_s)
         feedback = precompensate = None
         if ctx.open_loop:

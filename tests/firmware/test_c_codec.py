@@ -459,3 +459,17 @@ def test_libfuzzer_parser_bounded_run(tmp_path):
         [str(exe), "-max_total_time=10", "-max_len=4096", str(corpus)], capture_output=True, text=True, timeout=120
     )
     assert run.returncode == 0, run.stderr[-2000:]
+
+
+def test_ci_fuzzer_script_runs_bounded_or_says_why_not(tmp_path):
+    """firmware/run_fuzzer.sh (the CI's bounded libFuzzer run): a clean run, or a skip message."""
+    run = subprocess.run(
+        ["bash", str(FIRMWARE / "run_fuzzer.sh"), "3"], capture_output=True, text=True, timeout=300, cwd=tmp_path
+    )
+    assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-2000:]
+    clang, _ = _clang_fuzzer()
+    if clang is None:
+        assert "libFuzzer skipped: clang not found" in run.stdout
+    else:
+        assert "libFuzzer: 3 s of firmware/fuzz_parser.c, no failure" in run.stdout or "skipped" in run.stdout
+    assert not list(tmp_path.glob("crash-*"))

@@ -209,7 +209,8 @@ def test_watchdog_thread_vents_while_the_comms_thread_hangs():
             time.sleep(0.01)
             ticks = server.stats.ticks
             time.sleep(WATCHDOG_S + 0.15)
-            assert server.stats.ticks == ticks  # the communications thread is stuck: no tick ran
+            # the communications thread is stuck; the tick thread goes on (~175 ticks in 0.35 s)
+            assert server.stats.ticks - ticks > 0.5 * (WATCHDOG_S + 0.15) / TICK_S
             alarm = next(e for e in pump.events() if e.kind == "alarm")
             device_link.release.set()
     assert "WATCHDOG" in alarm.detail and pump.fault == P.FaultCode.WATCHDOG

@@ -4,6 +4,7 @@ deviation does what it says, against analytic values computed here."""
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -156,7 +157,7 @@ def test_line_compliance_softens_the_pv_relation_by_the_analytic_amount():
     assert np.allclose(rig.pressure_from_volume(v), p, atol=1e-6)
 
 
-def _pump(gain, offset, plant):
+def _pump(gain, offset, plant, tolerance=1.6):
     params = PumpParams(
         watchdog_s=10.0,
         trip_factor=1.5,
@@ -167,6 +168,7 @@ def _pump(gain, offset, plant):
         seed=0,
         sensor_gain=tuple(gain),
         sensor_offset_kpa=tuple(offset),
+        sensor_tolerance_kpa=tolerance,
     )
     return PumpDevice(3, 55.0, plant, params, clock=lambda: 0.0)
 
@@ -187,6 +189,48 @@ def test_sensor_gain_and_offset():
     assert np.allclose(pump.true_pressure(), (setpoint - offset) / gain, atol=1e-9)
     assert np.allclose(pump.snapshot().measured_kpa, setpoint, atol=1e-9)
     assert pump.fault == P.FaultCode.NONE
+
+
+def _at_u_max(pump):
+    from softnav.plant import protocol as P
+
+    pump._armed = True
+    assert isinstance(pump._on_set_pressure(P.SetPressure(np.full(3, 55.0))), P.Ack)  # u_max: accepted
+    for _ in range(100):
+        pump.tick(0.01)
+    return pump.true_pressure()
+
+
+def test_the_true_pressure_stays_below_u_max_on_the_fabricated_rig():
+    from softnav.config import pressure_ceiling_kpa
+    from softnav.plant.params import pump_params
+
+    cfg = load_config(ROOT / "configs" / "ci_fabricated.yaml")
+    params = pump_params(cfg)
+    gain, offset = D.sensor_calibration(cfg.plant.deviations, 3)
+    # the drawn sensors, closed form: reading = g p + o; chamber 1 reads 55 at 56.1 kPa true
+    assert (55.0 - offset[1]) / gain[1] == pytest.approx(56.11, abs=0.01)
+    ceiling = pressure_ceiling_kpa(cfg)
+    assert ceiling == cfg.robot.u_max_kpa - cfg.plant.sensor_tolerance_kpa == 53.5
+    true = _at_u_max(PumpDevice(3, 55.0, LinearPlant(), replace(params, sensor_noise_kpa=0.0), clock=lambda: 0.0))
+    assert np.allclose(true, (ceiling - offset) / gain, atol=1e-9)  # held at the ceiling's reading
+    assert np.all(true <= cfg.robot.u_max_kpa) and true.max() == pytest.approx(54.59, abs=0.01)
+
+
+def test_the_host_clamps_to_the_same_ceiling(ci_config):
+    from softnav.config import pressure_ceiling_kpa
+    from softnav.control.safety import safe_command
+
+    cfg = load_config(ROOT / "configs" / "ci_fabricated.yaml")
+    sent = safe_command(np.array([55.0, 54.0, 10.0]), pressure_ceiling_kpa(cfg), np.zeros(3))
+    assert np.allclose(sent, [53.5, 53.5, 10.0])
+    assert pressure_ceiling_kpa(ci_config) == ci_config.robot.u_max_kpa  # an ideal sensor: no margin
+
+
+def test_a_sensor_outside_its_stated_tolerance_is_refused():
+    gain, offset = np.array([1.02, 0.985, 1.0]), np.array([0.4, -0.6, 0.0])  # up to 1.5 kPa off
+    with pytest.raises(ValueError, match=r"above their stated tolerance sensor_tolerance_kpa = 1\.4"):
+        _pump(gain, offset, LinearPlant(), tolerance=1.4)
 
 
 def test_sensor_calibration_is_seeded_and_has_the_configured_spread():
