@@ -23,7 +23,7 @@ import numpy as np
 
 from softnav.config import Config
 from softnav.errors import InputError
-from softnav.hashing import file_hash, sections_hash
+from softnav.hashing import sections_hash
 from softnav.rom.model import RomSample
 
 log = logging.getLogger(__name__)
@@ -63,11 +63,13 @@ class SnapshotSet:
         self.N = N
 
     def field(self, i: int) -> np.ndarray:
+        """(n, 3) mm: displacement field of row i of ``self.P``, its source snapshot rotated by k chambers."""
         m, k = self.src[i]
         u = np.asarray(self.U0[m], float)
         return u if k == 0 else self._rot(u, self.maps[k], int(k), self.N)
 
     def nearest(self, p: np.ndarray) -> int:
+        """Row of ``self.P`` nearest (Euclidean, kPa) to the pressures p (N,)."""
         return int(np.argmin(np.linalg.norm(self.P - p, axis=1)))
 
 
@@ -275,7 +277,3 @@ def _rom_errors(rom, cfg, states: FemState):
         pos.append(float(np.linalg.norm(res.pose.position_mm - tip)))
         ax.append(math.degrees(math.acos(float(np.clip(res.pose.axis @ axis, -1.0, 1.0)))))
     return np.asarray(pos), np.asarray(ax)
-
-
-def sweep_file_hash(path: Path) -> str:
-    return file_hash(path)

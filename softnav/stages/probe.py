@@ -31,15 +31,19 @@ import numpy as np
 
 from softnav.config import Config, pressure_ceiling_kpa
 from softnav.errors import EXIT_INTERRUPTED, SoftnavError
-from softnav.stages.base import RunContext, Stage, Summary
+from softnav.stages.base import Flag, RunContext, Stage, Summary, flags
 
 log = logging.getLogger(__name__)
 
-__all__ = ["ProbeStage", "ProbeSummary", "ProbeAborted"]
+__all__ = ["ProbeAborted", "ProbeStage", "ProbeSummary"]
 
 
 @dataclass(frozen=True)
 class ProbeSummary(Summary):
+    """A probe run: ``status`` "completed" or "aborted" and its ``message``, the design's
+    ``points`` and how many ``settled``, the tracker ``readings`` logged, ``simulated`` True
+    against the simulated robot."""
+
     name: str
     status: str
     message: str
@@ -50,6 +54,7 @@ class ProbeSummary(Summary):
     simulated: bool
 
     def line(self) -> str:
+        """The status and message, the points settled of all, the readings and the duration."""
         return (
             f"{self.name}: probe {self.status} ({self.message}); {self.settled} of {self.points} points "
             f"settled, {self.readings} readings in {self.seconds:.1f} s -> {self.output}"
@@ -84,11 +89,39 @@ class ProbeStage(Stage):
     sections = ("robot.u_max_kpa", "robot.geometry.n_chambers", "plant", "probe", "track")
     inputs = ("truth",)
 
+    command_help = """Calibration run: a space-filling design over [0, u_max]^N, each point held until the
+    tip pose settles (docs/probe.md).
+
+    Exit codes: 0 completed; 1 stopped early (a device fault, a bad tracker reading: the
+    pump is vented and the partial log written to ``*.aborted.h5``) or a point that did not
+    settle; 2 bad input; 130 Ctrl-C (vented, the partial log written)."""
+    config_help = "Config YAML (robot, plant, probe, track)."
+    input_flags = flags(
+        truth=Flag(
+            ("--truth",),
+            "Truth sweep of the simulated robot (default: computed for the plant config, cached beside -o).",
+        )
+    )
+    output_flag = Flag(("-o", "--output"), "Output probe.h5.", ...)
+    context_flags = flags(
+        port=Flag(("--port",), "Serial port / URL of the robot (default: simulate in-process)."),
+        progress=Flag(("--progress/--no-progress",), "Show a progress bar.", True),
+    )
+
     def inputs_for(self, cfg: Config) -> tuple[str, ...]:
         """``truth``, plus ``truth_rom`` with ``plant.model: rom`` (the plant's reduced model)."""
         return self.inputs + (("truth_rom",) if cfg.plant.model == "rom" else ())
 
     def run(self, cfg: Config, inputs: Mapping[str, Path], output: Path, ctx: RunContext) -> ProbeSummary:
+        """Hold each point of the probe design on the robot of ``ctx.port`` (else the
+        simulated one, on a pty with ``probe.realtime``, else on a fake clock) and write probe.h5.
+
+        Raises
+        ------
+        ProbeAborted
+            The run stopped early; the pump is vented and the log written to
+            ``probe.aborted.h5``.
+        """
         from softnav.control.probe import ProbeRun, probe_sequence, run_probe
         from softnav.plant.clients import PumpClient, TrackerClient
         from softnav.stages.track import end_sessions

@@ -16,7 +16,7 @@ from softnav.hashing import content_hash
 from softnav.io import schema
 from softnav.io.files import write_text
 from softnav.report import stats as stats_mod
-from softnav.stages.base import RunContext, Stage, Summary, config_files, need
+from softnav.stages.base import Flag, RunContext, Stage, Summary, config_files, flags, need
 
 log = logging.getLogger(__name__)
 
@@ -28,10 +28,14 @@ FIG7_FRACTIONS = ((0.0, 0.0), (0.5, 0.0), (1.0, 0.0), (1.0, 0.5))
 
 @dataclass(frozen=True)
 class ReportSummary(Summary):
+    """A report: ``stats`` the error statistics of the main run's tracking phase (the top
+    level of stats.json: ``error_mean_mm``, ``error_rms_mm``, ``within_10mm_fraction``, ...)."""
+
     name: str
     stats: dict
 
     def line(self) -> str:
+        """The main run's error mean, std, RMS and max, the share within 10 mm and the steps."""
         st = self.stats
         return (
             f"{self.name}: error mean {st['error_mean_mm']:.2f} mm, std {st['error_std_mm']:.2f} mm, "
@@ -41,6 +45,7 @@ class ReportSummary(Summary):
 
 
 def short_title(cfg: Config) -> str:
+    """The figures' title: the config's name and the first 8 digits of its hash."""
     return f"{cfg.name} [{content_hash(cfg)[:8]}]"
 
 
@@ -134,12 +139,38 @@ class ReportStage(Stage):
     inputs = ("sweep", "track")
     #: side by side when the pipeline runs them (stats.json ``closed_loop_nominal``, ...)
     optional_inputs = ("open_loop", "nominal", "calibrate")
+
+    command_help = """The paper's figures 6-9 and error statistics; with the optional runs, the nominal and
+    calibrated model, open and closed loop, side by side (stats.json ``closed_loop_nominal``,
+    ``open_loop_nominal``, ``closed_loop_calibrated``, ``open_loop_calibrated``; fig_models)."""
+    config_help = "Config YAML (the one the sweep and the track run used)."
+    input_flags = flags(
+        sweep=Flag(("--sweep",), "sweep.h5 (Fig. 6 angle maps, Fig. 7 shapes).", ...),
+        track=Flag(("--track",), "track.h5 of a run (Figs. 8, 9 and the statistics).", ...),
+        open_loop=Flag(("--open-loop-track",), "track.h5 of the open-loop run of the same table (track --open-loop)."),
+        nominal=Flag(("--nominal",), "Folder of the nominal model's runs (track.h5, track_open.h5; stage nominal)."),
+        calibrate=Flag(
+            ("--calibration",), "Output folder of softnav calibrate: the track is then the calibrated model's."
+        ),
+    )
+    output_flag = Flag(("-o", "--output"), "Output folder: PNG + PDF figures, stats.json, stats.md.", ...)
     solve_missing = True
 
     def files(self, cfg: Config, base_dir: Path | None = None) -> dict[str, Path]:
+        """``cavity.mesh_file`` of a mesh cavity: Fig. 8 draws its surface."""
         return config_files(cfg, ("cavity.mesh_file",), base_dir)
 
     def run(self, cfg: Config, inputs: Mapping[str, Path], output: Path, ctx: RunContext) -> ReportSummary:
+        """Figures 6-9 (and fig_models beside the optional runs), stats.json and stats.md of
+        ``inputs["sweep"]`` and ``inputs["track"]`` into the folder ``output``; with
+        ``inputs["calibrate"]`` the calibration's errors as well.
+
+        Raises
+        ------
+        InputError
+            A sweep of another robot (chamber count, mesh), a track with no tracking step,
+            or an unreadable calibration.json.
+        """
         from softnav.mesh.build import build_mesh
         from softnav.report import figures
 

@@ -22,15 +22,18 @@ from pathlib import Path
 
 from softnav.config import Config, pressure_ceiling_kpa
 from softnav.errors import InputError, SoftnavError
-from softnav.stages.base import RunContext, Stage, Summary, config_files, need
+from softnav.stages.base import Flag, RunContext, Stage, Summary, config_files, flags, need, option
 
 log = logging.getLogger(__name__)
 
-__all__ = ["TeleopStage", "TeleopSummary", "TeleopAborted", "open_source", "display_available"]
+__all__ = ["TeleopAborted", "TeleopOptions", "TeleopStage", "TeleopSummary", "display_available", "open_source"]
 
 
 @dataclass(frozen=True)
 class TeleopSummary(Summary):
+    """A tele-operation: ``status`` and ``message`` (how it ended), the steps logged, of
+    them ``held_steps`` with the dead-man released, the duration and the input's name."""
+
     status: str
     message: str
     steps: int
@@ -39,6 +42,7 @@ class TeleopSummary(Summary):
     source: str
 
     def line(self) -> str:
+        """The input, status, message and duration, and the steps held by the dead-man."""
         return (
             f"teleop ({self.source}): {self.status} ({self.message}) in {self.seconds:.1f} s; "
             f"{self.held_steps} of {self.steps} steps held by the dead-man -> {self.output}"
@@ -82,15 +86,44 @@ def open_source(spec: str, cfg: Config, cavity, window: bool):
     return ScriptedInput(read_script(path)), live
 
 
+@dataclass(frozen=True)
+class TeleopOptions:
+    """The options of ``softnav teleop``."""
+
+    source: str = option(
+        "--input", help="gamepad, keyboard (window arrows) or CSV time_s,dx,dy.", default="", required=True
+    )
+    window: bool = option("--window/--no-window", help="Live camera window (when a display exists).", default=True)
+
+
 class TeleopStage(Stage):
-    """Tele-operation of the (simulated) robot from an operator input."""
+    """Tele-operation of the (simulated) robot from an operator input (a command, not a
+    pipeline stage: it is interactive)."""
 
     name = "teleop"
     output = "teleop.h5"
     sections = ("robot", "cavity", "controller", "plant", "track", "teleop")
     inputs = ("lookup", "truth")
 
+    Options = TeleopOptions
+    command_help = """Tele-operate the robot: the stick moves the pointing point in the virtual camera image.
+
+    Exit codes: 0 completed (the script's end, or teleop.max_duration_s); 1 the input or the
+    window lost, or a device fault (the pump vented, the log written); 2 bad input;
+    130 Ctrl-C."""
+    config_help = "Config YAML (controller, plant, track, teleop)."
+    input_flags = flags(
+        lookup=Flag(("--lookup",), "lookup.h5 of the controller's model.", ...),
+        truth=Flag(("--truth",), "Truth sweep of the simulated robot (default: computed)."),
+    )
+    output_flag = Flag(("-o", "--output"), "Output teleop.h5.", ...)
+    context_flags = flags(
+        port=Flag(("--port",), "Serial port / URL of the robot (default: simulate)."),
+        progress=Flag(("--progress/--no-progress",), "Show a progress bar.", False),
+    )
+
     def files(self, cfg: Config, base_dir: Path | None = None) -> dict[str, Path]:
+        """``cavity.mesh_file`` of a mesh cavity: the controller's targets lie on it."""
         return config_files(cfg, ("cavity.mesh_file",), base_dir)
 
     def run(
@@ -99,10 +132,17 @@ class TeleopStage(Stage):
         inputs: Mapping[str, Path],
         output: Path,
         ctx: RunContext,
-        *,
-        source: str = "",
-        window: bool = False,
     ) -> TeleopSummary:
+        """Drive the robot of ``ctx.port`` (else the simulated one on a pty) from the input
+        ``--input`` with the controller on ``inputs["lookup"]``, until the script's end or
+        ``teleop.max_duration_s``, and write teleop.h5.
+
+        Raises
+        ------
+        TeleopAborted
+            The run stopped on a device fault, reset or dead link; the pump is vented and
+            the log written.
+        """
         from softnav.control.controller import Controller, controller_params
         from softnav.geometry.cavity import cavity_from_config
         from softnav.hashing import file_hash
@@ -115,7 +155,8 @@ class TeleopStage(Stage):
         table = load_table(lookup_path, cavity)
         controller = Controller(table, cavity, controller_params(cfg))
         _ = (table.target_tree, table.pressure_tree, table.target_bounds, table.coarse_targets)
-        src, live = open_source(source, cfg, cavity, window and display_available())
+        opts: TeleopOptions = self.options_in(ctx)
+        src, live = open_source(opts.source, cfg, cavity, opts.window and display_available())
         # a script ends at its last row's time (on the loop's clock; late steps shift it), a
         # live input at teleop.max_duration_s; the step count only bounds the loop
         duration = min(getattr(src, "duration_s", math.inf), cfg.teleop.max_duration_s)

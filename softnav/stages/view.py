@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import logging
 import os
+import sys
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -20,17 +21,22 @@ from pathlib import Path
 
 from softnav.config import Config
 from softnav.errors import InputError
-from softnav.stages.base import RunContext, Stage, Summary, config_files, need
+from softnav.io.files import check_output
+from softnav.stages.base import Flag, RunContext, Stage, Summary, config_files, flags, need, option
 
 log = logging.getLogger(__name__)
 
-__all__ = ["ViewStage", "ViewSummary", "load_body", "settings_of", "VIDEO_SUFFIXES"]
+__all__ = ["VIDEO_SUFFIXES", "ViewOptions", "ViewStage", "ViewSummary", "load_body", "settings_of"]
 
 VIDEO_SUFFIXES = (".mp4", ".gif")
 
 
 @dataclass(frozen=True)
 class ViewSummary(Summary):
+    """A render: the frames drawn, the duration, the body's source (the sweep's stored
+    displacements or an arc), ``pvd`` the ParaView series written, ``row`` the log row of a
+    single frame (.png)."""
+
     frames: int
     seconds: float
     body_source: str
@@ -38,12 +44,14 @@ class ViewSummary(Summary):
     row: int | None = None
 
     def line(self) -> str:
+        """The frames (or the one frame's step), the duration, the body's source and the files."""
         what = f"frame of step {self.row}" if self.row is not None else f"{self.frames} frames"
         extra = f" + ParaView series {self.pvd}" if self.pvd is not None else ""
         return f"view: {what} in {self.seconds:.1f} s (body: {self.body_source}) -> {self.output}{extra}"
 
 
 def settings_of(cfg: Config, fps: float | None = None):
+    """The renderer's settings from ``cfg.view``; ``fps`` (``--fps``) replaces ``view.fps``."""
     from softnav.view.render import ViewSettings
 
     v = cfg.view
@@ -92,6 +100,32 @@ def load_body(cfg: Config, sweep_path: Path | None):
     return ArcBody(g.length_mm, g.outer_radius_mm, frame=frame)
 
 
+def _output_suffix(output: Path | None, pvd: Path | None, time_s: float | None) -> str:
+    """The suffix of ``output`` in lower case ("" without one), checked: something to write,
+    a video or .png, and ``--time`` only with a .png."""
+    if output is None and pvd is None:
+        raise InputError("view: nothing to write (give -o OUT.mp4/.gif/.png and/or --pvd DIR)")
+    suffix = Path(output).suffix.lower() if output is not None else ""
+    if output is not None and suffix not in (*VIDEO_SUFFIXES, ".png"):
+        raise InputError(f"-o {output}: expected a .mp4, .gif or .png file")
+    if time_s is not None and output is not None and suffix != ".png":
+        raise InputError(f"--time {time_s}: a single frame needs -o FILE.png (got {output})")
+    return suffix
+
+
+@dataclass(frozen=True)
+class ViewOptions:
+    """The options of ``softnav view`` (and of a pipeline's view stage)."""
+
+    time_s: float | None = option("--time", help="Time (s) of the frame for a .png (default 0).", default=None)
+    pvd: Path | None = option("--pvd", help="Also write a ParaView time series into this folder.", default=None)
+    fps: float | None = option("--fps", help="Frames per second (default: one frame per logged step).", default=None)
+
+    def __post_init__(self) -> None:
+        if self.fps is not None and not self.fps > 0:
+            raise InputError(f"--fps {self.fps}: must be > 0")
+
+
 class ViewStage(Stage):
     """Renders a run: ``output`` .mp4 / .gif (every frame) or .png (the frame at ``time_s``)."""
 
@@ -100,7 +134,19 @@ class ViewStage(Stage):
     sections = ("robot", "cavity", "view")
     inputs = ("sweep", "track")
 
+    Options = ViewOptions
+    command_help = "Watch a run: virtual camera view, the deformed body in the cavity, the error trace."
+    config_help = "Config YAML of the run (robot, cavity, view)."
+    input_flags = flags(
+        track=Flag(("--track",), "track.h5 (or teleop.h5) of the run.", ...),
+        sweep=Flag(("--sweep",), "sweep.h5 with stored displacements (the deformed body); without: an arc body."),
+    )
+    output_flag = Flag(("-o", "--output"), "OUT.mp4 / .gif (the run) or OUT.png (a frame).")
+    #: a bar only on a terminal
+    context_flags = flags(progress=Flag(("--progress/--no-progress",), "Show a progress bar.", True))
+
     def files(self, cfg: Config, base_dir: Path | None = None) -> dict[str, Path]:
+        """``cavity.mesh_file`` of a mesh cavity: the camera view is ray cast on it."""
         return config_files(cfg, ("cavity.mesh_file",), base_dir)
 
     def run(
@@ -109,23 +155,27 @@ class ViewStage(Stage):
         inputs: Mapping[str, Path],
         output: Path | None,
         ctx: RunContext,
-        *,
-        time_s: float | None = None,
-        pvd: Path | None = None,
-        fps: float | None = None,
     ) -> ViewSummary:
+        """Render ``inputs["track"]`` (the body from ``inputs["sweep"]`` where given) to the
+        video or the frame ``output`` (written to a hidden sibling and renamed into place)
+        and/or the ParaView series ``--pvd``.
+
+        Raises
+        ------
+        InputError
+            Nothing to write, an ``output`` suffix other than .mp4, .gif, .png, ``--time``
+            without a .png, or a log without steps.
+        """
         from softnav.geometry.cavity import cavity_from_config
         from softnav.io import schema
         from softnav.view.render import Renderer, write_png, write_video
 
         t_start = time.monotonic()
-        if output is None and pvd is None:
-            raise InputError("view: nothing to write (give -o OUT.mp4/.gif/.png and/or --pvd DIR)")
-        suffix = Path(output).suffix.lower() if output is not None else ""
-        if output is not None and suffix not in VIDEO_SUFFIXES + (".png",):
-            raise InputError(f"-o {output}: expected a .mp4, .gif or .png file")
-        if time_s is not None and output is not None and suffix != ".png":
-            raise InputError(f"--time {time_s}: a single frame needs -o FILE.png (got {output})")
+        opts: ViewOptions = self.options_in(ctx)
+        time_s, fps = opts.time_s, opts.fps
+        pvd = None if opts.pvd is None else check_output(opts.pvd, folder=True, option="--pvd")
+        progress = bool(ctx.progress) and sys.stderr.isatty()
+        suffix = _output_suffix(output, pvd, time_s)
         track_path = need(inputs, "track", self.name)
         data = schema.read_run(track_path)
         if data.n_steps < 1:
@@ -149,7 +199,7 @@ class ViewStage(Stage):
                     frames = 1
                 else:
                     rate = settings.fps or float(data.attrs.get("rate_hz", 20.0))
-                    write_video(renderer, tmp, rate, progress=bool(ctx.progress))
+                    write_video(renderer, tmp, rate, progress=progress)
                 os.replace(tmp, output)
             finally:
                 tmp.unlink(missing_ok=True)
@@ -158,7 +208,7 @@ class ViewStage(Stage):
             from softnav.view.pvd import write_pvd
             from softnav.view.render import _Bar
 
-            bar = _Bar(bool(ctx.progress), renderer.n_frames, "ParaView series")
+            bar = _Bar(progress, renderer.n_frames, "ParaView series")
             try:
                 pvd_path = Path(write_pvd(Path(pvd), data.steps, cavity, body, renderer.frames, bar)["series"])
             finally:
