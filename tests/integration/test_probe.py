@@ -81,9 +81,11 @@ def test_probe_run_records_every_point_within_the_limits(run_output):
     # 8 design points, 4 returns, each followed by its hysteresis pair's dip and rise
     assert summary.status == "completed" and summary.points == 20 and summary.settled == 20
     P, S = data.points, data.stream
-    want, phases = probe_sequence(3, U_MAX, cfg.probe)
+    # the design spans [0, u_max - the pressure sensors' tolerance] (true pressure <= u_max)
+    ceiling = U_MAX - cfg.plant.sensor_tolerance_kpa
+    want, phases = probe_sequence(3, ceiling, cfg.probe)
     assert np.allclose(P["command_kpa"], want) and list(P["phase"]) == phases
-    assert S["command_kpa"].min() >= 0 and S["command_kpa"].max() <= U_MAX
+    assert S["command_kpa"].min() >= 0 and S["command_kpa"].max() <= ceiling
     assert np.all(np.diff(S["time_s"]) > 0) and set(S["point"]) == set(range(20))
     assert data.attrs["status"] == "completed" and data.attrs["simulated"]
     assert np.all(P["settle_s"] >= cfg.probe.min_hold_s) and np.all(P["settle_s"] <= cfg.probe.hold_max_s)
