@@ -213,7 +213,8 @@ def test_watchdog_thread_vents_while_the_comms_thread_hangs():
                 time.sleep(0.005)
             assert alarms, "the watchdog thread did not vent"
             alarm = alarms[0]
-            assert server.stats.ticks == ticks  # the communications thread is stuck: no tick ran
+            # the communications thread is stuck; the tick thread goes on (its own thread)
+            assert server.stats.ticks - ticks > 10
             device_link.release.set()
     assert "WATCHDOG" in alarm.detail and pump.fault == P.FaultCode.WATCHDOG
     assert np.all(pump.true_pressure() == 0) and not pump.armed
