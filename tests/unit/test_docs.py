@@ -280,3 +280,12 @@ def test_check_tolerances_quoted_are_the_codes():
     rows = _table_after(_text(ROOT / "docs/pipelines.md"), "tolerances: softnav.report.stats.REFERENCE_TOLERANCES")
     quoted = {r[0].strip("`"): (float(r[1]), float(r[2])) for r in rows}
     assert quoted == {k: (float(a), float(b)) for k, (a, b) in REFERENCE_TOLERANCES.items()}
+
+
+def test_readme_tick_table_is_the_committed_benchmark():
+    source = "results/reference/benchmarks/tick_flood.json"
+    bench = json.loads((ROOT / source).read_text())
+    rows = _table_after(_text(README), f"bench: {source}")
+    for label, key in (("1 MB of junk", "junk"), ("50k refused frames", "refused")):
+        cells = _row(rows, label)[1:]
+        assert cells == [f"{bench[key]['gap_own_thread_ms']:.1f} ms", f"{bench[key]['gap_inline_ms']:.1f} ms"], label
