@@ -152,7 +152,8 @@ class ProbeStage(Stage):
             "design": "sobol",  # softnav.control.probe.probe_design
             "seed": cfg.probe.seed,
             "simulated": robot is not None,
-            "u_max_kpa": u_max,
+            "u_max_kpa": cfg.robot.u_max_kpa,
+            "pressure_ceiling_kpa": u_max,  # u_max less the sensors' tolerance: the design's top
             "n_chambers": n,
             "truth_sha256": truth_sha,
             "true_deviations_json": _truth_json(cfg) if robot is not None else "",

@@ -88,6 +88,11 @@ def test_probe_run_records_every_point_within_the_limits(run_output):
     assert S["command_kpa"].min() >= 0 and S["command_kpa"].max() <= ceiling
     assert np.all(np.diff(S["time_s"]) > 0) and set(S["point"]) == set(range(20))
     assert data.attrs["status"] == "completed" and data.attrs["simulated"]
+    # the file names the robot's u_max and the ceiling apart, and calibrate takes it
+    assert data.attrs["u_max_kpa"] == U_MAX and data.attrs["pressure_ceiling_kpa"] == ceiling < U_MAX
+    from softnav.calibrate.fit import probe_set
+
+    assert len(probe_set(cfg, data).pressure_kpa) == 12  # the design and return points (not the pairs)
     assert np.all(P["settle_s"] >= cfg.probe.min_hold_s) and np.all(P["settle_s"] <= cfg.probe.hold_max_s)
 
 
