@@ -115,7 +115,8 @@ def test_a_gain_change_then_ctrl_c_is_rerun_never_up_to_date(ci_run, tmp_path):
     text, n = re.subn(r"(?m)^(\s*gain:\s*)0\.7\b", r"\g<1>0.63", text)
     assert n == 1
     (tmp_path / "configs" / "ci_fabricated.yaml").write_text(text)
-    pipe = tmp_path / "ci.yaml"
+    (tmp_path / "pipelines").mkdir()
+    pipe = tmp_path / "pipelines" / "ci.yaml"  # its config: ../configs/ci_fabricated.yaml
     pipe.write_text((ROOT / "pipelines" / "ci.yaml").read_text().replace("results: results/ci", f"results: {results}"))
     softnav = [sys.executable, "-m", "softnav"]
     log = tmp_path / "run.log"
