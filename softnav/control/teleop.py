@@ -34,7 +34,7 @@ from __future__ import annotations
 import csv
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -167,6 +167,7 @@ class TeleopLoop:
         self._last_input = 0.0
         self._commanded: np.ndarray | None = None
         self._holding = False
+        self._pump_state = None  # the pump's last STATE
 
     @property
     def u(self) -> np.ndarray:
@@ -190,11 +191,12 @@ class TeleopLoop:
         if t >= getattr(self.source, "duration_s", math.inf):
             return False
         pose, state = loop.read()  # the host's registration and tracker checks, as in track
+        self._pump_state = state
         true_pointing = loop._true_pointing()
         pointing = loop._pointing(pose.position_mm, pose.axis)
         inp = self.source.poll(t)
         if self.window is not None:
-            self.window.update(t, pose, pointing, inp)  # may raise InputLost
+            self.window.update(t, pose, pointing, inp, self.run_state(t, state))  # may raise InputLost
         if inp.present and inp.enabled:
             self._last_input = t
         try:
@@ -257,9 +259,32 @@ class TeleopLoop:
             loop.monitor.error(t, float(np.linalg.norm(pointing - target)))
         return True
 
+    def run_state(self, t: float, pump_state=None):
+        """The operator's status strip now (:class:`softnav.view.status.RunState`): the host's
+        events so far (armed, vented, a refused tracker), the last command against the
+        ceiling, the freshness of the last reading; the pump's own ``armed`` and latched
+        ``fault`` from ``pump_state`` (its last STATE) where given."""
+        from softnav.plant.protocol import FaultCode
+        from softnav.view.status import event_table, run_state
+
+        fresh = getattr(self.loop, "_fresh", True)
+        st = run_state(
+            event_table(self.log.host_events), t, self.loop.u, self.loop.u_max, "ok" if fresh else POSE_REPEATED
+        )
+        if pump_state is None:
+            return st
+        code = int(pump_state.fault)
+        fault = "" if code == 0 else FaultCode(code).name if code in set(FaultCode) else f"fault code {code}"
+        return replace(st, pump="armed" if pump_state.armed else "vented", fault=fault)
+
     def vent(self) -> None:
-        """Vent the pump (as :meth:`ClosedLoop.vent`)."""
+        """Vent the pump (as :meth:`ClosedLoop.vent`); the live window shows the final state."""
         self.loop.vent()
+        if self.window is not None:
+            final = self.run_state(math.inf)  # the vent and a refused reading are in the host's events
+            if self._pump_state is not None:
+                final = replace(final, fault=self.run_state(math.inf, self._pump_state).fault)
+            self.window.show_state(final)
 
 
 def run_teleop(tl: TeleopLoop, n_steps: int, progress: bool) -> tuple[str, str]:
@@ -339,8 +364,9 @@ class GamepadInput:
 
 class LiveWindow:
     """A pygame window showing the virtual camera view (ray-cast cavity, the pointing
-    cross, the commanded direction); arrow keys are the ``keyboard`` input. Closing the
-    window raises :class:`InputLost`."""
+    cross, the commanded direction) under the status strip (armed / vented, a latched
+    fault, the chambers at the ceiling, the tracker: :mod:`softnav.view.status`); arrow
+    keys are the ``keyboard`` input. Closing the window raises :class:`InputLost`."""
 
     name = "keyboard"
 
@@ -352,6 +378,8 @@ class LiveWindow:
         pg.display.set_caption("softnav teleop: virtual camera (arrows / stick; close to stop)")
         self.period = 1.0 / cfg.teleop.window_hz
         self._drawn = -1e9
+        pg.font.init()
+        self.font = pg.font.Font(None, max(14, size_px // 24))
         self._keys = (0.0, 0.0, False)
 
     def _events(self) -> None:
@@ -369,7 +397,31 @@ class LiveWindow:
         dx, dy, any_key = self._keys
         return Deflection(dx, dy, present=any_key)
 
-    def update(self, t: float, pose, pointing, inp: Deflection) -> None:
+    def _strip(self, state) -> None:
+        """The status strip in the top left corner: one line a piece, on its level's colour."""
+        from softnav.view.status import LEVEL_COLOURS
+
+        y = 4
+        for words, level in state.pieces():
+            text = self.font.render(words, True, (255, 255, 255))
+            w, h = text.get_size()
+            self.pg.draw.rect(self.screen, self.pg.Color(LEVEL_COLOURS[level]), (4, y, w + 8, h + 4))
+            self.screen.blit(text, (8, y + 2))
+            y += h + 7
+
+    def show_state(self, state) -> None:
+        """Redraw the status strip alone (the final state, after the vent); a window already
+        gone is left alone."""
+        try:
+            self._strip(state)
+            self.pg.display.flip()
+        except self.pg.error:
+            pass
+
+    def update(self, t: float, pose, pointing, inp: Deflection, state=None) -> None:
+        """Draw the camera view at the pose, the commanded direction of ``inp`` and the
+        status strip of ``state`` (a :class:`softnav.view.status.RunState`; None: none), at
+        most ``teleop.window_hz`` times a second."""
         from softnav.view.scene import Shot, cast_image
 
         self._events()
@@ -388,6 +440,8 @@ class LiveWindow:
         if inp.present:
             end = (int(c + 60 * inp.dx), int(c - 60 * inp.dy))
             self.pg.draw.line(self.screen, (0, 90, 255), (c, c), end, 3)
+        if state is not None:
+            self._strip(state)
         self.pg.display.flip()
 
     def close(self) -> None:

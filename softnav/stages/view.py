@@ -3,8 +3,11 @@
 The frame (docs/view.md): left the virtual camera at the measured tip (the cavity ray cast
 with a checker grid, the target path, the current target, the pointing point and its trail,
 the kinematic FOV cone's footprint), right the robot's deformed body in the cavity, below
-the error trace with a cursor. The body comes from the sweep's stored displacements
-(``sweep.store_displacements: true``) interpolated at the measured pressures
+the error trace with a cursor (the true error of a simulated robot labelled "true
+(simulated)"), and above them the status strip: the pump armed or vented, a latched fault,
+the chambers at the pressure ceiling and the tracker's state (softnav.view.status). The
+body comes from the sweep's stored displacements (``sweep.store_displacements: true``)
+interpolated at the measured pressures
 (:class:`softnav.view.scene.SweepBody`), else a constant-curvature tube through the
 tracker's axis (:class:`softnav.view.scene.ArcBody`); the frame names the source.
 """
@@ -19,7 +22,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
-from softnav.config import Config
+from softnav.config import Config, pressure_ceiling_kpa
 from softnav.errors import InputError
 from softnav.io.files import check_output
 from softnav.stages.base import Flag, RunContext, Stage, Summary, config_files, flags, need, option
@@ -169,6 +172,7 @@ class ViewStage(Stage):
         from softnav.geometry.cavity import cavity_from_config
         from softnav.io import schema
         from softnav.view.render import Renderer, write_png, write_video
+        from softnav.view.status import is_simulated
 
         t_start = time.monotonic()
         opts: ViewOptions = self.options_in(ctx)
@@ -185,7 +189,11 @@ class ViewStage(Stage):
         cavity = cavity_from_config(cfg.cavity, ctx.base_dir)
         settings = settings_of(cfg, fps)
         title = f"{cfg.name}: {Path(track_path).name} ({data.attrs.get('status', '')}, {data.n_steps} steps)"
-        renderer = Renderer(data.steps, cavity, body, settings, title)
+        # the ceiling the run's commands were clipped to: the file's, else the config's
+        ceiling = float(data.attrs.get("pressure_ceiling_kpa", pressure_ceiling_kpa(cfg)))
+        renderer = Renderer(
+            data.steps, cavity, body, settings, title, data.events, ceiling, simulated=is_simulated(data.attrs)
+        )
         row, frames = None, renderer.n_frames
         if output is not None:
             output = Path(output)

@@ -24,6 +24,7 @@ import numpy as np
 
 from softnav._optional import require
 from softnav.view.scene import OrthoView, Shot, cast_image, fov_footprint, shade_quads
+from softnav.view.status import LEVEL_COLOURS, RunState, log_state
 
 
 @dataclass(frozen=True)
@@ -52,6 +53,19 @@ def frame_steps(time_s: np.ndarray, fps: float | None) -> np.ndarray:
     return np.clip(np.searchsorted(t, ti + 1e-9, side="right") - 1, 0, t.size - 1)
 
 
+def frame_times(time_s: np.ndarray, fps: float | None) -> np.ndarray:
+    """The time whose state (:func:`softnav.view.status.log_state`) each frame of
+    :func:`frame_steps` shows: its row's time (``fps`` None) or ``t_0 + i / fps``; the last
+    frame shows the end of the log (``inf``: the stop, its vent and a refused reading come
+    after the last logged step)."""
+    t = np.asarray(time_s, float)
+    rows = frame_steps(t, fps)
+    times = t[rows] if fps is None else t[0] + np.arange(rows.size) / fps
+    if times.size:
+        times[-1] = np.inf
+    return times
+
+
 class Renderer:
     """Renders frame ``i`` of a run to an RGB array.
 
@@ -64,9 +78,27 @@ class Renderer:
         The deformed-body model (``body.source`` is written in the frame).
     settings : ViewSettings
     title : str
+    events : dict, optional
+        The ``/events`` columns of the log: the status strip's pump, fault and tracker
+        (:mod:`softnav.view.status`); without them the strip shows the steps only.
+    ceiling_kpa : float
+        The pressure ceiling of the run's commands (softnav.config.pressure_ceiling_kpa):
+        the strip names the chambers at it.
+    simulated : bool
+        The robot was simulated: its true pointing error is drawn, "true (simulated)".
     """
 
-    def __init__(self, steps: dict, cavity, body, settings: ViewSettings, title: str = "") -> None:
+    def __init__(
+        self,
+        steps: dict,
+        cavity,
+        body,
+        settings: ViewSettings,
+        title: str = "",
+        events: dict | None = None,
+        ceiling_kpa: float = float("inf"),
+        simulated: bool = False,
+    ) -> None:
         import matplotlib
 
         matplotlib.use("Agg", force=False)
@@ -75,22 +107,26 @@ class Renderer:
         from matplotlib.figure import Figure
 
         self.s, self.cavity, self.body, self.cfg = steps, cavity, body, settings
+        self.events = events if events is not None else {k: np.zeros(0) for k in ("time_s", "device", "kind", "detail")}
+        self.ceiling_kpa, self.simulated = float(ceiling_kpa), bool(simulated)
         self.t = np.asarray(steps["time_s"], float)
         self.frames = frame_steps(self.t, settings.fps)
+        self.times = frame_times(self.t, settings.fps)
+        self.state = RunState()
         self.extent = math.tan(math.radians(settings.camera_half_angle_deg))
         self.view = OrthoView(settings.azimuth_deg, settings.elevation_deg)
         dpi = 100
         fig = Figure(figsize=(settings.width_px / dpi, settings.height_px / dpi), dpi=dpi, facecolor="white")
         self.fig, self.canvas = fig, FigureCanvasAgg(fig)
         gs = fig.add_gridspec(
-            2, 2, height_ratios=[3.2, 1.0], left=0.05, right=0.98, top=0.93, bottom=0.08, hspace=0.28, wspace=0.12
+            2, 2, height_ratios=[3.2, 1.0], left=0.05, right=0.98, top=0.875, bottom=0.08, hspace=0.28, wspace=0.12
         )
         self.ax_cam, self.ax_out, self.ax_err = (
             fig.add_subplot(gs[0, 0]),
             fig.add_subplot(gs[0, 1]),
             fig.add_subplot(gs[1, :]),
         )
-        fig.suptitle(title or "softnav run", fontsize=11)
+        fig.suptitle(title or "softnav run", fontsize=11, y=0.985)
         self._static_camera()
         self._static_outside()
         self._static_error()
@@ -130,7 +166,13 @@ class Renderer:
         self.err_text = self.ax_err.text(
             0.995, 0.92, "", transform=self.ax_err.transAxes, ha="right", va="top", fontsize=8, family="monospace", **a
         )
+        box = {"boxstyle": "round,pad=0.3", "ec": "none", "fc": LEVEL_COLOURS["off"]}
+        self.strip = [
+            fig.text(0.05, 0.935, "", fontsize=8.5, color="white", va="center", ha="left", bbox=dict(box), **a)
+            for _ in range(4)
+        ]
         self.animated = [
+            *self.strip,
             self.im,
             self.cam_path,
             self.cam_fov,
@@ -230,8 +272,8 @@ class Renderer:
         err = np.asarray(self.s["error_mm"], float)
         ax.plot(t, err, color="#c0392b", lw=1.0, label="pointing error (measured)")
         true = np.asarray(self.s.get("true_error_mm", np.full_like(err, np.nan)), float)
-        if np.any(np.isfinite(true)):
-            ax.plot(t, true, color="#7f8c8d", lw=0.8, label="noise-free")
+        if self.simulated and np.any(np.isfinite(true)):  # only a simulated robot knows its true pose
+            ax.plot(t, true, color="#7f8c8d", lw=0.8, label="true (simulated)")
         ax.set_xlim(t[0] if t.size else 0, t[-1] if t.size > 1 else 1)
         finite = err[np.isfinite(err)]
         ax.set_ylim(0, max(1.0, float(np.percentile(finite, 99.5)) * 1.15 if finite.size else 1.0))
@@ -315,10 +357,22 @@ class Renderer:
         self.cam_text.set_text(f"t {self.t[k]:6.2f} s  step {k}\nu [{pk}] kPa  status {s['status'][k]}")
         self.err_text.set_text(f"t = {self.t[k]:.2f} s   error {err:5.2f} mm")
 
+    def _update_strip(self, time_s: float) -> None:
+        """The status strip at ``time_s``: its pieces side by side, each in its level's colour."""
+        self.state = log_state(self.s, self.events, time_s, self.ceiling_kpa)
+        renderer = self.canvas.get_renderer()
+        x = 0.05 * self.fig.bbox.width
+        for text, (words, level) in zip(self.strip, self.state.pieces()):
+            text.set_text(words)
+            text.get_bbox_patch().set_facecolor(LEVEL_COLOURS[level])  # type: ignore[union-attr]
+            text.set_x(x / self.fig.bbox.width)
+            x = text.get_window_extent(renderer).x1 + 14.0  # the boxes' padding and a gap
+
     def render(self, i: int) -> np.ndarray:
         """(H, W, 3) uint8 RGB of frame ``i``."""
         k = int(self.frames[i])
         self._update(k)
+        self._update_strip(float(self.times[i]))
         self.canvas.restore_region(self.background)
         for a in self.animated:
             self.fig.draw_artist(a)

@@ -21,8 +21,9 @@ from softnav.io import schema
 from softnav.mesh.build import build_mesh
 from softnav.plant.synthetic import pcc_sweep_data
 from softnav.sweep.grid import rotation_z
-from softnav.view.render import Renderer, ViewSettings, empty_frame, frame_steps, write_png, write_video
+from softnav.view.render import Renderer, ViewSettings, empty_frame, frame_steps, frame_times, write_png, write_video
 from softnav.view.scene import ArcBody, Shot, SweepBody, boundary_quads, cast_image, fov_footprint
+from softnav.view.status import LEVEL_COLOURS, RunState, is_simulated, log_state, run_state
 
 SMALL = ViewSettings(width_px=640, height_px=360, camera_pixels=48)
 
@@ -350,3 +351,149 @@ def test_cli_view_writes_png_video_and_refuses_bad_input(ci_config, tmp_path):
         ],
     )
     assert res.exit_code == 2 and "solved on another mesh" in res.output
+
+
+# ----------------------------------------------------------------------------- the status strip
+
+CEILING = 53.5  # a u_max of 55 kPa less a 1.5 kPa sensor tolerance
+
+
+def _events(*rows):
+    cols = list(zip(*rows))
+    return {
+        "time_s": np.array(cols[0], float),
+        "device": np.array(cols[1], object),
+        "kind": np.array(cols[2], object),
+        "detail": np.array(cols[3], object),
+    }
+
+
+def _eventful(cfg):
+    """30 steps at 50 Hz (0 .. 0.58 s): armed at 0, a repeated reading at 0.10 s, vented by
+    the host at t1 = 0.20 s, armed again at 0.25, chambers 0 and 2 at the ceiling 0.30-0.34 s,
+    an OVERPRESSURE fault at t2 = 0.40 s (alarm, vent), cleared at 0.50 and armed at 0.52,
+    the tracker refused (stale_pose) and the vent after the last step, at 0.59 s."""
+    data = _track(cfg)
+    s = data.steps
+    s["status"][5] = "pose_repeated"  # t = 0.10
+    s["command_kpa"] = np.zeros((30, 3))
+    s["command_kpa"][15:18] = [CEILING, 10.0, CEILING]  # t = 0.30 .. 0.34
+    s["command_kpa"][18] = [CEILING - 0.01, 0.0, 0.0]  # 10 Pa below: not at the ceiling
+    data.events = _events(
+        (0.0, "pump", "arm", "session=1"),
+        (0.0, "host", "start", "armed; 29 steps at 50 Hz"),
+        (0.2, "pump", "vent", "host"),
+        (0.2, "host", "vent", "operator"),
+        (0.25, "pump", "arm", "session=1"),
+        (0.4, "pump", "alarm", "OVERPRESSURE: chamber 0 at 58.2 kPa"),
+        (0.4, "pump", "vent", "fault OVERPRESSURE"),
+        (0.5, "pump", "reset", "cleared OVERPRESSURE"),
+        (0.52, "pump", "arm", "session=1"),
+        (0.59, "host", "stale_pose", "no new tracker reading for 60 ms"),
+        (0.59, "pump", "vent", "host"),
+        (0.59, "host", "vent", "end of run"),
+    )
+    return data
+
+
+def test_status_strip_follows_the_events_and_the_steps(ci_config):
+    data = _eventful(ci_config)
+    at = lambda t: log_state(data.steps, data.events, t, CEILING)  # noqa: E731
+    assert at(-0.01) == RunState("not armed", "", (), CEILING, "ok", "")  # before the first event
+    assert at(0.05) == RunState("armed", "", (), CEILING, "ok", "")
+    assert at(0.10).tracker == "stale" and at(0.12).tracker == "ok"  # one repeated reading
+    assert at(0.19).pump == "armed" and at(0.20).pump == "vented"  # vent at t1: shown from t1 on
+    assert at(0.30) == RunState("armed", "", (0, 2), CEILING, "ok", "")  # re-armed, two at the ceiling
+    assert at(0.36).saturated == ()  # 10 Pa below the ceiling is not at it
+    assert at(0.39).fault == "" and at(0.40) == RunState("vented", "OVERPRESSURE", (), CEILING, "ok", "")
+    assert at(0.48).fault == "OVERPRESSURE"  # latched until the reset
+    assert at(0.50).fault == "" and at(0.52).pump == "armed" and at(0.58).tracker == "ok"
+    end = at(np.inf)  # after the last step: the refused reading and the final vent
+    assert end == RunState("vented", "", (), CEILING, "refused", "stale_pose")
+    assert at(0.30).text() == "ARMED | no fault | at ceiling 53.5 kPa: chamber 0, 2 | tracker ok"
+    assert end.text() == "VENTED | no fault | below ceiling 53.5 kPa | tracker refused: stale_pose"
+    assert [lv for _, lv in at(0.40).pieces()] == ["off", "alarm", "ok", "ok"]
+    # a device on a real port: only the host's events; the fault is in its stop message
+    port = _events(
+        (0.0, "host", "start", "armed"),
+        (0.3, "host", "stop", "fault: SET_PRESSURE refused (FAULT_LATCHED); pump fault SENSOR, armed=False"),
+        (0.31, "host", "vent_failed", "no reply"),
+    )
+    st = run_state(port, 1.0)
+    assert (st.pump, st.fault) == ("vent not confirmed", "SENSOR") and st.pieces()[0] == ("VENT NOT CONFIRMED", "alarm")
+    assert run_state(_events((0.0, "host", "stop", "fault: x; pump fault NONE, armed=True")), 1.0).fault == ""
+    assert run_state(port, 1.0, [60.0, 0.0, 0.0]).saturated == ()  # no ceiling given: none
+
+
+def test_strip_is_drawn_in_each_frame_and_the_last_frame_shows_the_end(ci_config, tmp_path):
+    from PIL import Image
+
+    data = _eventful(ci_config)
+    r = Renderer(data.steps, cavity_from_config(ci_config.cavity), ArcBody(60, 11), SMALL, "t", data.events, CEILING)
+    np.testing.assert_array_equal(frame_times(data.steps["time_s"], None)[:-1], data.steps["time_s"][:-1])
+    assert frame_times(data.steps["time_s"], None)[-1] == np.inf
+
+    def band(png):  # the strip's row: above the panels, below the title
+        return np.asarray(Image.open(png))[: int(0.1 * SMALL.height_px), :, :3].reshape(-1, 3)
+
+    def has(pixels, colour):
+        rgb = np.array([int(colour[i : i + 2], 16) for i in (1, 3, 5)])
+        return bool(np.any(np.all(pixels == rgb, axis=1)))
+
+    assert write_png(r, 0.05, tmp_path / "ok.png") == 2
+    assert [t.get_text() for t in r.strip] == ["ARMED", "no fault", "below ceiling 53.5 kPa", "tracker ok"]
+    ok = band(tmp_path / "ok.png")
+    assert has(ok, LEVEL_COLOURS["ok"]) and not has(ok, LEVEL_COLOURS["alarm"]) and not has(ok, LEVEL_COLOURS["warn"])
+    write_png(r, 0.32, tmp_path / "sat.png")
+    assert has(band(tmp_path / "sat.png"), LEVEL_COLOURS["warn"]) and r.strip[2].get_text().endswith("chamber 0, 2")
+    write_png(r, 0.44, tmp_path / "fault.png")
+    assert r.strip[1].get_text() == "fault OVERPRESSURE" and has(band(tmp_path / "fault.png"), LEVEL_COLOURS["alarm"])
+    # the pieces sit side by side, left to right, apart
+    x = [t.get_window_extent(r.canvas.get_renderer()) for t in r.strip]
+    assert all(a.x1 < b.x0 for a, b in zip(x, x[1:]))
+    r.render(r.n_frames - 1)
+    assert r.strip[0].get_text() == "VENTED" and r.strip[3].get_text() == "tracker refused: stale_pose"
+
+
+def test_true_error_is_labelled_simulated_only_for_a_simulated_robot(ci_config):
+    data = _track(ci_config, steps=8)
+    data.steps["true_error_mm"] = np.linspace(0.5, 1.0, 8)
+    cavity = cavity_from_config(ci_config.cavity)
+    labels = lambda r: [t.get_text() for t in r.ax_err.get_legend().get_texts()]  # noqa: E731
+    sim = Renderer(data.steps, cavity, ArcBody(60, 11), SMALL, simulated=True)
+    assert labels(sim) == ["pointing error (measured)", "true (simulated)"]
+    np.testing.assert_allclose(sim.ax_err.get_lines()[1].get_ydata(), data.steps["true_error_mm"])
+    real = Renderer(data.steps, cavity, ArcBody(60, 11), SMALL, simulated=False)
+    assert labels(real) == ["pointing error (measured)"]
+    assert is_simulated({"link": "simulated pty /dev/pts/3"}) and not is_simulated({"link": "/dev/ttyUSB0"})
+    assert not is_simulated({"link": "simulated pty /dev/pts/3", "simulated": 0})
+
+
+def test_view_stage_draws_the_log_state_and_the_config_ceiling(ci_config, tmp_path):
+    """softnav view of a track.h5 with a fault and a command at the config's ceiling
+    (robot.u_max_kpa 55 less plant.sensor_tolerance_kpa 1.5, below u_max): both are in the
+    frame's strip."""
+    from PIL import Image
+
+    from softnav.config import pressure_ceiling_kpa
+    from softnav.stages import VIEW
+    from softnav.stages.base import RunContext
+    from softnav.stages.view import ViewOptions
+
+    cfg = ci_config.model_copy(
+        update={
+            "view": ci_config.view.model_copy(update={"width_px": 640, "height_px": 360, "camera_pixels": 24}),
+            "plant": ci_config.plant.model_copy(update={"sensor_tolerance_kpa": 1.5}),
+        }
+    )
+    ceiling = pressure_ceiling_kpa(cfg)
+    assert ceiling == 53.5 and cfg.robot.u_max_kpa == 55.0
+    data = _track(cfg, steps=10)
+    data.steps["command_kpa"][:] = [0.0, ceiling, 0.0]
+    data.events = _events((0.0, "pump", "arm", ""), (0.1, "pump", "alarm", "SENSOR_PV: chamber 1"))
+    schema.write_track(tmp_path / "track.h5", data)
+    VIEW.run(cfg, {"track": tmp_path / "track.h5"}, tmp_path / "f.png", RunContext(options=ViewOptions(time_s=0.12)))
+    top = np.asarray(Image.open(tmp_path / "f.png"))[:36, :, :3].reshape(-1, 3)
+    for level in ("alarm", "warn"):  # the fault and the saturated chamber 1
+        rgb = [int(LEVEL_COLOURS[level][i : i + 2], 16) for i in (1, 3, 5)]
+        assert np.any(np.all(top == rgb, axis=1)), level
