@@ -193,6 +193,16 @@ def test_live_window_draws_reads_arrows_and_closing_it_is_a_lost_input(sdl_dummy
     shot = pg.surfarray.array3d(win.screen)
     assert shot.std() > 5  # the cavity is drawn (checker and shading)
     assert tuple(shot[100 + 30, 100]) == (0, 90, 255)  # the commanded direction: +x from the centre, in blue
+    # the status strip, top left: one box a piece, in its level's colour, top to bottom
+    from softnav.view.status import LEVEL_COLOURS, RunState
+
+    state = RunState("vented", "OVERPRESSURE", (1,), 53.5, "stale")
+    win._drawn = -1e9
+    win.update(1.5, pose, np.array([0.0, 0.0, 250.0]), Deflection(1.0, 0.0), state)
+    column = [tuple(c) for c in pg.surfarray.array3d(win.screen)[5, :100]]
+    boxes = [c for i, c in enumerate(column) if i == 0 or c != column[i - 1]]
+    want = [tuple(pg.Color(LEVEL_COLOURS[lv]))[:3] for lv in ("off", "alarm", "warn", "warn")]
+    assert [c for c in boxes if c in want] == want  # VENTED, the fault, the ceiling, a stale tracker
     pressed = {pg.K_RIGHT: True, pg.K_UP: True}
     monkeypatch.setattr(
         pg.key, "get_pressed", lambda: type("K", (), {"__getitem__": lambda s, k: pressed.get(k, False)})()
@@ -225,12 +235,17 @@ def test_closing_the_window_ends_the_run_and_vents(sdl_dummy, files, ci_config, 
     monkeypatch.setattr(track_stage, "simulated_robot", _Capture)
     update = teleop_mod.LiveWindow.update
 
+    states, final = [], []
+
     def closing_update(self, t, *args):
+        states.append(args[3])
         if t > 0.5:
             sdl_dummy.event.post(sdl_dummy.event.Event(sdl_dummy.QUIT))
         return update(self, t, *args)
 
+    show = teleop_mod.LiveWindow.show_state
     monkeypatch.setattr(teleop_mod.LiveWindow, "update", closing_update)
+    monkeypatch.setattr(teleop_mod.LiveWindow, "show_state", lambda self, st: (final.append(st), show(self, st)))
     out = tmp_path / "closed.h5"
     from softnav.stages.teleop import TeleopAborted
 
@@ -249,6 +264,9 @@ def test_closing_the_window_ends_the_run_and_vents(sdl_dummy, files, ci_config, 
     pump = robots[0].pump
     assert not pump.armed and np.all(pump.true_pressure() == 0)  # vented
     assert "input_lost" in set(data.track.events["kind"]) and "vent" in set(data.track.events["kind"])
+    # the window's strip: armed with no fault while running, vented at the end (the pump's ACK)
+    assert states and all(st.pump == "armed" and st.fault == "" and st.tracker in ("ok", "stale") for st in states)
+    assert [(st.pump, st.fault, st.tracker) for st in final] == [("vented", "", "ok")]
 
 
 def test_gamepad_poll_maps_the_stick_and_the_deadman_button():
@@ -305,3 +323,21 @@ def test_a_released_deadman_button_holds_at_once(files, ci_config, monkeypatch, 
     np.testing.assert_array_equal(held, s["time_s"] >= 0.5)
     assert np.ptp(s["command_kpa"][held], axis=0).max() == 0.0  # the pressures held: one command
     assert np.ptp(s["command_kpa"][~held], axis=0).max() > 1.0  # while it moved before
+
+
+def test_teleop_loop_state_reads_the_pump_the_last_command_and_the_reading():
+    """TeleopLoop.run_state: the pump's STATE (disarmed, SENSOR_PV = 4 latched) wins over the
+    host's "start"; the last command at the ceiling; a repeated reading is stale."""
+    from softnav.control.teleop import TeleopLoop
+    from softnav.view.status import RunState
+
+    tl = SimpleNamespace(
+        loop=SimpleNamespace(_fresh=False, u=np.array([53.5, 20.0, 0.0]), u_max=53.5),
+        log=SimpleNamespace(host_events=[(0.0, "host", "start", "armed")]),
+    )
+    assert TeleopLoop.run_state(tl, 1.0) == RunState("armed", "", (0,), 53.5, "stale")
+    pump = SimpleNamespace(armed=False, fault=4)
+    assert TeleopLoop.run_state(tl, 1.0, pump) == RunState("vented", "SENSOR_PV", (0,), 53.5, "stale")
+    tl.log.host_events.append((1.2, "host", "pose_jump", "tip moved 20 mm"))
+    tl.loop._fresh = True
+    assert TeleopLoop.run_state(tl, 2.0).pieces()[3] == ("tracker refused: pose_jump", "alarm")

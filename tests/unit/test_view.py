@@ -9,6 +9,7 @@ is interpolated exactly by the bilinear rule, on every sector.
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -398,7 +399,7 @@ def _eventful(cfg):
 
 def test_status_strip_follows_the_events_and_the_steps(ci_config):
     data = _eventful(ci_config)
-    at = lambda t: log_state(data.steps, data.events, t, CEILING)  # noqa: E731
+    at = lambda t: log_state(data.steps, data.events, t, CEILING)
     assert at(-0.01) == RunState("not armed", "", (), CEILING, "ok", "")  # before the first event
     assert at(0.05) == RunState("armed", "", (), CEILING, "ok", "")
     assert at(0.10).tracker == "stale" and at(0.12).tracker == "ok"  # one repeated reading
@@ -450,7 +451,7 @@ def test_strip_is_drawn_in_each_frame_and_the_last_frame_shows_the_end(ci_config
     assert r.strip[1].get_text() == "fault OVERPRESSURE" and has(band(tmp_path / "fault.png"), LEVEL_COLOURS["alarm"])
     # the pieces sit side by side, left to right, apart
     x = [t.get_window_extent(r.canvas.get_renderer()) for t in r.strip]
-    assert all(a.x1 < b.x0 for a, b in zip(x, x[1:]))
+    assert all(a.x1 < b.x0 for a, b in itertools.pairwise(x))
     r.render(r.n_frames - 1)
     assert r.strip[0].get_text() == "VENTED" and r.strip[3].get_text() == "tracker refused: stale_pose"
 
@@ -459,7 +460,7 @@ def test_true_error_is_labelled_simulated_only_for_a_simulated_robot(ci_config):
     data = _track(ci_config, steps=8)
     data.steps["true_error_mm"] = np.linspace(0.5, 1.0, 8)
     cavity = cavity_from_config(ci_config.cavity)
-    labels = lambda r: [t.get_text() for t in r.ax_err.get_legend().get_texts()]  # noqa: E731
+    labels = lambda r: [t.get_text() for t in r.ax_err.get_legend().get_texts()]
     sim = Renderer(data.steps, cavity, ArcBody(60, 11), SMALL, simulated=True)
     assert labels(sim) == ["pointing error (measured)", "true (simulated)"]
     np.testing.assert_allclose(sim.ax_err.get_lines()[1].get_ydata(), data.steps["true_error_mm"])
