@@ -297,17 +297,21 @@ def test_track_over_a_faulty_line_completes_or_stops_safe(files, ci_config, case
         assert info.status in ("link_error", "fault") and info.steps < 60
 
 
-def test_ctrl_c_stops_cleanly_vents_and_keeps_the_log(files, ci_config, captured, monkeypatch):
-    original = Controller.step
-    calls = [0]
+def _ctrl_c_at_step(monkeypatch, step: int) -> None:
+    """Make the controller's ``step``-th call raise KeyboardInterrupt (an operator's Ctrl-C)."""
+    original, calls = Controller.step, [0]
 
     def interrupted_step(self, *args):
         calls[0] += 1
-        if calls[0] == 6:
+        if calls[0] == step:
             raise KeyboardInterrupt
         return original(self, *args)
 
     monkeypatch.setattr(Controller, "step", interrupted_step)
+
+
+def test_ctrl_c_stops_cleanly_vents_and_keeps_the_log(files, ci_config, captured, monkeypatch):
+    _ctrl_c_at_step(monkeypatch, 6)
     out = files / "interrupted.h5"
     info = TRACK.run(
         _cfg(ci_config, 40), {"lookup": files / "lookup.h5", "truth": files / "truth.h5"}, out, RunContext()
@@ -331,15 +335,7 @@ def test_ctrl_c_under_the_cache_never_stamps_the_old_track(files, ci_config, cap
     run_cached(TRACK, first, inputs, out, RunContext(), echo=lambda s: None)
     old, key1 = out.read_bytes(), stage_key(TRACK, first, inputs).key
     assert up_to_date(out, key1)
-    original, calls = Controller.step, [0]
-
-    def interrupted_step(self, *args):
-        calls[0] += 1
-        if calls[0] == 6:
-            raise KeyboardInterrupt
-        return original(self, *args)
-
-    monkeypatch.setattr(Controller, "step", interrupted_step)
+    _ctrl_c_at_step(monkeypatch, 6)
     second = _cfg(ci_config, 40, gain=0.63)
     with pytest.raises(Interrupted, match="track did not complete") as err:
         run_cached(TRACK, second, inputs, out, RunContext(), echo=lambda s: None)
