@@ -116,9 +116,8 @@ def main(argv=None) -> dict:
         err1 = abs(f[0] - f[1]) * 2**order / (2**order - 1)
         out.update(change_vs_2x=change, richardson_error_mm=err1, richardson_error_rel=err1 / abs(f[1]))
         print(f"level 1 vs 2x: {100 * change:.2f} % (acceptance <= 2 %)")
-        print(
-            f"Richardson estimate of the level-1 error (order {order:.2f}): {err1:.4f} mm = {100 * err1 / abs(f[1]):.2f} %"
-        )
+        rel = 100 * err1 / abs(f[1])
+        print(f"Richardson estimate of the level-1 error (order {order:.2f}): {err1:.4f} mm = {rel:.2f} %")
     target = ROOT / "results" / "reference" / "benchmarks" / f"convergence_{cfg.name}.json"
     target.parent.mkdir(parents=True, exist_ok=True)
     target.write_text(json.dumps(out, indent=1) + "\n")

@@ -102,13 +102,21 @@ class Model(LoadedModel):
     """The assembled model: geometry, sparsity pattern and the current displacement ``u``."""
 
     @classmethod
-    def build(cls, mesh: Mesh, robot: Robot, solver: Solver, fixed_dofs: np.ndarray | None = None) -> "Model":
-        """``fixed_dofs`` (ndof,) bool overrides the default clamp (all dofs of the base nodes)."""
+    def build(
+        cls,
+        mesh: Mesh,
+        robot: Robot,
+        solver: Solver,
+        fixed_dofs: np.ndarray | None = None,
+        pressure_degree: int = solid.PRESSURE_DEGREE,
+    ) -> "Model":
+        """``fixed_dofs`` (ndof,) bool overrides the default clamp (all dofs of the base
+        nodes); ``pressure_degree`` 0 gives the P0 cell (felupe's, for the cross-check)."""
         model = cls(mesh, robot, solver)
-        model._prepare(fixed_dofs)
+        model._prepare(fixed_dofs, pressure_degree)
         return model
 
-    def _prepare(self, fixed_dofs=None):
+    def _prepare(self, fixed_dofs=None, pressure_degree: int = solid.PRESSURE_DEGREE):
         mesh, m = self.mesh, self.robot.material
         self.u = np.zeros((len(mesh.points), 3))
         # the isochoric law (id + constants) for the compiled kernel; mu: its initial shear modulus
@@ -118,7 +126,7 @@ class Model(LoadedModel):
         self.dNdX, self.dV = solid.element_gradients(mesh.points[self.conn], solid.HEX20)
         self.Vcell = self.dV.sum(1)
         # the cells' discontinuous pressure field (solid.PRESSURE_DEGREE): Np, M0, Minv
-        self.basis = solid.pressure_basis(mesh.points[self.conn], solid.PRESSURE_DEGREE, solid.HEX20)
+        self.basis = solid.pressure_basis(mesh.points[self.conn], pressure_degree, solid.HEX20)
         M0 = self.basis[1]
         # mixed-field state: the pressure coefficients of the tangent's geometric term (see
         # solid.assemble_residual_tangent), and the cells' volume moments / their gradients

@@ -37,3 +37,37 @@ def quadratic(P, cells):
     mid = 0.5 * (P[uniq[:, 0]] + P[uniq[:, 1]])
     ids = len(P) + inv.reshape(len(cells), 12)
     return np.vstack([P, mid]), np.hstack([cells, ids]).astype(np.int64)
+
+
+def grid_hex20(G):
+    """20-node hexahedra of a structured point grid G (2a + 1, 2b + 1, 2c + 1, 3): corners at
+    even indices, midside nodes where one index is odd (the grid's own, e.g. on true arcs).
+    Returns points (the used grid points), cells (h, 20) in VTK order and idx (grid shape)
+    the point id of every grid point (-1 where no node)."""
+    shape = G.shape[:3]
+    odd = np.indices(shape) % 2
+    used = odd.sum(0) <= 1
+    idx = np.full(shape, -1)
+    idx[used] = np.arange(used.sum())
+    cells = []
+    for i in range(0, shape[0] - 2, 2):
+        for j in range(0, shape[1] - 2, 2):
+            for k in range(0, shape[2] - 2, 2):
+                quad = [(i, j), (i + 2, j), (i + 2, j + 2), (i, j + 2)]
+                mids = [(i + 1, j), (i + 2, j + 1), (i + 1, j + 2), (i, j + 1)]
+                c = [idx[a, b, k] for a, b in quad] + [idx[a, b, k + 2] for a, b in quad]
+                c += [idx[a, b, k] for a, b in mids] + [idx[a, b, k + 2] for a, b in mids]
+                c += [idx[a, b, k + 1] for a, b in quad]
+                cells.append(c)
+    return G[used], np.array(cells, np.int64), idx
+
+
+def bore_faces(idx):
+    """The quad8 faces of the grid's i = 0 side (``grid_hex20``'s idx), right-hand normal
+    towards decreasing i (into a bore at i = 0)."""
+    faces = []
+    for j in range(0, idx.shape[1] - 2, 2):
+        for k in range(0, idx.shape[2] - 2, 2):
+            a, m, b = idx[0, j], idx[0, j + 1], idx[0, j + 2]
+            faces.append([a[k], a[k + 2], b[k + 2], b[k], a[k + 1], m[k + 2], b[k + 1], m[k]])
+    return np.array(faces, np.int64)

@@ -68,36 +68,42 @@ def test_rest_state_is_stress_free_and_rigid_rotation_too(mesh):
 
 
 def test_compiled_kernels_equal_the_reference(mesh, ci_config):
+    """A sample of 46 cells of every part (the numpy reference is slow): residual, tangent,
+    volume moments and their gradients of the compiled kernel against the reference."""
     m = Model.build(mesh, ci_config.robot, ci_config.solver)
     u = _state(mesh)
     rng = np.random.default_rng(2)
-    p_geo = rng.normal(size=len(m.conn)) * 0.01  # any cell pressures in the geometric term
+    ids = np.arange(0, len(m.conn), 12)
+    conn, dN, dV, pos = m.conn[ids], m.dNdX[ids], m.dV[ids], m._pos_hex[ids]
+    Np, M0, Minv = (b[ids] for b in m.basis)  # the model's P1 pressure field: 4 modes per cell
+    basis = (Np, M0, Minv)
+    assert M0.shape == (len(ids), 4)
+    p_geo = rng.normal(size=M0.shape) * 0.01  # any pressure coefficients in the geometric term
     r, data = np.zeros(m.ndof), np.zeros(m._nnz)
-    v, g = np.zeros(len(m.conn)), np.zeros((len(m.conn), 60))
-    solid.assemble_residual_tangent(m.conn, m.dNdX, m.dV, u, MU, BULK, p_geo, m._pos_hex, r, data, v, g)
-    re, Ke = np.zeros((len(m.conn), 60)), np.zeros((len(m.conn), 60, 60))
-    for c in np.array_split(np.arange(len(m.conn)), 12):  # the numpy reference's (q, 60, 60) terms in chunks
-        re[c], Ke[c], _ = solid.mixed_hyperelastic(m.dNdX[c], m.dV[c], u[m.conn[c]], MU, BULK, p_geo=p_geo[c])
-    hd = _dofs(m.conn)
+    v, g = np.zeros(M0.shape), np.zeros((*M0.shape, 60))
+    solid.assemble_residual_tangent(conn, dN, dV, u, MU, BULK, p_geo, pos, r, data, v, g, basis)
+    re, Ke, _ = solid.mixed_hyperelastic(dN, dV, u[conn], MU, BULK, p_geo=p_geo, basis=basis)
+    hd = _dofs(conn)
     r_ref = np.bincount(hd.ravel(), re.ravel(), minlength=m.ndof)
-    d_ref = np.bincount(m._pos_hex.ravel(), Ke.ravel(), minlength=m._nnz)
+    d_ref = np.bincount(pos.ravel(), Ke.ravel(), minlength=m._nnz)
     assert np.abs(r - r_ref).max() < 1e-12 * np.abs(r_ref).max()
     assert np.abs(data - d_ref).max() < 1e-12 * np.abs(d_ref).max()
     r2 = np.zeros(m.ndof)
-    solid.assemble_residual(m.conn, m.dNdX, m.dV, u, MU, BULK, r2, v, g)
+    solid.assemble_residual(conn, dN, dV, u, MU, BULK, r2, v, g, basis)
     assert np.abs(r2 - r_ref).max() < 1e-12 * np.abs(r_ref).max()
-    # volumes and volume gradients: v = int J dV, g = dv/du
+    # volume moments and their gradients: v = int Np J dV, g = dv/du
     d = rng.normal(size=u.shape) * 1e-6
     vp, vm = np.zeros_like(v), np.zeros_like(v)
-    solid.assemble_residual(m.conn, m.dNdX, m.dV, u + d, MU, BULK, np.zeros(m.ndof), vp, np.zeros_like(g))
-    solid.assemble_residual(m.conn, m.dNdX, m.dV, u - d, MU, BULK, np.zeros(m.ndof), vm, np.zeros_like(g))
-    dv = np.einsum("hk,hk->h", g, d[m.conn].reshape(len(m.conn), 60))
+    solid.assemble_residual(conn, dN, dV, u + d, MU, BULK, np.zeros(m.ndof), vp, np.zeros_like(g), basis)
+    solid.assemble_residual(conn, dN, dV, u - d, MU, BULK, np.zeros(m.ndof), vm, np.zeros_like(g), basis)
+    dv = np.einsum("hmk,hk->hm", g, d[conn].reshape(len(conn), 60))
     assert np.abs((vp - vm) / 2 - dv).max() < 1e-6 * np.abs(dv).max()
 
 
 def test_solid_equals_felupe_nearly_incompressible(mesh, ci_config):
     """Same state, felupe's dual fields consistent (J_bar = v/V, p = K (J_bar - 1)): the
-    assembled residual and tangent of both implementations agree."""
+    assembled residual and tangent of both implementations of the P0 element agree (the
+    model's P1 field reduces to it with one mode; felupe's dual field is constant)."""
     u = _state(mesh)
     fm = fem.Mesh(mesh.points.copy(), mesh.hexes.copy(), "hexahedron20")
     field = fem.FieldContainer([fem.Field(fem.RegionQuadraticHexahedron(fm), dim=3)])
@@ -137,12 +143,14 @@ def test_robot_tangent_is_symmetric_and_consistent(mesh, ci_config):
     assert np.abs((rp - rm) / 2 - K @ d).max() < 1e-6 * np.abs(K @ d).max()
 
 
+@pytest.mark.slow
 def test_robot_equilibrium_equals_felupe_model(mesh, ci_config):
     """Whole robot (trusses, follower pressure, gravity), from rest: tip pose and exact
-    sensitivities agree with the felupe-assembled model."""
+    sensitivities of the P0 model agree with the felupe-assembled model (felupe's
+    SolidBodyNearlyIncompressible on RegionQuadraticHexahedron)."""
     out = []
-    for cls in (Model, FelupeModel):
-        model = cls.build(mesh, ci_config.robot, ci_config.solver)
+    for build in (lambda *a: Model.build(*a, pressure_degree=0), FelupeModel.build):
+        model = build(mesh, ci_config.robot, ci_config.solver)
         res = solve_from_rest(model, [30.0, 10.0, 0.0], with_sensitivity=True)
         assert res.converged
         out.append(res)

@@ -4,13 +4,12 @@ Closed form (Ogden, Non-linear elastic deformations, sec. 5.3; derived from the 
 equilibrium with lambda = r/R and r^2 - R^2 = const):
     p = mu [ ln(lambda_a / lambda_b) + (lambda_b^-2 - lambda_a^-2) / 2 ],
     lambda_b^2 = 1 + (lambda_a^2 - 1) A^2 / B^2.
-The FE model is this package's own (softnav.fem.model.Model: the compiled Q1/P0 mixed u/p
-hexahedron of softnav.fem.solid and the follower pressure of softnav.fem.compiled), loaded
+The FE model is this package's own (softnav.fem.model.Model: the compiled 20-node mixed
+u/p (P1) hexahedron of softnav.fem.solid and the follower pressure of softnav.fem.compiled), loaded
 with the exact pressure for lambda_a = 1.3 and 1.8; it must reproduce the inner stretch
 within 1.5 %. It runs at K/mu = 500, the robots' (nu = 0.499), and at 5000: the closed form
 is for an incompressible solid, and a locking element would show it as a stiffer tube at
-the higher ratio. Measured error of (lambda_a - 1): -0.07 % / +0.08 % at K/mu = 500,
--0.16 % / -0.17 % at 5000 (lambda_a = 1.3 / 1.8).
+the higher ratio (4 x 8 quadratic cells).
 """
 
 import math
@@ -23,6 +22,11 @@ from softnav.fem.model import Model
 from softnav.fem.solve import Newton
 from softnav.mesh.build import Mesh
 
+try:
+    from ._hexblocks import bore_faces, grid_hex20
+except ImportError:  # tests/ laid out without packages
+    from _hexblocks import bore_faces, grid_hex20
+
 A, B, MU = 1.0, 2.0, 0.04
 
 
@@ -31,22 +35,15 @@ def exact_pressure(lam_a):
     return MU * (math.log(lam_a / lam_b) + (lam_b**-2 - lam_a**-2) / 2)
 
 
-def tube_mesh(nr=8, nt=16):
-    r = A * (B / A) ** np.linspace(0, 1, nr + 1)  # geometric grading toward the bore
-    t = np.linspace(0, math.pi / 2, nt + 1)
-    R, T = np.meshgrid(r, t, indexing="ij")
-    p2 = np.c_[(R * np.cos(T)).ravel(), (R * np.sin(T)).ravel()]
-    idx = np.arange(len(p2)).reshape(nr + 1, nt + 1)
-    quads = np.array(
-        [[idx[i, j], idx[i + 1, j], idx[i + 1, j + 1], idx[i, j + 1]] for i in range(nr) for j in range(nt)]
-    )
-    h = 0.1
-    pts = np.vstack([np.c_[p2, np.zeros(len(p2))], np.c_[p2, np.full(len(p2), h)]])
-    n = len(p2)
-    hexes = np.hstack([quads, quads + n])
-    inner = idx[0]
-    a, b = inner[:-1], inner[1:]
-    faces = np.c_[a, a + n, b + n, b]  # normal toward the axis (into the bore)
+def tube_mesh(nr=4, nt=8):
+    """20-node cells of a quarter annulus, one layer; midside nodes on the arcs, the radial
+    spacing graded geometrically toward the bore."""
+    r = A * (B / A) ** np.linspace(0, 1, 2 * nr + 1)
+    t = np.linspace(0, math.pi / 2, 2 * nt + 1)
+    z = np.array([0.0, 0.05, 0.1])
+    R, T, Z = np.meshgrid(r, t, z, indexing="ij")
+    pts, hexes, idx = grid_hex20(np.stack([R * np.cos(T), R * np.sin(T), Z], axis=-1))
+    faces = bore_faces(idx)  # normal toward the axis (into the bore)
     z = np.zeros(len(hexes), int)
     return Mesh(
         points=pts,
