@@ -10,8 +10,8 @@ Printed per level: dofs, the tip displacement |x_tip - X_tip| (mm), the bending 
 (deg), Newton iterations and seconds; then the change of level 1 against level 2 (the
 acceptance figure: <= 2 % for a shipped config) and the Richardson estimate of the
 level-1 error, e_1 = |f_1 - f_2| 2^p / (2^p - 1), with the order p observed from three
-levels when given (``--levels 1 2 3``) or ``--order`` (default 2: the order the
-tests/verification mesh-convergence test fits for the 20-node element in bending).
+levels when given (``--levels 1 2 3``) or ``--order`` (default 1.6: the order
+tests/verification/test_convergence.py observes for the 20-node element in bending).
 Writes results/reference/benchmarks/convergence_NAME.json and prints it as one JSON line.
 """
 
@@ -88,7 +88,7 @@ def main(argv=None) -> dict:
     ap.add_argument("config")
     ap.add_argument("--pressure", default=None, help="chamber pressures in kPa, e.g. 27.5,0,0")
     ap.add_argument("--levels", type=int, nargs="+", default=[1, 2])
-    ap.add_argument("--order", type=float, default=2.0, help="assumed order when only two levels are solved")
+    ap.add_argument("--order", type=float, default=1.6, help="assumed order when only two levels are solved")
     a = ap.parse_args(argv)
     cfg = load(a.config)
     n = cfg.robot.geometry.n_chambers

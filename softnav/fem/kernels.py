@@ -23,7 +23,9 @@ from softnav.fem.solid import HEX20, QUAD8, Element, body_force
 #:   1e-7 57/28/67, 1e-6 72/27/85, 1e-5 77/25/172 (before the taut tangent at e = 0, see
 #:   below; with it 1e-8 takes 45/21/57, 1e-7 52/21/59). A wider ramp is no help: taut
 #:   fibres then converge on its curved part, where Newton's basin is ~eps wide and the
-#:   iterates stall. 1e-8 is the widest that costs nothing; it keeps the residual C1, so
+#:   iterates stall. Re-measured on the 20-node ci mesh at [30,0,0] kPa: 1e-8 49,
+#:   1e-6 76, 1e-5 83 iterations (tip within 1.1e-4 mm). 1e-8 is the widest that costs
+#:   nothing; it keeps the residual C1, so
 #:   Newton stays locally quadratic even at a solution with a fibre right at slack
 #:   (tests/verification/test_fibres.py).
 SLACK_STRAIN = 1e-8

@@ -38,8 +38,11 @@ def _rodrigues(rotvec_deg) -> np.ndarray:
 
 
 def _polygon_area(r: float, n: int) -> float:
-    """Area of the regular n-gon inscribed in a circle of radius r."""
-    return 0.5 * n * r * r * math.sin(2 * math.pi / n)
+    """Area inside n quadratic (20-node cells') edges through the corners and mid-angle points
+    of a circle of radius r: the inscribed n-gon plus n parabolic segments, each 4/3 of its
+    chord-sagitta triangle (Archimedes)."""
+    a = math.pi / n
+    return 0.5 * n * r * r * math.sin(2 * a) + n * (4 / 3) * r * r * math.sin(a) * (1 - math.cos(a))
 
 
 # ------------------------------------------------------------------ mesh
@@ -54,7 +57,7 @@ def test_chamber_radius_moves_the_chamber_volume_by_the_polygon_amount(ci_config
     ri = g.chamber_inner_radius_mm
     v0 = [chamber_volume(m0.points[f]) for f in m0.pressure_faces]
     v1 = [chamber_volume(m1.points[f]) for f in m1.pressure_faces]
-    # the chamber's wall is the inscribed ns-gon of its inner circle, extruded to the cap
+    # the chamber's wall: ns parabolic arcs through its inner circle, extruded to the cap
     assert v0[1] == pytest.approx(_polygon_area(ri, ns) * zc, rel=1e-12)
     assert v1[1] - v0[1] == pytest.approx((_polygon_area(ri + dr, ns) - _polygon_area(ri, ns)) * zc, rel=1e-10)
     assert v1[0] == pytest.approx(v0[0], rel=1e-12) and v1[2] == pytest.approx(v0[2], rel=1e-12)

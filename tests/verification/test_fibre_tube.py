@@ -192,7 +192,7 @@ def test_wrapped_tube_matches_closed_form():
     rings -0.5 % against the closed form. (At lambda = 1.5 the zig-zag does not converge.)"""
     lam = 1.2
     P, T, a = closed_form(lam)
-    model, mesh, rings, tributary, axial = solve_tube(lam)
+    model, mesh, rings, _, axial = solve_tube(lam)
     x = mesh.points + model.u
     R0 = np.hypot(mesh.points[:, 0], mesh.points[:, 1])
     bore = np.hypot(x[np.isclose(R0, A), 0], x[np.isclose(R0, A), 1])

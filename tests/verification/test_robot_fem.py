@@ -84,20 +84,15 @@ def test_cantilever_under_transverse_gravity_matches_beam_theory(ci_config):
     """Horizontal cantilever under its own weight, small deflection (g scaled down).
 
     Timoshenko: delta = q L^4 / (8 E I) + q L^2 / (2 kappa G A_s), E = 3 mu (incompressible),
-    kappa = 0.9 (solid circle, nu -> 0.5). The mesh is refined 2x in-plane and axially;
-    tolerance 8 % (linear hexahedra in bending on a 16-segment section, and the solid cap).
+    kappa = 0.9 (solid circle, nu -> 0.5). On the ci mesh itself (20-node cells, exact
+    section); tolerance 8 %: beam theory's own error for this stubby beam (L / D = 2.7, the
+    clamped base's restraint of the section, the solid cap).
     """
     cfg = variant(
         ci_config,
         solver__gravity_direction=(1.0, 0.0, 0.0),
         solver__gravity_m_s2=0.5,
         robot__wrapping__fibre_modulus_mpa=1e-3,  # trusses off: beam theory knows no wrapping
-        robot__divisions__chamber_segments=16,
-        robot__divisions__wall_layers=2,
-        robot__divisions__web_layers=2,
-        robot__divisions__core_layers=2,
-        robot__divisions__axial_layers=16,
-        robot__divisions__cap_layers=2,
     )
     g, m = cfg.robot.geometry, cfg.robot.material
     model = Model.build(build_mesh(cfg.robot), cfg.robot, cfg.solver)
@@ -115,18 +110,14 @@ def test_cantilever_under_transverse_gravity_matches_beam_theory(ci_config):
 
 @pytest.mark.slow
 def test_tip_displacement_converges_under_refinement(ci_config):
-    """Tip displacement under one chamber's pressure on 3 meshes, each refined 2x in all
-    directions: the change between successive meshes falls (ratio < 0.6), i.e. the
-    discretisation error decreases."""
+    """Tip displacement under one chamber's pressure on 3 meshes, the axial divisions (where
+    most of the error is: docs/model.md "Element") times 1, 2, 3: the change between
+    successive meshes falls (ratio < 0.6), i.e. the discretisation error decreases."""
     tips = []
     for level in (1, 2, 3):
         cfg = variant(
             ci_config,
             solver__gravity_m_s2=0.0,
-            robot__divisions__chamber_segments=8 * level,
-            robot__divisions__wall_layers=level,
-            robot__divisions__web_layers=level,
-            robot__divisions__core_layers=level,
             robot__divisions__axial_layers=8 * level,
             robot__divisions__cap_layers=2 * level,
         )
