@@ -33,7 +33,7 @@ def write_vtu(path: str | Path, mesh: Mesh, displacement: np.ndarray | None = No
     point_data["pressure_surface_chamber"] = pressure
     m = meshio.Mesh(
         pts,
-        [("hexahedron", mesh.hexes), ("line", mesh.trusses)],
+        [("hexahedron20", mesh.hexes), ("line", mesh.trusses)],
         point_data=point_data,
         cell_data={
             "part": [mesh.hex_part.astype(np.int32), np.full(len(mesh.trusses), 3, np.int32)],

@@ -78,7 +78,7 @@ def write_pvd(folder: Path, steps: dict, cavity, body, frames: np.ndarray, progr
             disp = body.displacement(u)
             m = meshio.Mesh(
                 body.points + disp,
-                [("hexahedron", np.asarray(body.mesh.hexes))],
+                [("hexahedron20", np.asarray(body.mesh.hexes))],
                 point_data={"displacement": disp},
                 field_data={"time_s": np.array([t[k]])},
             )

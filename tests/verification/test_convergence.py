@@ -6,15 +6,13 @@
   incompressible Neo-Hooke, small strain): the 20-node element is not locked on the
   coarse mesh (the robot's cell aspect ratio) and converges towards beam theory under
   refinement, at a fitted rate; the P0 and P1 pressure fields compared;
-* the observed convergence rate in bending on the ci robot (slow).
+* the ci robot's tip-load cantilever between the refined P1 and P0 meshes (slow).
 
 (The trilinear Q1/P0 element and its variants were removed; docs/model.md "History:
 removed options" keeps what they measured.)
 """
 
 from __future__ import annotations
-
-import math
 
 import numpy as np
 import pytest
@@ -174,30 +172,47 @@ def test_bending_convergence_rate_fitted_over_refinements():
 
 
 # ----------------------------------------------------------------------------- the robot
-@pytest.mark.slow
-def test_ci_robot_bending_converges_at_the_measured_order(ci_config):
-    """ci robot, one chamber at 5 kPa, no gravity, every division count times 1, 2, 3
-    (Q1/P0): the bending grows monotonically towards its Richardson limit and the fitted
-    order lies in (1, 3.5) (measured 2.357, 2.522, 2.560 deg, limit 2.601, order 1.63)."""
-    import sys
-    from pathlib import Path
-
-    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "studies"))
-    from convergence_study import refined, richardson
-
+def _ci_tip_compliance(ci_config, level: int, degree: int) -> float:
+    """The ci robot (fibres off, gravity off, every division times ``level``) under a 1 mN
+    transverse tip load (a uniform traction on the tip face): f . u / P in mm (linear:
+    three Newton steps from rest)."""
+    from softnav.config import Config
+    from softnav.fem.linsolve import DirectSolver
     from softnav.fem.model import Model
-    from softnav.fem.solve import solve_from_rest
     from softnav.mesh.build import build_mesh
 
-    levels, bend = (1, 2, 3), []
-    for s in levels:
-        cfg = refined(ci_config, s)
-        model = Model.build(build_mesh(cfg.robot), cfg.robot, cfg.solver)
-        res = solve_from_rest(model, [5.0, 0.0, 0.0], increments=2)
-        assert res.converged
-        bend.append(res.pose.bending_deg)
-    h = [1.0 / s for s in levels]
-    f0, p = richardson(h, bend)
-    rate = np.polyfit(np.log(h), np.log(np.abs(np.array(bend) - f0)), 1)[0]
-    assert 1.0 < rate < 3.5 and math.isfinite(p)
-    assert bend[0] < bend[1] < bend[2] < f0
+    d = ci_config.model_dump(mode="json")
+    for key in ("chamber_segments", "wall_layers", "web_layers", "core_layers", "axial_layers", "cap_layers"):
+        d["robot"]["divisions"][key] *= level
+    d["robot"]["wrapping"]["fibre_modulus_mpa"] = 1e-12
+    d["solver"]["gravity_m_s2"] = 0.0
+    cfg = Config.model_validate(d)
+    mesh = build_mesh(cfg.robot)
+    model = Model.build(mesh, cfg.robot, cfg.solver, pressure_degree=degree)
+    top = mesh.hexes[mesh.hex_layer == mesh.hex_layer.max()][:, [4, 5, 6, 7, 12, 13, 14, 15]]
+    f = np.zeros(model.ndof)
+    f[0::3] = face_loads(mesh.points, top, 1e-3)
+    lin = DirectSolver(symmetric=True)
+    for _ in range(3):
+        r, K, _ = model.residual(np.zeros(mesh.n_chambers), 0.0)
+        r -= f
+        r[model._fixed] = 0.0
+        lin.factorize(K)
+        model.advance(-lin.solve(r))
+    return float(f @ model.u.ravel()) / 1e-3
+
+
+@pytest.mark.slow
+def test_ci_cantilever_is_bracketed_by_the_two_pressure_fields(ci_config):
+    """The review's cantilever: 1 mN tip load, fibres off, ci mesh. The converged value is
+    bracketed by the refined P1 mesh (converging from below) and the refined P0 mesh
+    (felupe's element, from above); measured 0.05962 mm on the ci mesh (P1), 0.06007 (P1,
+    every division doubled), 0.06120 (P0 doubled): the shipped mesh lies 0.75 % below its
+    2x refinement and within 2.6 % of every value of the bracket (Q1/P0 was 9 % short of
+    felupe's 20-node cell). 2 % is asserted against the bracket's midpoint."""
+    f1 = _ci_tip_compliance(ci_config, 1, 1)
+    f2 = _ci_tip_compliance(ci_config, 2, 1)
+    g2 = _ci_tip_compliance(ci_config, 2, 0)
+    assert f1 < f2 < g2  # P1 from below, P0 from above
+    assert abs(f1 - f2) < 0.01 * f2
+    assert f1 == pytest.approx(0.5 * (f2 + g2), rel=0.02)
