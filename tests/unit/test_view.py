@@ -293,7 +293,7 @@ def test_pvd_round_trips_through_meshio(ci_config, tmp_path):
         u = data.steps["pressure_kpa"][k]
         np.testing.assert_allclose(m.points, body.deformed(u), atol=1e-9)
         np.testing.assert_allclose(m.point_data["displacement"], body.displacement(u), atol=1e-9)
-        assert m.cells_dict["hexahedron"].shape == (552, 8)
+        assert m.cells_dict["hexahedron20"].shape == (552, 20)
     cav = meshio.read(tmp_path / "pv" / "cavity.vtu")
     np.testing.assert_allclose(np.linalg.norm(cav.points - [0, 0, 100], axis=1), 150.0)
     traj = meshio.read(tmp_path / "pv" / "trajectory.vtu")
