@@ -2,28 +2,30 @@
 
 Physics choices (and why):
 
-* Solid: the Q1/P0 mean-dilatation ("hybrid") hexahedron with an isochoric hyperelastic
-  energy, psi = W_iso(I1_bar, I2_bar) + K/2 (J_bar - 1)^2 (``robot.material.law``:
-  Neo-Hooke mu/2 (I1_bar - 3), Mooney-Rivlin or Yeoh), pressure and dilatation constant per
-  cell (Hu-Washizu u/p/J, Simo, Taylor & Pister 1985, CMAME 51): the formulation of
-  felupe's ``SolidBodyNearlyIncompressible`` and the analogue of Abaqus C3D8H used by the
-  paper. A pure displacement Q1 hex locks at K/mu = 500; the mixed element does not
-  (verified by the tube test against the exact incompressible solution). The element is
-  written in :mod:`softnav.fem.solid` (a compiled loop fused with the CSR scatter); the
+* Solid: 20-node serendipity hexahedra (:data:`softnav.fem.solid.HEX20`, 3 x 3 x 3 Gauss
+  points) with a discontinuous linear pressure / dilatation field per cell (P1,
+  ``solid.PRESSURE_DEGREE``), statically condensed, and an isochoric hyperelastic energy,
+  psi = W_iso(I1_bar, I2_bar) + K/2 (J_bar - 1)^2 (``robot.material.law``: Neo-Hooke,
+  Mooney-Rivlin or Yeoh): the Hu-Washizu u/p/J element (Simo, Taylor & Pister 1985,
+  CMAME 51) of Abaqus C3D20H. With the constant field (P0, ``pressure_degree=0``) it is
+  felupe's ``SolidBodyNearlyIncompressible`` on ``RegionQuadraticHexahedron``, against
+  which it is tested. The element is written in :mod:`softnav.fem.solid` (one compiled
+  loop, generic over nodes, points and pressure modes, fused with the CSR scatter); the
   residual is a function of the displacement alone, the tangent's geometric term uses the
-  cell pressures ``p_geo`` carried by Newton (``advance``). It is tested against felupe's
-  implementation (same residual and tangent at the same state, same equilibria).
+  pressure coefficients ``p_geo`` carried by Newton (``advance``). Why quadratic and why
+  P1: docs/model.md "Element".
 * Trusses: geometrically exact, tension-only elastic bars (Biot strain; a Kevlar thread
   goes slack in compression), sharing the solid's nodes. The slack is regularised by a C1
   ramp of the strain over SLACK_STRAIN = 1e-8 (``kernels.slack_ramp``) so that the tangent
   is continuous and Newton stays quadratic near slack fibres. ``truss_forces`` gives the
   axial forces of a state.
-* Chamber pressure: a follower load on the deformed chamber walls (t = -p n da) with its
+* Chamber pressure: a follower load on the deformed chamber walls (8-node faces, 3 x 3
+  Gauss points; t = -p n da) with its
   consistent load stiffness. Element-wise it is not symmetric, but each chamber's wall
   ends on the clamped base, so the assembled load stiffness on the free dofs is symmetric
   (it derives from the potential p * V_chamber). ``Model.symmetric`` records this check,
   made once at build time, and the linear solver then uses a symmetric factorisation.
-* Gravity: a dead body load rho * g on the reference volume.
+* Gravity: a dead body load rho * g on the reference volume (consistent nodal loads).
 """
 
 from __future__ import annotations
