@@ -425,6 +425,12 @@ class Sweep(_Model):
     #: off the ci pipeline's calibrated model at its open-loop commands, 0.58 mm with 5
     #: levels (docs/calibration.md, "The open-loop floor")
     common_levels: Annotated[int, Strict(), Field(ge=2)] | None = None
+    #: held-out pressures every sweep solves besides its grid (uniform random points on its
+    #: face, drawn with ``holdout_seed``): the table's interpolation error there (max and RMS,
+    #: position mm and axis deg) is stored in sweep.h5 and printed by ``softnav report``
+    #: (softnav.sweep.holdout); 0 solves none
+    holdout_points: Annotated[int, Strict(), Field(ge=0, le=1000)] = 12
+    holdout_seed: StrictInt = 0
 
     @model_serializer(mode="wrap")
     def _dump(self, handler):
@@ -435,6 +441,16 @@ class Sweep(_Model):
         if d.get("common_levels") is None:
             d.pop("common_levels", None)
         return d
+
+
+class Lookup(_Model):
+    """The table the controller searches (softnav.stages.lookup): ``points_per_axis`` targets
+    per swept chamber and face, resampled from the sweep's interpolant (the bicubic Hermite
+    of its samples and exact sensitivities, softnav.lookup.interp), so that the FEM grid
+    (``sweep.points_per_axis``) is what accuracy needs and the lookup's density what the
+    controller's FOV needs (the paper's 31 x 31). None: the sweep's own samples."""
+
+    points_per_axis: Annotated[int, Strict(), Field(ge=2, le=257)] | None = None
 
 
 class Cavity(_Model):
@@ -465,7 +481,7 @@ class Cavity(_Model):
 #: sweep (rom.h5) solved at every control step at the current pressures, warm-started from
 #: the previous step, its exact tip sensitivities (softnav.control.online)
 JacobianMode = Literal["fitted", "analytic", "fem_async", "online"]
-#: the simulated robot's kinematics (softnav.plant): "table" the RBF interpolant of its truth
+#: the simulated robot's kinematics (softnav.plant): "table" the Hermite interpolant of its truth
 #: sweep (FemPlant), "rom" its own reduced model solved at every new pressure state (RomPlant)
 PlantModel = Literal["table", "rom"]
 
@@ -498,6 +514,17 @@ class Controller(_Model):
     # the next step in the camera image) instead of the paper's dy = gain * (e + dy_ref),
     # which trails the path by v (1 - g) / g; measured in docs/controller.md
     feedforward: StrictBool = True
+    # the tip force estimated at every step from the tracker's pose against the model's at
+    # the measured pressures, through the table's tip compliance (softnav.control.load_estimate):
+    # logged, and the monitor's forward map is the pose under it. Needs a table whose sweep
+    # stored the compliance (dpos_df, daxis_df)
+    load_estimation: StrictBool = False
+    # with load_estimation: the host stops safe (status contact_force, vented) when a detected
+    # contact's estimated force exceeds this (N). 0.4 N: the mean of the average forces
+    # surgeons apply to the most delicate tissue class, nervous tissue (Golahmadi, Khan,
+    # Mylonas & Marcus, "Tool-tissue forces in surgery: a systematic review", Annals of
+    # Medicine and Surgery 65, 2021, PMC8058906)
+    max_contact_force_n: Positive = 0.4
 
     @model_serializer(mode="wrap")
     def _dump(self, handler):
@@ -505,6 +532,9 @@ class Controller(_Model):
         d = handler(self)
         if self.jacobian != "online":
             d.pop("online_budget_s", None)
+        if not self.load_estimation:  # unset, they stay out of dumps: existing hashes hold
+            d.pop("load_estimation", None)
+            d.pop("max_contact_force_n", None)
         return d
 
     @model_validator(mode="after")
@@ -590,6 +620,15 @@ class RigDeviations(_Model):
     atmosphere_kpa: Positive = 101.325
 
 
+class TipLoad(_Model):
+    """A force on the simulated robot's tip face (N, robot base frame), applied from
+    ``start_s`` (s after the start of the run) on, through the tip compliance of its truth
+    sweep (softnav.plant.loads)."""
+
+    force_n: Vec3
+    start_s: NonNeg = 0.0
+
+
 class Plant(_Model):
     """The simulated robot: its own robot parameters (model mismatch against the
     controller's model), hysteresis, pump dynamics and EM tracker noise. All seeded.
@@ -650,12 +689,14 @@ class Plant(_Model):
     # 0.05 kPa: the pump's sensor noise (sensor_noise_kpa); a pose error of ~0.1 mm at the
     # paper robot's largest sensitivity (~2 mm/kPa)
     rom_tolerance_kpa: NonNeg = 0.05
+    # a force on the tip (None: none)
+    tip_load: TipLoad | None = None
 
     @model_serializer(mode="wrap")
     def _dump(self, handler):
         # unset new keys stay out of dumps: existing configs keep their section hashes
         d = handler(self)
-        for key in ("robot", "deviations", "common_levels", "sensor_tolerance_kpa"):
+        for key in ("robot", "deviations", "common_levels", "sensor_tolerance_kpa", "tip_load"):
             if d.get(key) is None:
                 d.pop(key, None)
         if self.model == "table":
@@ -731,6 +772,38 @@ class Track(_Model):
     # pointing) for max_error_s stops the run (status tracking_error, exit 3)
     max_error_mm: Positive = 25.0
     max_error_s: Positive = 1.0
+
+
+class Tracker(_Model):
+    """Where the tip pose comes from (docs/lab.md; the address is a runtime flag,
+    ``--tracker``).
+
+    ``source``: ``rig`` the simulated tracker on the device link (softnav's protocol at the
+    tracker address of the pump's line, docs/protocol.md); ``igtl`` the TRANSFORM messages
+    named ``device_name`` of an OpenIGTLink server (PLUS Server, or ``softnav pump-sim
+    --igtl-port``), ``--tracker igtl://HOST:PORT``; ``ndi`` an NDI tracker through
+    scikit-surgerynditracker, ``--tracker ndi://SERIAL_PORT``: ``ndi_type`` (aurora: the
+    wired EM sensors found on the ports; polaris: the tools of ``ndi_tool_files``, ROM
+    files), the tool ``ndi_tool`` (the index among the tracker's port handles) is the tip
+    sensor, and a frame whose RMS fit error (the tracker's quality value, mm) exceeds
+    ``ndi_max_error_mm`` is refused like a missing tool (docs/lab.md "Tracker readings").
+    """
+
+    source: Literal["rig", "igtl", "ndi"] = "rig"
+    # OpenIGTLink device names are at most 20 bytes of ASCII (the message header's field)
+    device_name: Annotated[str, Strict(), Field(min_length=1, max_length=20, pattern=r"^[\x21-\x7e]+$")] = (
+        "TipToTracker"
+    )
+    ndi_type: Literal["aurora", "polaris"] = "aurora"
+    ndi_tool_files: tuple[StrictStr, ...] = ()
+    ndi_tool: Annotated[int, Strict(), Field(ge=0)] = 0
+    ndi_max_error_mm: Positive = 1.0
+
+    @model_validator(mode="after")
+    def _tools(self) -> "Tracker":
+        if self.ndi_type == "polaris" and not self.ndi_tool_files:
+            raise ValueError("ndi_tool_files: a polaris tracks the tools of its ROM files; list at least one")
+        return self
 
 
 class Probe(_Model):
@@ -813,6 +886,19 @@ class Teleop(_Model):
     window_hz: Positive = 10.0
 
 
+class RegistrationPrior(_Model):
+    """The lab's own measurement of the registration tracker <- robot base, before any
+    probe (a fiducial or pointer registration, or the fixture's drawing): a rotation vector
+    ``rotation_deg``, a translation ``translation_mm`` and their stated uncertainty, one
+    standard deviation per axis (``rotation_sd_deg``, ``translation_sd_mm``). The
+    calibration is then a MAP estimate around it (docs/calibration.md)."""
+
+    rotation_deg: Vec3 = (0.0, 0.0, 0.0)
+    translation_mm: Vec3 = (0.0, 0.0, 0.0)
+    rotation_sd_deg: Positive
+    translation_sd_mm: Positive
+
+
 class Calibrate(_Model):
     """``softnav calibrate`` (softnav.calibrate, docs/calibration.md): which parameters the
     least-squares fit of the FEM model to probe.h5 frees, the residual weights, the held-out
@@ -837,7 +923,16 @@ class Calibrate(_Model):
     Residuals: position error / ``position_sigma_mm`` and axis error (rad) /
     ``axis_sigma_deg``. ``holdout_fraction`` of the probe points (drawn with ``seed``) are
     left out of the fit and used for validation; ``max_evaluations`` bounds the model
-    evaluations of the fit; ``min_points`` is the fewest fit points per free parameter."""
+    evaluations of the fit; ``min_points`` is the fewest fit points per free parameter.
+
+    ``registration_prior``: the lab's measured registration and its uncertainty
+    (:class:`RegistrationPrior`); the fit's registration is a MAP estimate around it (None:
+    maximum likelihood). ``max_correlation``: a free parameter whose posterior correlation
+    with another exceeds it in magnitude is reported as not identifiable and held at its
+    prior (the registration's) or initial value (the others), not fitted to noise.
+    ``pressure_offset_sd_kpa``: with ``pressure_offsets``, the sensors' stated zero
+    uncertainty as the zero errors' prior (an explicit term for an error the model would
+    otherwise put into the registration's tilt)."""
 
     material: StrictBool = True
     bulk_modulus: StrictBool = False
@@ -873,11 +968,29 @@ class Calibrate(_Model):
     #: inverts (softnav.control.openloop.InversePlay); 0: no inversion
     hysteresis: StrictBool = True
     hysteresis_kpa: NonNeg = 0.0
+    registration_prior: RegistrationPrior | None = None
+    #: the pressure sensors' stated zero uncertainty (1 sd, kPa): with ``pressure_offsets``
+    #: the fitted zero errors b_k get the prior N(0, sd^2) (None: no prior)
+    pressure_offset_sd_kpa: Positive | None = None
+    #: the model's discretisation error as a relative stiffness (1 sd): a common scale of
+    #: every modulus, which no tip pose separates from the shear modulus, so it adds
+    #: in quadrature to the fitted moduli's relative std (None: 0)
+    stiffness_model_sd: Annotated[float, Strict(), Field(gt=0, lt=1, allow_inf_nan=False)] | None = None
+    #: the chambers' moulded angular placement (1 sd of their mean, deg): a rotation of
+    #: every chamber about the axis acts on the tip poses as the registration's rotation
+    #: about z does, so it is marginalised there (None: 0)
+    chamber_angle_sd_deg: Positive | None = None
+    max_correlation: Annotated[float, Strict(), Field(gt=0, le=1, allow_inf_nan=False)] = 0.99
 
     @model_serializer(mode="wrap")
     def _dump(self, handler):
         # new keys at their defaults stay out of dumps: existing configs keep their hashes
         d = handler(self)
+        for key in ("registration_prior", "pressure_offset_sd_kpa", "stiffness_model_sd", "chamber_angle_sd_deg"):
+            if d.get(key) is None:
+                d.pop(key, None)
+        if d.get("max_correlation") == 0.99:
+            d.pop("max_correlation", None)
         if d.get("hysteresis") is True:
             d.pop("hysteresis", None)
         if not d.get("hysteresis_kpa"):
@@ -926,6 +1039,7 @@ class Config(_Model):
     robot: Robot
     solver: Solver = Solver()
     sweep: Sweep = Sweep()
+    lookup: Lookup = Lookup()
     cavity: Cavity = Cavity()
     controller: Controller = Controller()
     trajectory: Trajectory = Trajectory()
@@ -934,12 +1048,13 @@ class Config(_Model):
     view: View = View()
     teleop: Teleop = Teleop()
     probe: Probe = Probe()
+    tracker: Tracker = Tracker()
     calibrate: Calibrate = Calibrate()
     rom: Rom = Rom()
 
     @model_serializer(mode="wrap")
     def _dump(self, handler):
-        # default probe, calibrate and rom sections stay out of dumps: existing configs keep
+        # default probe, calibrate, rom and tracker sections stay out of dumps: existing configs keep
         # their hash (the report's key is the whole config)
         d = handler(self)
         if self.probe == Probe():
@@ -948,6 +1063,10 @@ class Config(_Model):
             d.pop("calibrate", None)
         if self.rom == Rom():
             d.pop("rom", None)
+        if self.tracker == Tracker():
+            d.pop("tracker", None)
+        if self.lookup == Lookup():
+            d.pop("lookup", None)
         return d
 
     @model_validator(mode="after")

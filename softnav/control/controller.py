@@ -72,7 +72,8 @@ class ControllerParams:
         reduced model solved at the current pressures (online; the Controller's
         ``sensitivities`` provider).
     sensitivity_k : int
-        Neighbours in pressure space for the sensitivity interpolation.
+        Neighbours in pressure space for the sensitivity interpolation of a table of no
+        sweep layout (else the table's Hermite interpolant, ``table.pose_map``).
     eq_tol : float
         Accepted equality residual of the QP (image units).
     reuse_solver : bool
@@ -402,6 +403,8 @@ def controller_params(cfg, **overrides) -> ControllerParams:
 
     fields = {**cfg.controller.model_dump(), "u_max_kpa": float(cfg.robot.u_max_kpa), **overrides}
     fields.pop("online_budget_s", None)  # the track stage's wiring of the online model, not the step's
+    fields.pop("load_estimation", None)  # the loop's (softnav.control.load_estimate), not the step's
+    fields.pop("max_contact_force_n", None)
     try:
         return ControllerParams(**fields)
     except ValueError as exc:

@@ -36,6 +36,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -67,6 +68,8 @@ __all__ = [
 APPROACH = "approach"
 #: step status of a repeated tracker reading (the command holds)
 POSE_REPEATED = "pose_repeated"
+#: a reading's age below this (s) is taken as none (the pose filter predicts nothing back)
+AGE_RESOLUTION_S = 1e-6
 
 
 @dataclass
@@ -76,6 +79,13 @@ class TrackLog:
     n: int
     rows: dict = field(default_factory=lambda: {name: [] for name in schema.TRACK_FIELDS})
     host_events: list = field(default_factory=list)
+    #: TRACK_LOAD_FIELDS columns of a run with loads (:meth:`loads`; empty otherwise)
+    load_rows: dict = field(default_factory=dict)
+
+    def loads(self, **row) -> None:
+        """Append this step's TRACK_LOAD_FIELDS values (the ones the run logs)."""
+        for name, value in row.items():
+            self.load_rows.setdefault(name, []).append(value)
 
     def add(self, **row) -> None:
         """Append one row of every TRACK_FIELDS column."""
@@ -110,6 +120,9 @@ class TrackLog:
         for name, (dtype, trailing) in schema.TRACK_FIELDS.items():
             shape = (len(self.rows[name]), *(self.n if d == "N" else int(d) for d in trailing))
             out[name] = np.array(self.rows[name], dtype=object if dtype == "str" else dtype).reshape(shape)
+        for name, values in self.load_rows.items():
+            dtype, trailing = schema.TRACK_LOAD_FIELDS[name]
+            out[name] = np.array(values, dtype=dtype).reshape(len(values), *trailing)
         return out
 
 
@@ -150,6 +163,15 @@ class ClosedLoop:
     clock : callable
         Monotonic seconds (a fake clock for replays); the loop sleeps only when
         ``cfg.track.realtime``.
+    publisher : optional
+        ``offer(t_host, tip_position, tip_axis, target, pointing, pressures)`` once per step
+        (``--publish-igtl``: :class:`softnav.view.igtl_publish.IgtlPublisher`, which never
+        waits).
+
+    A tracker source of :mod:`softnav.plant.trackers` also gives each reading's age
+    (``age_s(now)``, on the host clock): the monitor refuses a reading older than
+    ``track.clock_tolerance_s``, and the pose filter is predicted to the pressures
+    measured when it was taken before it is corrected with it.
     """
 
     def __init__(
@@ -167,8 +189,16 @@ class ClosedLoop:
         feedback: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]] | None = None,
         sleep: Callable[[float], None] | None = None,
         precompensate: Callable[[np.ndarray], np.ndarray] | None = None,
+        publisher=None,
     ) -> None:
         self.cfg, self.controller, self.cavity = cfg, controller, cavity
+        # --publish-igtl (softnav.view.igtl_publish.IgtlPublisher): offer(...) once per step, never waits
+        self.publisher = publisher
+        # one clock: the age (s, host clock) of each reading used, from the source's clock
+        # map (softnav.plant.trackers); NaN for a source without one
+        self.pose_age_s = float("nan")
+        self.ages: list[float] = []
+        self._pressures: list[tuple[float, np.ndarray]] = []  # (host time, measured kPa) of the last two reads
         # open loop (softnav.control.openloop): the controller acts on feedback(u), the
         # model's pose at the command, instead of the tracker's (still read, checked, logged)
         self.feedback = feedback
@@ -199,14 +229,75 @@ class ClosedLoop:
                 controller.table, cfg.track.pose_filter_gain, self.u_max, controller.params.sensitivity_k
             )
         self._first: tuple | None = None  # the reading plan() made, used by step 0
+        self.estimator = self._load_estimator(cfg, controller)
+        self._t_estimate: float | None = None
+        self._estimate: Any = None  # the estimator's last ForceEstimate (softnav.control.load_estimate)
+
+    def _load_estimator(self, cfg: Config, controller: Controller):
+        """controller.load_estimation: the tip force's Kalman filter on the table's model, its
+        measurement sigmas the calibrated tracker noise (calibrate.position_sigma_mm,
+        axis_sigma_deg); the monitor's forward map becomes the pose under the estimate."""
+        if not cfg.controller.load_estimation:
+            return None
+        from softnav.control.load_estimate import LoadedModelPose, LoadEstimator
+        from softnav.control.openloop import ModelPose
+
+        free = ModelPose(controller.table)
+        sig_x, sig_n = cfg.calibrate.position_sigma_mm, math.radians(cfg.calibrate.axis_sigma_deg)
+        est = LoadEstimator(free, controller.table, sig_x, sig_n, controller.params.sensitivity_k)
+        if self.monitor.model is not None:
+            self.monitor.model = LoadedModelPose(free, est)
+        if self.feedback is not None:  # open loop: the controller acts on the pose under the load
+            self.feedback = LoadedModelPose(self.feedback, est)
+        return est
+
+    def _log_loads(self, t: float, pose, state, fresh: bool) -> None:
+        """Log the step's force estimate (a fresh reading updates it), the contact it shows
+        against the wall's normal at the tip, and the simulated robot's true tip force; stop
+        safe (``contact_force``) on a contact above ``controller.max_contact_force_n``."""
+        row: dict = {}
+        est: Any = None
+        if self.estimator is not None:
+            from softnav.control.load_estimate import contact_detected
+
+            if fresh:
+                dt = 0.0 if self._t_estimate is None else t - self._t_estimate
+                self._t_estimate = t
+                self._estimate = self.estimator.step(state.measured_kpa, pose.position_mm, pose.axis, dt)
+            est = self._estimate
+            inward = -np.asarray(self.cavity.normal_at(np.asarray(pose.position_mm, float)[None])[0], float)
+            row.update(
+                force_estimate_n=est.force_n,
+                force_covariance_n2=est.covariance_n2,
+                contact_detected=contact_detected(est, inward),
+            )
+        load = getattr(getattr(self.robot, "tracker", None), "load", None)
+        if load is not None:
+            row["true_tip_force_n"] = load.tip_force_n()
+        if row:
+            self.log.loads(**row)
+        limit = self.cfg.controller.max_contact_force_n
+        if est is not None and row["contact_detected"] and float(np.linalg.norm(est.force_n)) > limit:
+            raise PoseFault(
+                "contact_force",
+                f"estimated wall force {np.linalg.norm(est.force_n):.3f} N above "
+                f"controller.max_contact_force_n = {limit} N",
+            )
 
     def start(self) -> None:
-        """Greet both devices, clear a latched fault if asked, arm the pump and start the clock."""
+        """Greet both devices, clear a latched fault if asked, zero the pump's sensors (TARE), arm
+        the pump and start the clock.
+
+        The tracker first: a source of its own may take seconds to connect (a receiver
+        process, a tracker's first frame), longer than the pump's session lives unfed."""
+        self.tracker.hello()
         self.pump.hello()
         if self.reset_fault is not None:
             self.pump.reset_fault(self.reset_fault)
             self.log.event(0.0, "reset_fault", f"operator cleared {self.reset_fault}")
-        self.tracker.hello()
+        # the sensors zeroed at atmosphere, as a lab does before a run
+        zeroed = self.pump.tare(self.sleep)
+        self.log.event(0.0, "tare", "pump sensors zeroed at atmosphere" if zeroed else "the pump has no TARE")
         self.pump.arm()
         self.t0 = self._last_sent = self._next = self.clock()
         self.log.event(0.0, "start", f"armed; {len(self.ref) - 1} steps at {self.cfg.track.rate_hz} Hz")
@@ -276,8 +367,49 @@ class ClosedLoop:
         now = self.clock()
         state = self.pump.state()
         pose = self.registration.reading(raw)
-        self._fresh = self.monitor.check(pose, state.measured_kpa, now)
+        age = getattr(self.tracker, "age_s", None)
+        self.pose_age_s = float(age(now)) if age is not None else float("nan")
+        self._pressures = [*self._pressures[-1:], (now, np.asarray(state.measured_kpa, float))]
+        self._fresh = self.monitor.check(pose, state.measured_kpa, now, age_s=self.pose_age_s)
+        if self._fresh:
+            self.ages.append(self.pose_age_s)
         return pose, state
+
+    def pressure_at(self, t: float) -> np.ndarray:
+        """The measured pressures (n,) kPa at host time ``t``: linear between the last two
+        reads, held outside them."""
+        (t0, u0), (t1, u1) = self._pressures[0], self._pressures[-1]
+        if not t1 > t0 or not math.isfinite(t):
+            return u1
+        w = min(1.0, max(0.0, (t - t0) / (t1 - t0)))
+        return u0 + w * (u1 - u0)
+
+    def _filtered(self, state, position, axis):
+        """The pose filter told the reading's age: predicted to the pressures when the
+        reading was taken, corrected by it, then predicted on to the pressures now."""
+        assert self.filter is not None
+        if not self.pose_age_s > AGE_RESOLUTION_S:  # a fake clock's reading: no age to correct
+            est = self.filter.step(state.measured_kpa, position, axis)
+            return est.position_mm, est.axis
+        self.filter.predict(self.pressure_at(self._pressures[-1][0] - self.pose_age_s))
+        self.filter.update(position, axis)
+        est = self.filter.advance(state.measured_kpa)
+        return est.position_mm, est.axis
+
+    def publish(self, t: float, pose, target, pointing, pressures) -> None:
+        """Offer the step to the publisher, if any (never waits)."""
+        if self.publisher is not None:
+            self.publisher.offer(self.t0 + t, pose.position_mm, pose.axis, target, pointing, pressures)
+
+    def clock_stats(self) -> dict:
+        """``tracker_*`` and ``pose_age_*`` attributes of the run: the source's latency
+        figures and the age of the readings used (median, 95th percentile, max; ms)."""
+        stats = getattr(self.tracker, "stats", None)
+        out = dict(stats()) if callable(stats) else {}
+        ages = np.asarray([a for a in self.ages if math.isfinite(a)], float) * 1e3
+        for label, q in (("median", 50.0), ("p95", 95.0), ("max", 100.0)):
+            out[f"pose_age_{label}_ms"] = float(np.percentile(ages, q)) if ages.size else float("nan")
+        return out
 
     def step(self, k: int) -> None:
         """Control step ``k``: read the pose, run the controller towards the next target, send and log."""
@@ -297,8 +429,7 @@ class ClosedLoop:
         elif self._fresh:
             position, axis = pose.position_mm, pose.axis
             if self.filter is not None:
-                est = self.filter.step(state.measured_kpa, position, axis)
-                position, axis = est.position_mm, est.axis
+                position, axis = self._filtered(state, position, axis)
             res = self.controller.step(self.u, position, axis, target_next, target)
             status = res.status
         else:  # a repeated reading: acting on it again would double the last step
@@ -321,6 +452,8 @@ class ClosedLoop:
             jacobian_cond=res.cond,
             step_seconds=step_s,
         )
+        self._log_loads(t, pose, state, self._fresh or k == 0)
+        self.publish(t, pose, target, pointing, state.measured_kpa)
         if k >= self.n_approach:
             self.monitor.error(t, float(np.linalg.norm(pointing - target)))
 

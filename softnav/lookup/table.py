@@ -73,6 +73,19 @@ def _float_array(value, shape: tuple, name: str) -> np.ndarray:
     return arr
 
 
+def _compliance(samples: dict, rows: np.ndarray) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """The tip compliance of a lookup's ``rows`` (dpos_df, daxis_df), or (None, None)
+    without it or (with a warning) where it is not finite."""
+    c, d = samples.get("dpos_df"), samples.get("daxis_df")
+    if c is None or d is None:
+        return None, None
+    c, d = np.asarray(c)[rows], np.asarray(d)[rows]
+    if not (np.all(np.isfinite(c)) and np.all(np.isfinite(d))):
+        logger.warning("lookup: non-finite tip compliance on converged rows; table built without it")
+        return None, None
+    return c, d
+
+
 @dataclass(frozen=True, eq=False)
 class SampleTable:
     """M samples of the pressure-to-pose map with their targeting points.
@@ -90,6 +103,14 @@ class SampleTable:
         Exact FEM sensitivities d p / d u (mm / kPa).
     daxis_du : (M, 3, N) float, optional
         d n / d u (1 / kPa); required together with ``dpos_du``.
+    dpos_df, daxis_df : (M, 3, 3) float, optional
+        The exact tip compliance d p / d f (mm / N) and d n / d f (1 / N), f a force on the
+        tip face; given together (or both omitted).
+    nodes : dict, optional
+        The sweep samples the table's interpolant (:attr:`pose_map`) is built from
+        (``pressure_kpa``, ``tip_position_mm``, ``tip_axis``, ``dpos_du``, ``daxis_du``,
+        ``converged``; lookup.h5 /nodes) when the rows are resampled from it
+        (``lookup.points_per_axis``); None: the rows are the nodes.
 
     Raises
     ------
@@ -104,6 +125,9 @@ class SampleTable:
     hit: np.ndarray
     dpos_du: np.ndarray | None = None
     daxis_du: np.ndarray | None = None
+    dpos_df: np.ndarray | None = None
+    daxis_df: np.ndarray | None = None
+    nodes: dict | None = None
 
     def __post_init__(self) -> None:
         u = np.asarray(self.pressure_kpa)
@@ -129,15 +153,19 @@ class SampleTable:
     def _sensitivities(self, m: int, n: int) -> dict:
         if (self.dpos_du is None) != (self.daxis_du is None):
             raise ValueError("dpos_du and daxis_du must be given together (or both omitted)")
-        if self.dpos_du is None:
-            return {}
-        return {
-            "dpos_du": _float_array(self.dpos_du, (m, 3, n), "dpos_du"),
-            "daxis_du": _float_array(self.daxis_du, (m, 3, n), "daxis_du"),
-        }
+        out = {}
+        if self.dpos_du is not None:
+            out["dpos_du"] = _float_array(self.dpos_du, (m, 3, n), "dpos_du")
+            out["daxis_du"] = _float_array(self.daxis_du, (m, 3, n), "daxis_du")
+        if (self.dpos_df is None) != (self.daxis_df is None):
+            raise ValueError("dpos_df and daxis_df must be given together (or both omitted)")
+        if self.dpos_df is not None:
+            out["dpos_df"] = _float_array(self.dpos_df, (m, 3, 3), "dpos_df")
+            out["daxis_df"] = _float_array(self.daxis_df, (m, 3, 3), "daxis_df")
+        return out
 
     def _check_values(self) -> None:
-        for name in ("pressure_kpa", "tip_position_mm", "tip_axis", "dpos_du", "daxis_du"):
+        for name in ("pressure_kpa", "tip_position_mm", "tip_axis", "dpos_du", "daxis_du", "dpos_df", "daxis_df"):
             value = getattr(self, name)
             if value is not None and not np.all(np.isfinite(value)):
                 raise ValueError(f"{name} must be finite")
@@ -203,8 +231,16 @@ class SampleTable:
                 logger.warning("lookup: non-finite sensitivities on converged rows; table built without them")
         if not with_sensitivities:
             sens = (None, None)
+        comp = _compliance(s, rows)
         return cls(
-            s["pressure_kpa"][rows], s["tip_position_mm"][rows], axis, s["target_point_mm"][rows], s["hit"][rows], *sens
+            s["pressure_kpa"][rows],
+            s["tip_position_mm"][rows],
+            axis,
+            s["target_point_mm"][rows],
+            s["hit"][rows],
+            *sens,
+            *comp,
+            nodes=getattr(data, "nodes", None),
         )
 
     @property
@@ -218,9 +254,38 @@ class SampleTable:
         return self.pressure_kpa.shape[1]
 
     @property
+    def has_compliance(self) -> bool:
+        """Whether ``dpos_df`` and ``daxis_df`` are stored."""
+        return self.dpos_df is not None
+
+    @property
     def has_sensitivities(self) -> bool:
         """Whether ``dpos_du`` and ``daxis_du`` are stored."""
         return self.dpos_du is not None
+
+    @cached_property
+    def pose_map(self):
+        """The table's interpolant of pose and sensitivities (:class:`softnav.lookup.interp.PoseMap`,
+        bicubic Hermite on the sweep's faces), or None for a table without sensitivities or
+        whose samples form no sweep layout (fewer than 6 per sector)."""
+        from softnav.lookup.interp import PoseMap
+
+        if not self.has_sensitivities:
+            return None
+        nodes = self.nodes
+        if nodes is None:
+            nodes = {
+                "pressure_kpa": self.pressure_kpa,
+                "tip_position_mm": self.tip_position_mm,
+                "tip_axis": self.tip_axis,
+                "dpos_du": self.dpos_du,
+                "daxis_du": self.daxis_du,
+            }
+        try:
+            return PoseMap(nodes)
+        except ValueError as exc:
+            logger.info("table: no interpolant of its samples (%s)", exc)
+            return None
 
     @cached_property
     def valid_index(self) -> np.ndarray:

@@ -26,7 +26,16 @@ CI = ROOT / "configs" / "ci.yaml"
 # {command: {flag: default}}, "REQ" for a required one.
 HAND_WRITTEN = {
     "mesh": {"-o/--output": "REQ"},
-    "solve": {"--pressure/-p": "REQ", "--json": False, "--vtu": None, "--rom": None, "--full-residual": False},
+    "solve": {
+        "--pressure/-p": "REQ",
+        "--json": False,
+        "--vtu": None,
+        "--rom": None,
+        "--table": None,
+        "--full-residual": False,
+        "--tip-force": "",
+        "--contact": False,
+    },
     "sweep": {"-o/--output": "REQ", "--workers": None, "--scheduler": None, "--resume/--restart": True},
     "lookup": {"--sweep": "REQ", "-o/--output": "REQ"},
     "calibrate": {"--probe": "REQ", "-o/--output": "REQ", "--progress/--quiet": True},
@@ -41,9 +50,18 @@ HAND_WRITTEN = {
         "--open-loop": False,
         "--rom": None,
         "--truth-rom": None,
+        "--tracker": None,
+        "--publish-igtl": None,
     },
-    "probe": {"-o/--output": "REQ", "--truth": None, "--port": None, "--progress/--no-progress": True},
-    "pump-sim": {"--port": None, "--truth": None},
+    "probe": {
+        "-o/--output": "REQ",
+        "--truth": None,
+        "--port": None,
+        "--progress/--no-progress": True,
+        "--tracker": None,
+        "--publish-igtl": None,
+    },
+    "pump-sim": {"--port": None, "--truth": None, "--igtl-port": None},
     "report": {
         "--sweep": "REQ",
         "--track": "REQ",
@@ -69,6 +87,8 @@ HAND_WRITTEN = {
         "--truth": None,
         "--window/--no-window": True,
         "--progress/--no-progress": False,
+        "--tracker": None,
+        "--publish-igtl": None,
     },
     "rom": {"--sweep": "REQ", "-o/--output": "REQ"},
 }

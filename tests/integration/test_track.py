@@ -103,7 +103,8 @@ def test_closed_loop_tracks_with_model_mismatch(files, ci_config, captured):
     assert info.status == "completed" and info.steps == 150
     data = schema.read_track(out)
     s, u_max = data.steps, cfg.robot.u_max_kpa
-    # every command and every true chamber pressure stays within [0, u_max]
+    # every command and every true chamber pressure stays within [0, u_max] (a piston never
+    # draws back past home, so a sensor zero's residual after the TARE cannot suck a chamber)
     assert np.all(s["command_kpa"] >= 0) and np.all(s["command_kpa"] <= u_max)
     pump = captured[0].pump
     true_p = pump.history().pressure_kpa
@@ -146,10 +147,12 @@ def test_log_has_every_dataset(files, ci_config):
     kinds = set(zip(ev["device"], ev["kind"]))
     assert {
         ("pump", "boot"),
+        ("pump", "tare"),  # the sensors zeroed at the session's start
         ("pump", "arm"),
         ("pump", "setpoint"),
         ("pump", "vent"),
         ("tracker", "hello"),
+        ("host", "tare"),
         ("host", "start"),
         ("host", "stop"),
     } <= kinds
@@ -211,7 +214,9 @@ def test_pump_sim_serves_a_host_over_its_pty(files, ci_config):
         info = TRACK.run(cfg, {"lookup": files / "lookup.h5"}, files / "port.h5", RunContext(port=result["path"]))
     finally:
         stop.set()
-        thread.join(5)
+        thread.join(60)
+    # the server thread holds a heap freeze (frozen_heap) until it returns: it must not outlive the test
+    assert not thread.is_alive()
     assert info.status == "completed" and info.steps == 25
     data = schema.read_track(files / "port.h5")
     assert set(data.events["device"]) == {"host"}  # a separate device: only the host's events
