@@ -13,7 +13,7 @@ analytically, using that the residual is linear in every FEM parameter at fixed 
 * law constant c_j (C10, C01, C20, C30: psi is linear in each): dR/dc_j = the solid's
   residual with c = e_j and K = 0;
 * bulk modulus: the solid's residual with c = 0 and K = 1 (r_vol = K (v/V - 1) g);
-* fibre modulus E_f: the truss residual with EA = area (N = EA s(e) is linear in EA);
+* fibre modulus E_f: the wrap's fibre residual with EV = V (N = EV s(e) is linear in E);
 * chamber gain g_k and pressure offset b_k (chamber k loaded by g_k (p_k - b_k)):
   dR/dg_k = -(p_k - b_k) f_k, dR/db_k = g_k f_k (f_k the unit follower load of chamber k);
 * chamber geometry theta (core-pin radius, wall, centre radius or angle of one chamber):
@@ -107,7 +107,7 @@ def set_fem_parameters(model: Model, P: np.ndarray) -> None:
     model.law = solid.Law(model.law.id, np.ascontiguousarray(P[0:4], dtype=np.float64))
     model.mu = model.law.initial_shear_modulus
     model.bulk = float(P[4])
-    model.truss_EA = float(P[5]) * model.mesh.truss_area_mm2
+    model.fibre_EV = float(P[5]) * model.fibre_V
     model.chamber_gain = np.asarray(P[6 : 6 + n], float).copy()
     model.chamber_offset_kpa = np.asarray(P[6 + n : 6 + 2 * n], float).copy()
 
@@ -128,9 +128,8 @@ def residual_derivatives(model: Model, p_kpa: np.ndarray, loads: list, which: np
             law = solid.Law(model.law.id, c)
             solid.assemble_residual(model.conn, model.dNdX, model.dV, model.u, law, bulk, r, v, g, model.basis)
         elif j == 5:  # fibre modulus
-            X = model.mesh.points
-            area = np.ascontiguousarray(model.mesh.truss_area_mm2, dtype=np.float64)
-            compiled.assemble_trusses(model.u, X, model._lines, area, model._pos_truss, r, np.zeros(0), False)
+            x = model.mesh.points + model.u
+            compiled.assemble_fibres(x, model.fibre_conn, model.fibre_B, model.fibre_V, model._pos_fibre, r, np.zeros(0), False)
         elif j < 6 + n:  # gain of chamber k: -(p_k - b_k) f_k (loads hold g_k f_k)
             k = j - 6
             gk = float(model.chamber_gain[k])

@@ -1,8 +1,8 @@
-"""Compiled (numba) assembly of the truss and follower-pressure terms, fused with the
+"""Compiled (numba) assembly of the wrap fibres and follower-pressure terms, fused with the
 scatter into the global vector and the fixed CSR pattern of the model.
 
 They compute exactly what the readable numpy kernels in :mod:`softnav.fem.kernels`
-compute (``truss_force_stiffness``, ``follower_pressure``; those are the ones verified
+compute (``fibre_force_stiffness``, ``follower_pressure``; those are the ones verified
 against felupe), and are tested against them (tests/verification/test_solid_kernel.py).
 Why: the numpy versions plus their ``np.bincount`` scatters cost ~9 ms per assembly on
 the paper mesh, as much as the whole compiled solid.
@@ -17,33 +17,32 @@ from softnav.fem.kernels import SLACK_STRAIN
 from softnav.fem.solid import QUAD8
 
 
-def assemble_trusses(u, X, lines, EA, pos, r, data, tangent, eps=SLACK_STRAIN):
-    """r (ndof,) += truss forces; data (nnz,) += truss tangents at pos (t, 36) if tangent.
+def assemble_fibres(x, conn, B, EV, pos, r, data, tangent, eps=SLACK_STRAIN):
+    """r (ndof,) += fibre forces; data (nnz,) += fibre tangents at pos (p, (3m)^2) if tangent.
 
-    Tension-only (``kernels.truss_force_stiffness``): e = l/L - 1, N = EA s(e) with the C1
-    slack ramp s of width ``eps`` (``kernels.slack_ramp``), r = N [-n, n],
-    K_EE = EA s'(e)/L n n^T + N/l (I - n n^T)."""
-    _assemble_trusses(u, X, lines, EA, pos, r, data, tangent, float(eps))
+    Tension-only fibre points (``kernels.fibre_force_stiffness``): t = sum_a B_a x_a,
+    e = |t| - 1, N = EV s(e) with the C1 slack ramp s of width ``eps``
+    (``kernels.slack_ramp``), r_a = N B_a n, K_ab = B_a B_b (EV s'(e) n n^T + N/|t| (I - n n^T)).
+    x : (n, 3) deformed node positions; conn : (p, m) node ids; B : (p, m); EV : (p,)
+    modulus x fibre volume (N mm)."""
+    _assemble_fibres(x, conn, B, EV, pos, r, data, tangent, float(eps))
 
 
 @nb.njit(cache=True)
-def _assemble_trusses(u, X, lines, EA, pos, r, data, tangent, eps):  # noqa: PLR0912 - a numba kernel: one fused loop, unrolled by hand
-    n = np.empty(3)
+def _assemble_fibres(x, conn, B, EV, pos, r, data, tangent, eps):  # noqa: PLR0912 - a numba kernel: one fused loop, unrolled by hand
+    m = conn.shape[1]
+    t = np.empty(3)
     kee = np.empty((3, 3))
-    for t in range(lines.shape[0]):
-        a, b = lines[t, 0], lines[t, 1]
-        l2 = 0.0
-        L2 = 0.0
+    for q in range(conn.shape[0]):
         for i in range(3):
-            dx = X[b, i] + u[b, i] - X[a, i] - u[a, i]
-            dX = X[b, i] - X[a, i]
-            n[i] = dx
-            l2 += dx * dx
-            L2 += dX * dX
-        l, L = np.sqrt(l2), np.sqrt(L2)
+            t[i] = 0.0
+        for a in range(m):
+            for i in range(3):
+                t[i] += B[q, a] * x[conn[q, a], i]
+        lam = np.sqrt(t[0] * t[0] + t[1] * t[1] + t[2] * t[2])
         for i in range(3):
-            n[i] /= l
-        e = l / L - 1.0
+            t[i] /= lam
+        e = lam - 1.0
         # the slack ramp (kernels.slack_ramp): s = 0 | e^2/(2 eps) | e - eps/2
         # (at exactly e = 0, the reference state, the taut tangent: see kernels.slack_ramp)
         if eps <= 0.0:
@@ -58,23 +57,23 @@ def _assemble_trusses(u, X, lines, EA, pos, r, data, tangent, eps):  # noqa: PLR
             s, ds = e - 0.5 * eps, 1.0
         if ds == 0.0:
             continue  # slack: no force, no stiffness
-        N = EA[t] * s
-        for i in range(3):
-            r[3 * a + i] -= N * n[i]
-            r[3 * b + i] += N * n[i]
+        N = EV[q] * s
+        for a in range(m):
+            for i in range(3):
+                r[3 * conn[q, a] + i] += N * B[q, a] * t[i]
         if not tangent:
             continue
         for i in range(3):
             for j in range(3):
-                kee[i, j] = (EA[t] * ds / L - N / l) * n[i] * n[j] + (N / l if i == j else 0.0)
-        p = pos[t]
-        for i in range(3):
-            for j in range(3):
-                k = kee[i, j]
-                data[p[6 * i + j]] += k
-                data[p[6 * i + j + 3]] -= k
-                data[p[6 * (i + 3) + j]] -= k
-                data[p[6 * (i + 3) + j + 3]] += k
+                kee[i, j] = (EV[q] * ds - N / lam) * t[i] * t[j] + (N / lam if i == j else 0.0)
+        p = pos[q]
+        w = 3 * m
+        for a in range(m):
+            for b in range(m):
+                bab = B[q, a] * B[q, b]
+                for i in range(3):
+                    for j in range(3):
+                        data[p[(3 * a + i) * w + 3 * b + j]] += bab * kee[i, j]
 
 
 def assemble_pressure(u, X, faces, scale, pos, f_out, data):

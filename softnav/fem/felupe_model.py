@@ -5,7 +5,7 @@ on its ``RegionQuadraticHexahedron`` (the 20-node hexahedron, 3 x 3 x 3 Gauss po
 pressure: softnav's element; bulk K) with felupe's own isochoric law of the
 configured name (:func:`felupe_law`: ``NeoHooke(mu)``, or ``Hyperelastic(mooney_rivlin)`` /
 ``Hyperelastic(yeoh)``, which need tensortrax) for the solid, with the
-same truss, follower-pressure and gravity terms as :class:`softnav.fem.model.Model`. It
+same wrap fibre, follower-pressure and gravity terms as :class:`softnav.fem.model.Model`. It
 offers the same interface to :class:`softnav.fem.solve.Newton`, so the two can be solved
 side by side: the verification tests check that both give the same equilibria, and the
 sweep benchmark times the plain from-rest loop with it (felupe assembly + SciPy SuperLU,
@@ -24,7 +24,7 @@ import scipy.sparse as sp
 from softnav._optional import require
 from softnav.config import Robot, Solver
 from softnav.fem import kernels
-from softnav.fem.model import LoadedModel, prepare_loads
+from softnav.fem.model import LoadedModel, _dofs, prepare_loads
 from softnav.mesh.build import Mesh
 
 
@@ -54,7 +54,7 @@ class FelupeModel(LoadedModel):
     field: Any
     solid: Any
     symmetric: bool = dc_field(init=False, default=False)
-    #: no extra terms (tip loads, contact): the reference of the solid, trusses, pressure and gravity
+    #: no extra terms (tip loads, contact): the reference of the solid, the wrap, pressure and gravity
     terms: list = dc_field(init=False, default_factory=list)
 
     @classmethod
@@ -103,7 +103,7 @@ class FelupeModel(LoadedModel):
     # ------------------------------------------------------------------ assembly
     def _positions(self, K: sp.csr_matrix, dofs: np.ndarray) -> np.ndarray:
         """Positions in K.data of the (e, k, k) element entries (all inside the hex pattern:
-        trusses join nodes of one hex, pressure faces are hex faces)."""
+        the fibre points and pressure faces lie on hex faces)."""
         keys = self._keys
         k = dofs.shape[1]
         q = (np.repeat(dofs, k, axis=1).astype(np.int64) * self.ndof + np.tile(dofs, (1, k))).ravel()
@@ -119,7 +119,8 @@ class FelupeModel(LoadedModel):
         rows = np.repeat(np.arange(self.ndof), np.diff(K.indptr))
         self._keys = rows.astype(np.int64) * self.ndof + K.indices
         self._nnz = K.nnz
-        self._pos_truss = self._positions(K, self.truss_dofs)
+        self._fibre_dofs = _dofs(self.fibre_conn)
+        self._pos_fibre = self._positions(K, self._fibre_dofs)
         self._pos_faces = [self._positions(K, d) for d in self.face_dofs]
         fixed = np.ones(self.ndof, bool)
         fixed[self.active] = False
@@ -156,10 +157,10 @@ class FelupeModel(LoadedModel):
             self._pattern(K)
         K.sort_indices()
         data = K.data
-        if len(self.mesh.trusses):
-            rt, Kt = kernels.truss_force_stiffness(x[self.mesh.trusses], X[self.mesh.trusses], self.truss_EA)
-            r += np.bincount(self.truss_dofs.ravel(), rt.ravel(), minlength=self.ndof)
-            data += np.bincount(self._pos_truss, Kt.ravel(), minlength=len(data))
+        if len(self.fibre_conn):
+            rt, Kt = kernels.fibre_force_stiffness(x[self.fibre_conn], self.fibre_B, self.fibre_EV)
+            r += np.bincount(self._fibre_dofs.ravel(), rt.ravel(), minlength=self.ndof)
+            data += np.bincount(self._pos_fibre, Kt.ravel(), minlength=len(data))
         loads = self.pressure_loads(x)
         for pk, (fk, Ke), pos in zip(p_mpa, loads, self._pos_faces):
             if pk != 0.0:
@@ -170,3 +171,4 @@ class FelupeModel(LoadedModel):
         data[self._bc_offdiag] = 0.0
         data[self._bc_diag] = 1.0
         return r, K, [fk for fk, _ in loads]
+

@@ -1,4 +1,4 @@
-"""Pure, vectorised element kernels of the trusses, pressure and gravity (the solid is in
+"""Pure, vectorised element kernels of the wrap fibres, pressure and gravity (the solid is in
 softnav.fem.solid).
 
 Units: mm, N, MPa (= N/mm^2). All functions take arrays and return element vectors /
@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from softnav.fem.solid import HEX20, QUAD8, Element, body_force
+from softnav.fem.solid import HEX20, QUAD8, Element, body_force, gauss_legendre
 
 #: Width (in axial strain) of the C1 ramp that regularises the slack of a tension-only
 #: fibre (:func:`slack_ramp`). Why 1e-8:
@@ -54,35 +54,68 @@ def slack_ramp(e: np.ndarray, eps: float = SLACK_STRAIN):
     return s, ds
 
 
-def truss_force_stiffness(x: np.ndarray, X: np.ndarray, EA: np.ndarray, eps: float = SLACK_STRAIN):
-    """Tension-only elastic truss (Biot strain, geometrically exact).
+#: the wrap's quadrature on its quadrilateral faces: 2 x 2 Gauss points. Measured on the ci
+#: robot at 10 kPa (gravity on): 3 x 3 points move the tip by 0.04 % (3.1252 -> 3.1240 mm),
+#: and 2 x 2 keeps the hoop constraint below the face's displacement modes (4 constraints
+#: against ~6 free hoop/radial dofs per face), so the near-inextensible wrap cannot lock.
+WRAP_FACE = Element("quad8", QUAD8.nodes, *gauss_legendre(2, 2), QUAD8.shape)
 
-    x, X : (t, 2, 3) float deformed and reference end points; EA : (t,) float.
-    Returns r : (t, 6) internal force and K : (t, 6, 6) tangent.
-    e = l/L - 1, N = EA s(e) (:func:`slack_ramp`: N = 0 in compression), r = N [-n, n],
-    K_EE = EA s'(e)/L n n^T + N/l (I - n n^T). Beyond e = eps it is felupe's TrussBody
-    (LinearElastic1D) with the force offset by -EA eps/2.
-    """
-    dx, dX = x[:, 1] - x[:, 0], X[:, 1] - X[:, 0]
-    l, L = np.linalg.norm(dx, axis=1), np.linalg.norm(dX, axis=1)
-    n = dx / l[:, None]
-    s, ds = slack_ramp(l / L - 1, eps)
-    N = EA * s
-    r = np.concatenate([-N[:, None] * n, N[:, None] * n], axis=1)
+
+def hoop_fibres(X: np.ndarray, density_mm: np.ndarray, element: Element = WRAP_FACE):
+    """The wrap as tension-only hoop fibres at the quadrature points of its faces.
+
+    X : (f, m, 3) float reference face nodes (``element``'s order) on a cylinder whose axis
+    is parallel to z; density_mm : (f,) float fibre cross-section per unit wrapped length
+    (A_f / pitch, mm^2/mm). At each point the hoop direction is a = e_z x n (n the face
+    normal) and the fibre's stretch is lambda = |F a| = |sum_a B_a x_a| with
+    B_a = alpha dN_a/dxi + beta dN_a/deta, the tangent-plane components of a
+    (sum_a B_a X_a = a, a unit vector). Each point stands for the fibre volume
+    V = density w J (J the face's area element), so the fibres' energy
+    sum V E/2 s(lambda - 1)^2 is the membrane int (E A_f / p) / 2 s(e)^2 dA of the wound
+    thread. Returns B (f q, m) and V (f q,) mm^3 (face-major)."""
+    N, dN = element.shape(element.points)
+    G1 = np.einsum("qa,fai->fqi", dN[:, :, 0], X)
+    G2 = np.einsum("qa,fai->fqi", dN[:, :, 1], X)
+    nrm = np.cross(G1, G2)
+    J = np.linalg.norm(nrm, axis=2)
+    a = np.cross(np.array([0.0, 0.0, 1.0]), nrm)
+    a /= np.linalg.norm(a, axis=2, keepdims=True)
+    g11, g12, g22 = (G1 * G1).sum(2), (G1 * G2).sum(2), (G2 * G2).sum(2)
+    b1, b2 = (G1 * a).sum(2), (G2 * a).sum(2)
+    det = g11 * g22 - g12 * g12
+    alpha, beta = (g22 * b1 - g12 * b2) / det, (g11 * b2 - g12 * b1) / det
+    B = alpha[:, :, None] * dN[None, :, :, 0] + beta[:, :, None] * dN[None, :, :, 1]
+    V = np.asarray(density_mm, float)[:, None] * element.weights[None, :] * J
+    return B.reshape(-1, X.shape[1]), V.ravel()
+
+
+def fibre_force_stiffness(x: np.ndarray, B: np.ndarray, EV: np.ndarray, eps: float = SLACK_STRAIN):
+    """Tension-only fibres at points (geometrically exact; :func:`hoop_fibres`).
+
+    x : (p, m, 3) float deformed nodes of each point's face; B : (p, m) its direction
+    operator (t = sum_a B_a x_a, |t| = 1 at rest); EV : (p,) float modulus x fibre volume.
+    e = |t| - 1, N = EV s(e) (:func:`slack_ramp`), n = t / |t|:
+    r_a = N B_a n, K_ab = B_a B_b (EV s'(e) n n^T + N / |t| (I - n n^T)).
+    A two-node truss of length L and area A is the case B = (-1/L, 1/L), V = A L.
+    Returns r : (p, 3m) and K : (p, 3m, 3m)."""
+    t = np.einsum("pa,pai->pi", B, x)
+    lam = np.linalg.norm(t, axis=1)
+    n = t / lam[:, None]
+    s, ds = slack_ramp(lam - 1.0, eps)
+    N = EV * s
+    r = (N[:, None, None] * B[:, :, None]) * n[:, None, :]
     nn = n[:, :, None] * n[:, None, :]
-    kee = (EA * ds / L)[:, None, None] * nn + (N / l)[:, None, None] * (np.eye(3) - nn)
-    K = np.block([[kee, -kee], [-kee, kee]])
-    return r, K
+    k3 = (EV * ds)[:, None, None] * nn + (N / lam)[:, None, None] * (np.eye(3) - nn)
+    K = np.einsum("pa,pb,pij->paibj", B, B, k3)
+    p, m = B.shape
+    return r.reshape(p, 3 * m), K.reshape(p, 3 * m, 3 * m)
 
 
-def truss_axial_force(x: np.ndarray, X: np.ndarray, EA: np.ndarray, eps: float = SLACK_STRAIN) -> np.ndarray:
-    """Axial force N (N, >= 0: tension) of tension-only trusses, as in :func:`truss_force_stiffness`.
+def fibre_strain(x: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """Engineering strain |sum_a B_a x_a| - 1 of each fibre point (:func:`hoop_fibres`).
 
-    x, X : (t, 2, 3) float deformed and reference end points; EA : (t,) float. Returns (t,) float.
-    """
-    l = np.linalg.norm(x[:, 1] - x[:, 0], axis=1)
-    L = np.linalg.norm(X[:, 1] - X[:, 0], axis=1)
-    return EA * slack_ramp(l / L - 1, eps)[0]
+    x : (p, m, 3) float deformed nodes; B : (p, m). Returns (p,) float."""
+    return np.linalg.norm(np.einsum("pa,pai->pi", B, x), axis=1) - 1.0
 
 
 def _skew(v):

@@ -1,4 +1,4 @@
-"""The robot's FEM model: mixed u/p hexahedra + trusses + follower pressure + gravity.
+"""The robot's FEM model: mixed u/p hexahedra + the wrap's hoop fibres + follower pressure + gravity.
 
 Physics choices (and why):
 
@@ -14,11 +14,13 @@ Physics choices (and why):
   residual is a function of the displacement alone, the tangent's geometric term uses the
   pressure coefficients ``p_geo`` carried by Newton (``advance``). Why quadratic and why
   P1: docs/model.md "Element".
-* Trusses: geometrically exact, tension-only elastic bars (Biot strain; a Kevlar thread
-  goes slack in compression), sharing the solid's nodes. The slack is regularised by a C1
-  ramp of the strain over SLACK_STRAIN = 1e-8 (``kernels.slack_ramp``) so that the tangent
-  is continuous and Newton stays quadratic near slack fibres. ``truss_forces`` gives the
-  axial forces of a state.
+* The wrap: geometrically exact, tension-only hoop fibres (engineering strain; a Kevlar
+  thread goes slack in compression) at the 2 x 2 Gauss points of each chamber's wrap
+  faces (``kernels.hoop_fibres``: the membrane of stiffness E A_f / p per unit length),
+  sharing the solid's nodes. The slack is regularised by a C1 ramp of the strain over
+  SLACK_STRAIN = 1e-8 (``kernels.slack_ramp``) so that the tangent is continuous and
+  Newton stays quadratic near slack fibres. ``fibre_tensions`` gives the thread tensions
+  of a state.
 * Chamber pressure: a follower load on the deformed chamber walls (8-node faces, 3 x 3
   Gauss points; t = -p n da) with its
   consistent load stiffness. Element-wise it is not symmetric, but each chamber's wall
@@ -30,6 +32,7 @@ Physics choices (and why):
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from dataclasses import field as dc_field
 
@@ -49,7 +52,7 @@ def _dofs(conn: np.ndarray) -> np.ndarray:
 @dataclass
 class LoadedModel:
     """What :func:`prepare_loads` gives a model (this one and the felupe reference model):
-    the clamp, the truss and chamber-face dofs, the fibre stiffness and the gravity load."""
+    the clamp, the wrap's fibre points, the chamber-face dofs and the gravity load."""
 
     mesh: Mesh
     robot: Robot
@@ -58,8 +61,12 @@ class LoadedModel:
     ndof: int = dc_field(init=False, default=0)
     size_mm: float = dc_field(init=False, default=0.0)
     active: np.ndarray = dc_field(init=False, default_factory=lambda: np.zeros(0, dtype=bool))
-    truss_dofs: np.ndarray = dc_field(init=False, default_factory=lambda: np.zeros((0, 6), dtype=np.int64))
-    truss_EA: np.ndarray = dc_field(init=False, default_factory=lambda: np.zeros(0))
+    #: the wrap's fibre points (kernels.hoop_fibres): node ids (p, 8), direction operators
+    #: (p, 8), fibre volumes (p,) mm^3, and EV = fibre modulus x volume (p,) N mm
+    fibre_conn: np.ndarray = dc_field(init=False, default_factory=lambda: np.zeros((0, 8), dtype=np.int64))
+    fibre_B: np.ndarray = dc_field(init=False, default_factory=lambda: np.zeros((0, 8)))
+    fibre_V: np.ndarray = dc_field(init=False, default_factory=lambda: np.zeros(0))
+    fibre_EV: np.ndarray = dc_field(init=False, default_factory=lambda: np.zeros(0))
     face_dofs: list = dc_field(init=False, default_factory=list)
     f_gravity: np.ndarray = dc_field(init=False, default_factory=lambda: np.zeros(0))
     _fixed: np.ndarray = dc_field(init=False, default_factory=lambda: np.zeros(0, dtype=bool))
@@ -68,7 +75,7 @@ class LoadedModel:
 def prepare_loads(model: LoadedModel, fixed_dofs=None) -> None:
     """The parts a model shares with :class:`softnav.fem.felupe_model.FelupeModel`: dof
     count and size, the clamp (all dofs of the base nodes unless ``fixed_dofs`` (ndof,)
-    bool says otherwise), truss and pressure-face dofs, and the gravity load."""
+    bool says otherwise), the wrap's fibre points, pressure-face dofs, and the gravity load."""
     mesh, m, w = model.mesh, model.robot.material, model.robot.wrapping
     model.ndof = 3 * len(mesh.points)
     model.size_mm = float(np.ptp(mesh.points, axis=0).max())
@@ -79,8 +86,11 @@ def prepare_loads(model: LoadedModel, fixed_dofs=None) -> None:
         fixed = np.asarray(fixed_dofs, bool)
     model.active = np.flatnonzero(~fixed)
     model._fixed = fixed
-    model.truss_dofs = _dofs(mesh.trusses)
-    model.truss_EA = w.fibre_modulus_mpa * mesh.truss_area_mm2
+    B, V = kernels.hoop_fibres(mesh.points[mesh.wrap_faces], mesh.wrap_density_mm)
+    q = len(kernels.WRAP_FACE.weights)
+    model.fibre_conn = np.ascontiguousarray(np.repeat(mesh.wrap_faces, q, axis=0), dtype=np.int64)
+    model.fibre_B, model.fibre_V = np.ascontiguousarray(B), V
+    model.fibre_EV = w.fibre_modulus_mpa * V
     model.face_dofs = [_dofs(f) for f in mesh.pressure_faces]
     g = np.asarray(model.solver.gravity_direction, float)
     g = g / np.linalg.norm(g) if np.linalg.norm(g) > 0 else g
@@ -89,14 +99,18 @@ def prepare_loads(model: LoadedModel, fixed_dofs=None) -> None:
     model.f_gravity = np.bincount(_dofs(mesh.hexes).ravel(), fe.ravel(), minlength=model.ndof)
 
 
-def truss_forces(model, u: np.ndarray | None = None) -> np.ndarray:
-    """Axial force (N, tension positive; tension-only, so >= 0) of every truss of ``model``
-    (a :class:`Model` or :class:`softnav.fem.felupe_model.FelupeModel`) at displacement
-    ``u`` (n, 3) float, default the model's current one. Returns (t,) float."""
+def fibre_tensions(model, u: np.ndarray | None = None) -> np.ndarray:
+    """Thread tension (N, tension-only, so >= 0) at every fibre point of the wrap of
+    ``model`` (a :class:`Model` or :class:`softnav.fem.felupe_model.FelupeModel`) at
+    displacement ``u`` (n, 3) float, default the model's current one: E A_f s(e), the force
+    in the one wound thread there. Returns (p,) float."""
     mesh = model.mesh
     u = model.u if u is None else np.asarray(u, float).reshape(-1, 3)
-    X = mesh.points[mesh.trusses]
-    return kernels.truss_axial_force(X + u[mesh.trusses], X, model.truss_EA)
+    x = mesh.points[model.fibre_conn] + u[model.fibre_conn]
+    w = model.robot.wrapping
+    return w.fibre_modulus_mpa * math.pi * w.fibre_diameter_mm**2 / 4 * kernels.slack_ramp(
+        kernels.fibre_strain(x, model.fibre_B)
+    )[0]
 
 
 @dataclass
@@ -197,8 +211,8 @@ class Model(LoadedModel):
         return pos.reshape(len(dofs), k * k)
 
     def _pattern(self):
-        """The fixed CSR pattern of the hexahedra (trusses join nodes of one hex, pressure
-        faces are hex faces, so they fall inside it) and the scatter positions."""
+        """The fixed CSR pattern of the hexahedra (the fibre points and pressure faces lie
+        on hex faces, so they fall inside it) and the scatter positions."""
         hd = _dofs(self.conn)
         nd = hd.shape[1]
         rows, cols = np.repeat(hd, nd, axis=1).ravel(), np.tile(hd, (1, nd)).ravel()
@@ -209,9 +223,8 @@ class Model(LoadedModel):
         self._indices = c.astype(np.int32)
         self._nnz = len(keys)
         self._pos_hex = self._positions(hd)
-        self._pos_truss = self._positions(self.truss_dofs)
+        self._pos_fibre = self._positions(_dofs(self.fibre_conn))
         self._pos_faces = [self._positions(d) for d in self.face_dofs]
-        self._lines = np.ascontiguousarray(self.mesh.trusses, dtype=np.int64).reshape(-1, 2)
         self._faces = [np.ascontiguousarray(f, dtype=np.int64) for f in self.mesh.pressure_faces]
         self._no_pos = np.zeros((0, 1), np.int64)
         fixed = self._fixed
@@ -262,8 +275,8 @@ class Model(LoadedModel):
                 self.conn, self.dNdX, self.dV, self.u, self.law, self.bulk, r, self._v, self._g, self.basis
             )
         sink = data if tangent else np.zeros(0)
-        if len(self._lines):
-            compiled.assemble_trusses(self.u, X, self._lines, self.truss_EA, self._pos_truss, r, sink, tangent)
+        if len(self.fibre_conn):
+            compiled.assemble_fibres(X + self.u, self.fibre_conn, self.fibre_B, self.fibre_EV, self._pos_fibre, r, sink, tangent)
         loads = []
         for pk, gk, bk, faces, pos in zip(
             p_mpa, self.chamber_gain, self.chamber_offset_kpa, self._faces, self._pos_faces

@@ -12,7 +12,7 @@ from softnav.mesh.build import Mesh
 def write_vtu(path: str | Path, mesh: Mesh, displacement: np.ndarray | None = None) -> None:
     """Write ``mesh`` (optionally deformed by ``displacement`` (n, 3)) as VTU.
 
-    Cell data: ``part`` (0 web, 1 chamber wall, 2 cap plug, 3 truss), ``sector`` /
+    Cell data: ``part`` (0 web, 1 chamber wall, 2 cap plug, 3 wrap), ``sector`` /
     ``chamber`` (owning chamber), ``layer``. Point data: ``displacement`` if given,
     ``base`` and ``tip`` node flags.
     """
@@ -33,12 +33,12 @@ def write_vtu(path: str | Path, mesh: Mesh, displacement: np.ndarray | None = No
     point_data["pressure_surface_chamber"] = pressure
     m = meshio.Mesh(
         pts,
-        [("hexahedron20", mesh.hexes), ("line", mesh.trusses)],
+        [("hexahedron20", mesh.hexes), ("quad8", mesh.wrap_faces)],
         point_data=point_data,
         cell_data={
-            "part": [mesh.hex_part.astype(np.int32), np.full(len(mesh.trusses), 3, np.int32)],
-            "chamber": [mesh.hex_sector.astype(np.int32), mesh.truss_chamber.astype(np.int32)],
-            "layer": [mesh.hex_layer.astype(np.int32), np.zeros(len(mesh.trusses), np.int32)],
+            "part": [mesh.hex_part.astype(np.int32), np.full(len(mesh.wrap_faces), 3, np.int32)],
+            "chamber": [mesh.hex_sector.astype(np.int32), mesh.wrap_chamber.astype(np.int32)],
+            "layer": [mesh.hex_layer.astype(np.int32), np.zeros(len(mesh.wrap_faces), np.int32)],
         },
     )
     m.write(str(path))

@@ -55,9 +55,9 @@ MESH_FIELDS = (
     "hex_part",
     "hex_sector",
     "hex_layer",
-    "trusses",
-    "truss_chamber",
-    "truss_area_mm2",
+    "wrap_faces",
+    "wrap_chamber",
+    "wrap_density_mm",
     "base_nodes",
     "tip_nodes",
 )

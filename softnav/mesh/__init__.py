@@ -1,1 +1,1 @@
-"""The hexahedral mesh of the robot with tagged regions (base, tip, chamber walls, trusses)."""
+"""The hexahedral mesh of the robot with tagged regions (base, tip, chamber walls, the wrap)."""

@@ -1,4 +1,4 @@
-"""Parametric all-hexahedral mesh of an N-chamber fluidic actuator, plus wrapping trusses.
+"""Parametric all-hexahedral mesh of an N-chamber fluidic actuator, plus its wrap faces.
 
 Construction (pure, no files):
 
@@ -18,41 +18,32 @@ Construction (pure, no files):
    quads left out: the chambers are open at the base) and ``cap_layers`` in the tip cap
    (plug quads included: the chambers are closed). Unused plug nodes are dropped.
 
-Trusses (Kevlar strain wrapping): closed hoop rings. The paper winds each chamber with a
-single Kevlar thread at its outer radius ro (pitch p = 1 mm) and models it with trusses
-"in the transversal plane". On the mesh, every node ring of the chamber's outer circle
-above the clamped base (z_j = j h, j = 1..axial_layers, h = layer height) carries one
-closed ring of ``chamber_segments`` chords, each of area
+The wrap (Kevlar strain wrapping): a tension-only hoop membrane. The paper winds each chamber
+with a single Kevlar thread at its outer radius ro (pitch p = 1 mm) and models it "in the
+transversal plane". On the mesh the wrap is the cylinder of the chamber wall's outer
+circle from the clamped base to the cap: ``wrap_faces`` (8-node quadrilaterals, the outer
+faces of the wall cells, ``chamber_segments * axial_layers`` per chamber) with
+``wrap_density_mm`` = A_f / p (A_f = pi d_f^2 / 4), the thread's cross-section per unit
+wrapped length. :func:`softnav.fem.kernels.hoop_fibres` turns them into hoop fibres at the
+faces' quadrature points, each carrying N = E A_f e per thread. Why this is the helix, to
+the order that matters:
 
-    A = A_f h_j / p,   A_f = pi d_f^2 / 4,   h_j = h (interior rings), h / 2 (the end ring),
-
-i.e. the h_j / p real windings the ring stands for. Why this is the helix, to the order
-that matters:
-
-* Hoop stiffness per unit length. A uniform hoop strain e stretches every chord of the
-  (similar) polygon by e, so the ring carries N = E A e = (E A_f / p) e h_j: the hoop force
-  per unit chamber length of the real winding, E A_f e / p. The tributary heights sum to
-  the wrapped length above the base (the half layer at z = 0 is the base ring's, whose
-  nodes are clamped: a ring there does nothing and is left out).
+* Hoop stiffness per unit length E A_f / p, everywhere on the cylinder (not only on node
+  rings: the rings' chords, the discretisation before, left the wall free to bulge
+  between the 8 corner nodes of a midside level; with every division doubled the ci tip
+  moved 12.7 % at 10 kPa, against 0.37 % with the membrane, and 0.7 % with the wrap off:
+  docs/model.md, History).
 * Axial and shear stiffness. The real thread leads at a = atan(p / (2 pi ro)) = 2.3 deg
   (1 mm on 4 mm). Its strain is e_f = cos^2(a) e_tt + sin^2(a) e_zz + sin(a) cos(a) g_tz
   and a z-cut crosses it once, so its axial stiffness is E A_f sin^3(a) = 0.22 N per
   chamber (0.6 % of the silicone's 39 N axial EA, 0.8 % of its bending stiffness for the
-  three chambers): negligible, and the rings set it to zero. The previous discretisation
-  (one turn per element layer: 7 hoop chords and one chord climbing a whole layer at
-  65 deg with ~6.7 windings' area, EA ~23,000 N) made each chamber an axially near-rigid
-  tie instead and broke the chamber's mirror symmetry.
-  What the rings leave out is the single helix's handedness: its shear term,
+  three chambers): negligible, and the hoop fibres set it to zero.
+  What they leave out is the single helix's handedness: its shear term,
   E A_f sin(a) cos^2(a) = 137 N per unit g_tz, is stiff against the chamber wall
   (G x wall area ~ 1.4 N), so a real single-start winding twists its chamber by
   g_tz ~ -tan(a) e_zz = -0.04 e_zz under inflation. The paper's model wraps "in the
   transversal plane" (no lead), as here, and so is exactly mirror-symmetric; a
   counter-wound (two-start) wrap would be too.
-* Closed rings: every chord of each ring (the old layout left each ring open, 7 of 8).
-
-Count: ``chamber_segments * axial_layers`` trusses per chamber, 8 * 17 * 3 = 408 on the
-paper config, the paper's own figure (its 408 truss elements are the same rings:
-17 layers of 8 chords around 3 chambers).
 """
 
 from __future__ import annotations
@@ -72,13 +63,14 @@ PART_NAMES = {PART_WEB: "web", PART_WALL: "chamber_wall", PART_PLUG: "cap_plug"}
 
 @dataclass(frozen=True)
 class Mesh:
-    """Hex + truss mesh with tagged regions (robot frame: base z=0, axis +z, mm).
+    """Hex mesh with tagged regions and the wrap (robot frame: base z=0, axis +z, mm).
 
-    points : (n, 3) float; hexes : (h, 8) int (VTK order, positive Jacobian);
-    hex_part, hex_sector, hex_layer : (h,) int; trusses : (t, 2) int;
-    truss_chamber : (t,) int; truss_area_mm2 : (t,) float; base_nodes, tip_nodes : (k,) int;
-    pressure_faces : list of (f_k, 4) int, chamber k's wall faces, ordered so that the
-    right-hand normal points out of the solid (into the fluid).
+    points : (n, 3) float; hexes : (h, 20) int (VTK quadratic hexahedron, positive Jacobian);
+    hex_part, hex_sector, hex_layer : (h,) int; wrap_faces : (w, 8) int (the wrap
+    cylinders' 8-node quadrilaterals); wrap_chamber : (w,) int; wrap_density_mm : (w,)
+    float (fibre cross-section per unit wrapped length, mm^2/mm); base_nodes, tip_nodes :
+    (k,) int; pressure_faces : list of (f_k, 8) int, chamber k's wall faces, ordered so
+    that the right-hand normal points out of the solid (into the fluid).
     """
 
     points: np.ndarray
@@ -86,9 +78,9 @@ class Mesh:
     hex_part: np.ndarray
     hex_sector: np.ndarray
     hex_layer: np.ndarray
-    trusses: np.ndarray
-    truss_chamber: np.ndarray
-    truss_area_mm2: np.ndarray
+    wrap_faces: np.ndarray
+    wrap_chamber: np.ndarray
+    wrap_density_mm: np.ndarray
     base_nodes: np.ndarray
     tip_nodes: np.ndarray
     pressure_faces: list[np.ndarray]
@@ -302,7 +294,7 @@ def _section(robot: Robot):
 
 # ----------------------------------------------------------------------------- extrusion
 def build_mesh(robot: Robot) -> Mesh:
-    """Build the hex + truss mesh of ``robot`` (see the module docstring)."""
+    """Build the hex mesh and the wrap faces of ``robot`` (see the module docstring)."""
     g, d, w = robot.geometry, robot.divisions, robot.wrapping
     pts2, quads, part, plug, sector, inner, outer = _section(robot)
     na, nc = d.axial_layers, d.cap_layers
@@ -357,20 +349,20 @@ def build_mesh(robot: Robot) -> Mesh:
         w.model_copy(update={"wrap_pitch_mm": w.wrap_pitch_mm + g.chamber(k).wrap_pitch_mm})
         for k in range(g.n_chambers)
     ]
-    trusses, tch, tarea = _wrap(outer, n2, na, zc, wraps)
+    wfaces, wch, wdens = _wrap(outer, n2, na, wraps)
     base = np.arange(n2)
     tip = node(np.arange(n2), 2 * (na + nc))
-    mesh = _compact(points, hexes, trusses, faces, base, tip)
-    points, hexes, trusses, faces, base, tip = mesh
+    mesh = _compact(points, hexes, wfaces, faces, base, tip)
+    points, hexes, wfaces, faces, base, tip = mesh
     return Mesh(
         points=points,
         hexes=hexes,
         hex_part=np.concatenate(hpart),
         hex_sector=np.concatenate(hsec),
         hex_layer=np.concatenate(hlayer),
-        trusses=trusses,
-        truss_chamber=tch,
-        truss_area_mm2=tarea,
+        wrap_faces=wfaces,
+        wrap_chamber=wch,
+        wrap_density_mm=wdens,
         base_nodes=base,
         tip_nodes=tip,
         pressure_faces=faces,
@@ -378,72 +370,46 @@ def build_mesh(robot: Robot) -> Mesh:
         info={
             "cap_z_mm": zc,
             "section_nodes": n2,
-            "truss_layout": "closed hoop rings",
-            "truss_rings_per_chamber": 2 * na,
-            "truss_chords_per_ring": len(outer[0]),
             "wrap_lead_deg": math.degrees(math.atan(w.wrap_pitch_mm / (2 * math.pi * g.chamber_outer_radius_mm))),
         },
     )
 
 
-def _wrap(outer: list[np.ndarray], n2: int, na: int, zc: float, w) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The wrap of every chamber: closed hoop rings on its outer circle ``outer[k]`` (2 ns
-    section node ids, corner and midside nodes alternating), one on every node level above
-    the clamped base (levels 1..2 na of n2 nodes each, half a cell height h = zc / na
-    apart). The rings of the cells' corner levels (even) join all 2 ns nodes, those of the
-    midside levels (odd, where only the section's corner nodes exist) the ns corner nodes.
-    Their tributary heights are the row sums of the quadratic line element of each cell,
-    int N_i dz = h/6, 2h/3, h/6 (Simpson): 2h/3 on a midside level, h/3 on an interior
-    corner level, h/6 on the end level under the cap (the base level's h/6 is clamped and
-    left out), so a hoop force per unit height is carried by the rings exactly as the
-    cells' consistent nodal loads carry a line load. ``w``: one Wrapping, or one per
-    chamber. Returns trusses (t, 2) int, chamber (t,) int, area_mm2 (t,) float."""
-    h = zc / na
-    levels = np.arange(1, 2 * na + 1)
-    tributary = np.where(levels % 2 == 1, 2 * h / 3, h / 3)
-    tributary[-1] = h / 6
-    ws = w if isinstance(w, (list, tuple)) else [w] * len(outer)
-    parts = []
-    for ids, wk in zip(outer, ws):
-        odd, even = levels % 2 == 1, levels % 2 == 0
-        t_mid, a_mid = hoop_ring_trusses(np.array([ids[0::2] + j * n2 for j in levels[odd]]), tributary[odd], wk)
-        t_cor, a_cor = hoop_ring_trusses(np.array([ids + j * n2 for j in levels[even]]), tributary[even], wk)
-        parts.append((np.vstack([t_mid, t_cor]), np.concatenate([a_mid, a_cor])))
-    chamber = np.concatenate([np.full(len(t), k) for k, (t, _) in enumerate(parts)])
-    return np.vstack([t for t, _ in parts]), chamber, np.concatenate([a for _, a in parts])
+def _wrap(outer: list[np.ndarray], n2: int, na: int, w) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The wrap of every chamber: the 8-node quadrilaterals of its outer circle ``outer[k]``
+    (2 ns section node ids, corner and midside nodes alternating) through the ``na``
+    layers below the cap (node levels 2j, 2j + 1, 2j + 2 of n2 nodes each). ``w``: one
+    Wrapping per chamber. Returns faces (f, 8) int (corners a, b at the bottom then top,
+    then the midsides of edges 0-1, 1-2, 2-3, 3-0), chamber (f,) int and density (f,)
+    float (A_f / p, mm^2/mm)."""
+    node = lambda ids, level: ids + level * n2
+    faces, chamber, density = [], [], []
+    for k, (ids, wk) in enumerate(zip(outer, w)):
+        a, m = ids[0::2], ids[1::2]
+        b = np.roll(a, -1)
+        for j in range(na):
+            lo, mid, hi = 2 * j, 2 * j + 1, 2 * j + 2
+            faces.append(
+                np.c_[
+                    node(a, lo), node(b, lo), node(b, hi), node(a, hi), node(m, lo), node(b, mid), node(m, hi), node(a, mid)
+                ]
+            )
+        n = na * len(a)
+        chamber.append(np.full(n, k))
+        density.append(np.full(n, math.pi * wk.fibre_diameter_mm**2 / 4 / wk.wrap_pitch_mm))
+    return np.vstack(faces), np.concatenate(chamber), np.concatenate(density)
 
 
-def hoop_ring_trusses(rings: np.ndarray, tributary_mm: np.ndarray, wrapping, closed: bool = True):
-    """The wrap's trusses on node rings (module docstring): chords between consecutive nodes.
-
-    rings : (k, m) int node ids, k rings of m nodes each in angular order; tributary_mm :
-    (k,) float wrapped height each ring stands for; wrapping : :class:`softnav.config.Wrapping`;
-    closed : chord m-1 -> 0 too (a full circle), else an open arc of m - 1 chords (a ring
-    cut by symmetry planes). Returns trusses (t, 2) int and area_mm2 (t,) float,
-    area = fibre area * tributary height / pitch (the windings the chord stands for).
-    """
-    rings = np.atleast_2d(np.asarray(rings))
-    tributary_mm = np.asarray(tributary_mm, float)
-    if tributary_mm.shape != (len(rings),):
-        raise ValueError(f"tributary_mm: expected ({len(rings)},) values, one per ring, got {tributary_mm.shape}")
-    nxt = np.roll(rings, -1, axis=1) if closed else rings[:, 1:]
-    a = rings if closed else rings[:, :-1]
-    fibre = math.pi * wrapping.fibre_diameter_mm**2 / 4
-    area = np.repeat(fibre * tributary_mm / wrapping.wrap_pitch_mm, a.shape[1])
-    return np.c_[a.ravel(), nxt.ravel()], area
-
-
-def _compact(points, hexes, trusses, faces, base, tip):
+def _compact(points, hexes, wrap, faces, base, tip):
     """Drop nodes used by no element (the plug nodes below the cap) and renumber."""
     used = np.zeros(len(points), bool)
     used[hexes.ravel()] = True
-    used[trusses.ravel()] = True
     new = np.cumsum(used) - 1
     keep = lambda ids: new[ids[used[ids]]]
     return (
         points[used],
         new[hexes],
-        new[trusses],
+        new[wrap],
         [new[f] for f in faces],
         keep(base),
         keep(tip),
@@ -489,11 +455,9 @@ def summary(mesh: Mesh, robot: Robot) -> dict:
     return {
         "nodes": len(mesh.points),
         "hexahedra": len(mesh.hexes),
-        "trusses": len(mesh.trusses),
-        # the wrap: closed rings of chamber_segments chords on every node ring of each
-        # chamber above the clamped base (paper: 408 = 3 chambers x 17 rings x 8 chords)
-        "truss_rings": int(mesh.info.get("truss_rings_per_chamber", 0) * mesh.n_chambers),
-        "truss_chords_per_ring": int(mesh.info.get("truss_chords_per_ring", 0)),
+        # the wrap: chamber_segments x axial_layers faces per chamber (paper: 3 x 8 x 17 = 408,
+        # the paper's count of truss elements, whose rings the faces replace)
+        "wrap_faces": len(mesh.wrap_faces),
         "pressure_faces_per_chamber": [len(f) for f in mesh.pressure_faces],
         "min_scaled_jacobian": float(sj.min()),
         "volume_mm3": vol,

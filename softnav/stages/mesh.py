@@ -22,7 +22,7 @@ class MeshSummary(Summary):
 
     name: str
     hexahedra: int
-    trusses: int
+    wrap_faces: int
     nodes: int
     min_scaled_jacobian: float
     volume_error: float
@@ -31,21 +31,21 @@ class MeshSummary(Summary):
     def line(self) -> str:
         """The counts, the mesh quality (min scaled Jacobian, volume error in %) and both files."""
         return (
-            f"{self.name}: {self.hexahedra} hexahedra, {self.trusses} trusses, {self.nodes} nodes; "
+            f"{self.name}: {self.hexahedra} hexahedra, {self.wrap_faces} wrap faces, {self.nodes} nodes; "
             f"min scaled Jacobian {self.min_scaled_jacobian:.3f}; volume error {100 * self.volume_error:+.2f}% "
             f"vs exact geometry -> {self.output}/mesh.h5, {self.output}/mesh.vtu"
         )
 
 
 class MeshStage(Stage):
-    """Build the all-hexahedral mesh plus the wrapping trusses of ``cfg.robot``."""
+    """Build the all-hexahedral mesh plus the wrap faces of ``cfg.robot``."""
 
     name = "mesh"
     output = "mesh"
     #: what the mesh is built from (not the material, element or u_max)
     sections = ("robot.geometry", "robot.divisions", "robot.wrapping", "robot.min_wall_mm")
 
-    command_help = "Build the all-hexahedral mesh of the N-chamber actuator plus the wrapping trusses."
+    command_help = "Build the all-hexahedral mesh of the N-chamber actuator plus its strain wrap."
     config_help = "Config YAML (robot: geometry, divisions, material, wrapping)."
     output_flag = Flag(("-o", "--output"), "Output folder: mesh.h5, mesh.vtu, mesh_summary.json.", ...)
 
@@ -84,7 +84,7 @@ class MeshStage(Stage):
             output=out,
             name=cfg.name,
             hexahedra=info["hexahedra"],
-            trusses=info["trusses"],
+            wrap_faces=info["wrap_faces"],
             nodes=info["nodes"],
             min_scaled_jacobian=info["min_scaled_jacobian"],
             volume_error=info["volume_error"],

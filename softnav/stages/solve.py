@@ -35,7 +35,7 @@ __all__ = [
 
 @dataclass(frozen=True)
 class SolveSummary(Summary):
-    """A solve, of the full FEM model (``model`` its Model, for the truss forces) or of the
+    """A solve, of the full FEM model (``model`` its Model, for the wrap's thread tensions) or of the
     reduced one (``result`` a RomResult; with ``full_residual`` the full model's residual
     at the reconstructed state); :meth:`line` is the JSON object with ``as_json_line``.
 
@@ -63,15 +63,15 @@ class SolveSummary(Summary):
 
     def as_json(self) -> dict:
         """The ``softnav solve --json`` object (:func:`solve_json`), with the full residual of
-        a reduced solve where computed and the truss force range of a converged full solve
+        a reduced solve where computed and the range of the wrap's thread tension (N) of a converged full solve
         (None for a table's prediction, which has the FEM solve's keys)."""
         out = solve_json("table" if self.table else "rom" if self.reduced else "fem", self.result, self.cfg)
         if self.full_residual is not None:
             out.update(full_residual=self.full_residual, full_residual_relative=self.full_residual_relative)
-        if self.table:  # the FEM solve's keys: a table knows no truss forces
+        if self.table:  # the FEM solve's keys: a table knows no thread tensions
             out["truss_force_n"] = None
         if self.result.converged and self.model is not None:
-            forces = _truss_forces(self.model)
+            forces = _thread_tensions(self.model)
             if forces is not None and forces.size:
                 out["truss_force_n"] = [float(forces.min()), float(forces.max())]
         if self.result.converged and getattr(self.result, "dpos_df", None) is not None:
@@ -219,12 +219,12 @@ def solve_json(model: str, res, cfg: Config) -> dict:
     return out
 
 
-def _truss_forces(model) -> np.ndarray | None:
+def _thread_tensions(model) -> np.ndarray | None:
     try:
-        from softnav.fem.model import truss_forces
+        from softnav.fem.model import fibre_tensions
     except ImportError:
         return None
-    return np.asarray(truss_forces(model))
+    return np.asarray(fibre_tensions(model))
 
 
 def check_pressure(cfg: Config, pressure_kpa) -> np.ndarray:

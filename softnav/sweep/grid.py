@@ -123,7 +123,7 @@ def node_map(points: np.ndarray, T: np.ndarray) -> np.ndarray | None:
 
 
 def mesh_invariant(mesh, T: np.ndarray) -> bool:
-    """The mesh (nodes, hexahedra, trusses with their areas, clamped and tip nodes) maps onto
+    """The mesh (nodes, hexahedra, wrap faces with their densities, clamped and tip nodes) maps onto
     itself under T: the condition for a copy of a solved sample to be exact."""
     perm = node_map(np.asarray(mesh.points, float), T)
     if perm is None:
@@ -133,9 +133,10 @@ def mesh_invariant(mesh, T: np.ndarray) -> bool:
     hexes = {tuple(sorted(h)) for h in np.asarray(mesh.hexes).tolist()}
     if any(tuple(sorted(inv[h])) not in hexes for h in np.asarray(mesh.hexes).tolist()):
         return False
-    area = np.round(np.asarray(mesh.truss_area_mm2, float), 12)
-    trusses = {(tuple(sorted(e)), a) for e, a in zip(np.asarray(mesh.trusses).tolist(), area)}
-    if any((tuple(sorted(inv[e])), a) not in trusses for e, a in zip(np.asarray(mesh.trusses).tolist(), area)):
+    density = np.round(np.asarray(mesh.wrap_density_mm, float), 12)
+    faces = np.asarray(mesh.wrap_faces).tolist()
+    wrap = {(tuple(sorted(f)), a) for f, a in zip(faces, density)}
+    if any((tuple(sorted(inv[f])), a) not in wrap for f, a in zip(faces, density)):
         return False
     return all(set(inv[np.asarray(nodes)].tolist()) == set(np.asarray(nodes).tolist())
                for nodes in (mesh.base_nodes, mesh.tip_nodes))  # fmt: skip

@@ -1,8 +1,12 @@
-"""Tension-only fibres (the Kevlar wrap's trusses): the regularised slack law, its tangent,
-the sign of the truss force, and a slack/taut switch with a closed-form answer.
+"""Tension-only fibres (the Kevlar wrap): the regularised slack law, the fibre kernel's
+force and tangent, the sign of the fibre force, a slack/taut switch with a closed-form
+answer, and the wrap's hoop fibres on a cylinder.
 
-References are independent of the kernels: finite differences of the residual (and of an
-energy written here), hand-derived equilibria of small truss systems.
+The fibre kernel (``kernels.fibre_force_stiffness``) is tested on two-node trusses, its
+simplest case (B = (-1/L, 1/L), V = A L), where the references are written here: finite
+differences of the residual (and of an energy written here) and hand-derived equilibria
+of small truss systems; the hoop fibres on exact deformations of a cylinder (uniform
+radial expansion, axial stretch, rigid rotation) whose hoop strain is known.
 """
 
 from __future__ import annotations
@@ -11,6 +15,23 @@ import numpy as np
 import pytest
 
 from softnav.fem import compiled, kernels
+
+
+def _truss(x, X, EA, eps=kernels.SLACK_STRAIN):
+    """Trusses (t, 2, 3) as fibre points: r (t, 6), K (t, 6, 6) of the fibre kernel."""
+    B, EV = _truss_operator(X, EA)
+    return kernels.fibre_force_stiffness(x, B, EV, eps)
+
+
+def _truss_operator(X, EA):
+    L = np.linalg.norm(X[:, 1] - X[:, 0], axis=1)
+    return np.c_[-1.0 / L, 1.0 / L], EA * L
+
+
+def _truss_force(x, X, EA, eps=kernels.SLACK_STRAIN):
+    """Axial force EA s(e) of trusses through the fibre strain."""
+    B, _ = _truss_operator(X, EA)
+    return EA * kernels.slack_ramp(kernels.fibre_strain(x, B), eps)[0]
 
 
 def _law(e, eps):
@@ -64,13 +85,13 @@ def test_slack_ramp_is_c1_and_tension_only():
 
 
 @pytest.mark.parametrize("eps", [1e-3, kernels.SLACK_STRAIN])
-def test_truss_force_is_energy_gradient_and_tangent_is_its_derivative(eps):
+def test_fibre_force_is_energy_gradient_and_tangent_is_its_derivative(eps):
     """Central differences of an energy written here (force) and of the kernel's force
     (tangent), at states across the slack: slack, inside the ramp, just taut, taut."""
     strains = eps * np.array([-50.0, -2.0, -0.3, 0.2, 0.5, 0.8, 1.3, 3.0, 40.0, 2e3])
     x, X = _trusses_at_strains(strains)
     EA = np.linspace(1.0, 3.0, len(strains)) * 1e3
-    r, K = kernels.truss_force_stiffness(x, X, EA, eps)
+    r, K = _truss(x, X, EA, eps)
     L = np.linalg.norm(X[:, 1] - X[:, 0], axis=1)
     # a step that changes no strain by more than eps / 500: no difference straddles a kink
     # of s' (the sampled strains keep >= eps / 10 from 0 and eps), and the truncation error
@@ -84,7 +105,7 @@ def test_truss_force_is_energy_gradient_and_tangent_is_its_derivative(eps):
             xm.reshape(-1)[c] -= h
             one = (X[t : t + 1], EA[t : t + 1], eps)
             fd_r[c] = (_energy(xp, *one) - _energy(xm, *one)) / (2 * h)
-            rp, rm = kernels.truss_force_stiffness(xp, *one)[0][0], kernels.truss_force_stiffness(xm, *one)[0][0]
+            rp, rm = _truss(xp, *one)[0][0], _truss(xm, *one)[0][0]
             fd_K[:, c] = (rp - rm) / (2 * h)
         # relative to the truss's own force / stiffness scale (components may vanish)
         np.testing.assert_allclose(fd_r, r[t], rtol=0, atol=1e-4 * np.abs(r[t]).max() + 1e-30)
@@ -94,7 +115,7 @@ def test_truss_force_is_energy_gradient_and_tangent_is_its_derivative(eps):
     assert (r[slack] == 0).all() and (K[slack] == 0).all()
 
 
-def test_compiled_trusses_equal_numpy_kernel_across_slack():
+def test_compiled_fibres_equal_numpy_kernel_across_slack():
     eps = kernels.SLACK_STRAIN
     strains = eps * np.array([-1e6, -1.0, 0.0, 0.25, 0.75, 1.0, 5.0, 1e4])
     x, X = _trusses_at_strains(strains, seed=4)
@@ -108,8 +129,9 @@ def test_compiled_trusses_equal_numpy_kernel_across_slack():
     dofs = (3 * lines[:, :, None] + np.arange(3)).reshape(t, 6)
     pos = (dofs[:, :, None] * ndof + dofs[:, None, :]).reshape(t, 36).astype(np.int64)
     r, data = np.zeros(ndof), np.zeros(ndof * ndof)
-    compiled.assemble_trusses(u, Xn, lines, EA, pos, r, data, True)
-    re, Ke = kernels.truss_force_stiffness((Xn + u)[lines], Xn[lines], EA)
+    B, EV = _truss_operator(X, EA)
+    compiled.assemble_fibres(Xn + u, lines, B, EV, pos, r, data, True)
+    re, Ke = _truss((Xn + u)[lines], Xn[lines], EA)
     np.testing.assert_allclose(r, re.ravel(), rtol=1e-12, atol=1e-14)
     np.testing.assert_allclose(data.reshape(ndof, ndof)[dofs[:, :, None], dofs[:, None, :]], Ke, rtol=1e-12, atol=1e-9)
 
@@ -122,7 +144,7 @@ def test_stretched_truss_pulls_its_nodes_together():
     x = X.copy()
     x[0, 1, 0] = 3.3  # stretched by 10 %
     x[1, 1, 0] = 2.7  # compressed by 10 %
-    r, _ = kernels.truss_force_stiffness(x, X, np.array([100.0, 100.0]))
+    r, _ = _truss(x, X, np.array([100.0, 100.0]))
     on_a, on_b = -r[0, :3], -r[0, 3:]
     assert on_a[0] > 0 and on_b[0] < 0  # towards each other
     assert on_a[0] == pytest.approx(100.0 * (0.1 - kernels.SLACK_STRAIN / 2))
@@ -139,7 +161,7 @@ def _newton_pair(F, EA, L, eps, k_spring=0.0, x0=0.0):
         x = X.copy()
         x[0, 1, 0] += u
         x[1, 0, 0] += u
-        r, K = kernels.truss_force_stiffness(x, X, np.full(2, EA), eps)
+        r, K = _truss(x, X, np.full(2, EA), eps)
         res = r[0, 3] + r[1, 0] + k_spring * u - F
         tan = K[0, 3, 3] + K[1, 0, 0] + k_spring
         du = -res / tan
@@ -150,7 +172,7 @@ def _newton_pair(F, EA, L, eps, k_spring=0.0, x0=0.0):
     x = X.copy()
     x[0, 1, 0] += u
     x[1, 0, 0] += u
-    return u, kernels.truss_axial_force(x, X, np.full(2, EA), eps), hist
+    return u, _truss_force(x, X, np.full(2, EA), eps), hist
 
 
 @pytest.mark.parametrize("F", [5.0, -5.0])
@@ -182,3 +204,43 @@ def test_newton_converges_quadratically_to_a_fibre_at_slack():
     # once in the ramp's basin (|du| << eps L) the ratio settles to the law's curvature
     tail = C[d[:-1] < 0.1 * eps * L]
     assert len(tail) >= 2 and tail.max() < 10 / (eps * L)
+
+
+def _cylinder_faces(r=4.0, h=3.0, n=8):
+    """The 8-node faces (the wrap's order) of one layer of a cylinder of radius r, height h,
+    n faces around, midside nodes on the arc. Returns X (n, 8, 3)."""
+    phi = 2 * np.pi * np.arange(n) / n
+    d = np.pi / n
+    p = lambda a, z: np.stack([r * np.cos(a), r * np.sin(a), np.full_like(a, z)], -1)
+    return np.stack(
+        [p(phi, 0), p(phi + 2 * d, 0), p(phi + 2 * d, h), p(phi, h), p(phi + d, 0), p(phi + 2 * d, h / 2), p(phi + d, h), p(phi, h / 2)],
+        axis=1,
+    )
+
+
+def test_hoop_fibres_measure_the_hoop_strain_of_a_cylinder():
+    """On a wrapped cylinder: the fibres' volume is the thread's (density x area, to the
+    quadratic arc's error), a uniform radial expansion by e strains every fibre by e
+    exactly, and an axial stretch, a twist-free rigid rotation and a translation strain
+    none."""
+    r, h, n, dens = 4.0, 3.0, 8, 0.049
+    X = _cylinder_faces(r, h, n)
+    B, V = kernels.hoop_fibres(X, np.full(n, dens))
+    q = len(kernels.WRAP_FACE.weights)
+    conn = np.repeat(np.arange(n), q)
+    assert V.sum() == pytest.approx(dens * 2 * np.pi * r * h, rel=2e-3)
+    np.testing.assert_allclose(kernels.fibre_strain(X[conn], B), 0.0, atol=1e-14)
+    e = 0.03
+    radial = X * np.array([1 + e, 1 + e, 1.0])
+    np.testing.assert_allclose(kernels.fibre_strain(radial[conn], B), e, rtol=1e-12)
+    axial = X * np.array([1.0, 1.0, 1.2])
+    np.testing.assert_allclose(kernels.fibre_strain(axial[conn], B), 0.0, atol=1e-14)
+    c, s = np.cos(0.7), np.sin(0.7)
+    R = np.array([[1, 0, 0], [0, c, -s], [0, s, c]]) @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+    moved = X @ R.T + np.array([1.0, -2.0, 3.0])
+    np.testing.assert_allclose(kernels.fibre_strain(moved[conn], B), 0.0, atol=1e-13)
+    # the expanded cylinder's fibres carry E A_f e per thread: r_a . x_a summed over the
+    # points is the virtual work of a radial expansion, N lambda = EV (e - eps/2)(1 + e)
+    rr, _ = kernels.fibre_force_stiffness(radial[conn], B, 7e4 * V)
+    work = np.einsum("pai,pai->", rr.reshape(-1, 8, 3), radial[conn] * np.array([1.0, 1.0, 0.0]))
+    assert work == pytest.approx(7e4 * V.sum() * (e - kernels.SLACK_STRAIN / 2) * (1 + e), rel=1e-10)

@@ -1,5 +1,6 @@
 """The kernels written here against felupe's own implementations (a second implementation):
-the truss against felupe.TrussBody, the follower pressure against felupe.SolidBodyPressure."""
+the fibre kernel on two-node trusses (its simplest case) against felupe.TrussBody, the
+follower pressure against felupe.SolidBodyPressure."""
 
 from __future__ import annotations
 
@@ -18,7 +19,7 @@ def _assemble(dofs, values, n):
     return sp.csr_matrix((values.ravel(), (rows, cols)), shape=(n, n)).toarray()
 
 
-def test_truss_matches_felupe_trussbody():
+def test_fibre_kernel_on_trusses_matches_felupe_trussbody():
     """In tension (felupe's LinearElastic1D truss also carries compression, ours goes slack:
     tests/verification/test_fibres.py), with the sharp slack law (eps = 0), which is exactly
     the linear law for a stretched truss."""
@@ -42,7 +43,9 @@ def test_truss_matches_felupe_trussbody():
     K_ref = truss.assemble.matrix().toarray()
 
     x = X + u
-    r_e, K_e = kernels.truss_force_stiffness(x[lines], X[lines], EA, eps=0.0)
+    L = np.linalg.norm(dX, axis=1)
+    B = np.c_[-1.0 / L, 1.0 / L]  # a truss as a fibre point: t = (x_b - x_a) / L, V = A L
+    r_e, K_e = kernels.fibre_force_stiffness(x[lines], B, EA * L, eps=0.0)
     d = _dofs(lines)
     r = np.bincount(d.ravel(), r_e.ravel(), minlength=X.size)
     K = _assemble(d, K_e, X.size)

@@ -145,7 +145,7 @@ def test_robot_tangent_is_symmetric_and_consistent(mesh, ci_config):
 
 @pytest.mark.slow
 def test_robot_equilibrium_equals_felupe_model(mesh, ci_config):
-    """Whole robot (trusses, follower pressure, gravity), from rest: tip pose and exact
+    """Whole robot (the wrap, follower pressure, gravity), from rest: tip pose and exact
     sensitivities of the P0 model agree with the felupe-assembled model (felupe's
     SolidBodyNearlyIncompressible on RegionQuadraticHexahedron)."""
     out = []
@@ -160,19 +160,20 @@ def test_robot_equilibrium_equals_felupe_model(mesh, ci_config):
     assert np.abs(a.dpos_du - b.dpos_du).max() < 1e-4 * np.abs(b.dpos_du).max()
 
 
-def test_compiled_truss_and_pressure_equal_numpy_kernels(mesh, ci_config):
-    """The model's compiled truss / follower-pressure assembly against the numpy kernels
-    (the ones verified against felupe's TrussBody and SolidBodyPressure)."""
+def test_compiled_fibres_and_pressure_equal_numpy_kernels(mesh, ci_config):
+    """The model's compiled wrap-fibre / follower-pressure assembly against the numpy
+    kernels (the ones verified against felupe's TrussBody and SolidBodyPressure)."""
     from softnav.fem import compiled, kernels
 
     m = Model.build(mesh, ci_config.robot, ci_config.solver)
     u = _state(mesh)
     x = mesh.points + u
     r, data = np.zeros(m.ndof), np.zeros(m._nnz)
-    compiled.assemble_trusses(u, mesh.points, m._lines, m.truss_EA, m._pos_truss, r, data, True)
-    rt, Kt = kernels.truss_force_stiffness(x[mesh.trusses], mesh.points[mesh.trusses], m.truss_EA)
-    r_ref = np.bincount(m.truss_dofs.ravel(), rt.ravel(), minlength=m.ndof)
-    d_ref = np.bincount(m._pos_truss.ravel(), Kt.ravel(), minlength=m._nnz)
+    compiled.assemble_fibres(x, m.fibre_conn, m.fibre_B, m.fibre_EV, m._pos_fibre, r, data, True)
+    rt, Kt = kernels.fibre_force_stiffness(x[m.fibre_conn], m.fibre_B, m.fibre_EV)
+    assert 0 < (np.abs(rt).max(axis=1) > 0).sum() < len(rt)  # taut and slack fibres both
+    r_ref = np.bincount(_dofs(m.fibre_conn).ravel(), rt.ravel(), minlength=m.ndof)
+    d_ref = np.bincount(m._pos_fibre.ravel(), Kt.ravel(), minlength=m._nnz)
     assert np.abs(r - r_ref).max() < 1e-12 * np.abs(r_ref).max()
     assert np.abs(data - d_ref).max() < 1e-12 * np.abs(d_ref).max()
     for k, (faces, pos) in enumerate(zip(m._faces, m._pos_faces)):

@@ -1,6 +1,7 @@
-"""The strain wrap on the robot (ci config): the ring layout against the hand formula of
-the helical winding's hoop stiffness, the mirror symmetry of single-chamber bending, and
-the sign and tension-only state of the fibres in the inflated robot."""
+"""The strain wrap on the robot (ci config): the wrap faces and their fibre points against
+the hand formula of the helical winding's hoop stiffness, the mirror symmetry of
+single-chamber bending, and the sign and tension-only state of the fibres in the inflated
+robot."""
 
 from __future__ import annotations
 
@@ -9,7 +10,8 @@ import math
 import numpy as np
 import pytest
 
-from softnav.fem.model import Model, truss_forces
+from softnav.fem import compiled, kernels
+from softnav.fem.model import Model, fibre_tensions
 from softnav.fem.solve import solve_from_rest
 from softnav.mesh.build import build_mesh
 
@@ -24,47 +26,42 @@ def ci_model(ci_mesh, ci_config):
     return Model.build(ci_mesh, ci_config.robot, ci_config.solver)
 
 
-def test_wrap_is_closed_hoop_rings_with_the_windings_hoop_stiffness(ci_mesh, ci_config):
-    """A closed ring on every node level above the clamped base, corner and midside levels
-    of the quadratic cells (2 x axial_layers rings; 2 ns chords on a corner level, ns on a
-    midside level, where the section has only its corner nodes); the rings' areas add up to
-    the winding's hoop stiffness over the wrapped length and follow the quadratic line
-    element's consistent weights (h/6, 2h/3, h/6 per cell height h)."""
+def _centre(g, k):
+    ang = 2 * math.pi * k / g.n_chambers
+    return g.pitch_radius_mm * np.array([math.cos(ang), math.sin(ang)])
+
+
+def test_wrap_covers_each_chamber_with_the_windings_hoop_stiffness(ci_mesh, ci_model, ci_config):
+    """The wrap of chamber k: ``chamber_segments x axial_layers`` 8-node faces on its outer
+    circle (every node at r_o from its centre) from the clamped base to the cap; their
+    fibre points hold the thread's volume, A_f / p x 2 pi r_o x the wrapped length (to the
+    quadratic arc's error), and point along the hoop (horizontal, tangent to the circle)."""
     g, d, w = ci_config.robot.geometry, ci_config.robot.divisions, ci_config.robot.wrapping
-    P, T = ci_mesh.points, ci_mesh.trusses
+    P = ci_mesh.points
     zc = g.length_mm - g.tip_cap_mm
-    h = zc / d.axial_layers
-    ns = d.chamber_segments
-    assert len(T) == g.n_chambers * d.axial_layers * (ns + 2 * ns)
     a_f = math.pi * w.fibre_diameter_mm**2 / 4
+    q = len(kernels.WRAP_FACE.weights)
     for k in range(g.n_chambers):
-        ang = 2 * math.pi * k / g.n_chambers
-        c = g.pitch_radius_mm * np.array([math.cos(ang), math.sin(ang)])
-        mine = T[ci_mesh.truss_chamber == k]
-        area = ci_mesh.truss_area_mm2[ci_mesh.truss_chamber == k]
-        ends = P[mine]
-        # on the chamber's outer circle, in a horizontal plane (no lead), above the base
-        np.testing.assert_allclose(np.linalg.norm(ends[..., :2] - c, axis=-1), g.chamber_outer_radius_mm, rtol=1e-12)
-        np.testing.assert_array_equal(ends[:, 0, 2], ends[:, 1, 2])
-        zs = np.unique(np.round(ends[:, 0, 2], 9))
-        np.testing.assert_allclose(zs, h / 2 * np.arange(1, 2 * d.axial_layers + 1), rtol=1e-12)
-        ring_area = []
-        for j, z in enumerate(zs, start=1):
-            on = np.isclose(P[mine[:, 0], 2], z)
-            ring = mine[on]
-            assert len(ring) == (ns if j % 2 else 2 * ns)
-            # closed: every node of the ring starts one chord and ends one
-            assert sorted(ring[:, 0]) == sorted(ring[:, 1])
-            assert np.ptp(area[on]) == 0
-            ring_area.append(area[on][0])
-        # tributary height per ring x pitch / fibre area: 2h/3 (midside), h/3 (corner), h/6 (end)
-        trib = np.array(ring_area) * w.wrap_pitch_mm / a_f
-        expect = np.where(np.arange(1, 2 * d.axial_layers + 1) % 2 == 1, 2 * h / 3, h / 3)
-        expect[-1] = h / 6
-        np.testing.assert_allclose(trib, expect, rtol=1e-12)
-        # hoop stiffness per unit length: sum of E A = E A_f / p x the wrapped length above
-        # the clamped base level (its h/6 is clamped)
-        assert sum(ring_area) == pytest.approx(a_f * (zc - h / 6) / w.wrap_pitch_mm, rel=1e-12)
+        c = _centre(g, k)
+        mine = ci_mesh.wrap_chamber == k
+        faces = ci_mesh.wrap_faces[mine]
+        assert len(faces) == d.chamber_segments * d.axial_layers
+        np.testing.assert_allclose(np.linalg.norm(P[faces][..., :2] - c, axis=-1), g.chamber_outer_radius_mm, rtol=1e-12)
+        assert P[faces][..., 2].min() == 0.0 and P[faces][..., 2].max() == pytest.approx(zc, rel=1e-12)
+        np.testing.assert_allclose(ci_mesh.wrap_density_mm[mine], a_f / w.wrap_pitch_mm, rtol=1e-12)
+        pts = np.repeat(mine, q)
+        V = ci_model.fibre_V[pts]
+        assert V.sum() == pytest.approx(a_f / w.wrap_pitch_mm * 2 * math.pi * g.chamber_outer_radius_mm * zc, rel=2e-3)
+        conn, B = ci_model.fibre_conn[pts], ci_model.fibre_B[pts]
+        a = np.einsum("pa,pai->pi", B, P[conn])  # the reference fibre directions
+        N = np.tile(kernels.WRAP_FACE.shape(kernels.WRAP_FACE.points)[0], (len(faces), 1))
+        xq = np.einsum("pa,pai->pi", N, P[conn])  # the points' reference positions
+        radial = xq[:, :2] - c
+        radial /= np.linalg.norm(radial, axis=1)[:, None]
+        np.testing.assert_allclose(np.linalg.norm(a, axis=1), 1.0, rtol=1e-12)
+        np.testing.assert_allclose(a[:, 2], 0.0, atol=1e-12)
+        # tangent to the circle up to the quadratic arc's normal error (0.65 deg on 45 deg faces)
+        assert np.abs(np.einsum("pi,pi->p", a[:, :2], radial)).max() < 0.015
 
 
 def _steer(res):
@@ -87,38 +84,41 @@ def test_single_chamber_bends_in_its_mirror_plane(ci_model):
     assert res[0].pose.bending_deg > 10.0
 
 
-def test_inflated_rings_are_taut_and_pull_the_wall_in(ci_model):
-    """All chambers at 30 kPa: every ring is in tension (tension-only forces >= 0, and > 0
-    here) and the force the rings exert on the chamber wall points towards the chamber's
-    axis at every wall node (they hold the wall against the pressure)."""
+def test_inflated_wrap_is_taut_and_pulls_the_wall_in(ci_model):
+    """All chambers at 30 kPa: every fibre point is in tension (tension-only forces >= 0,
+    and > 0 here) and the force the wrap exerts on each chamber's wall, summed over each
+    layer of its faces, points towards the chamber's axis (it holds the wall against the
+    pressure)."""
     res = solve_from_rest(ci_model, [30.0, 30.0, 30.0])
     assert res.converged
-    N = truss_forces(ci_model)
+    N = fibre_tensions(ci_model)
     assert (N > 0).all()
     mesh, x = ci_model.mesh, ci_model.mesh.points + ci_model.u
-    T = mesh.trusses
-    n = x[T[:, 1]] - x[T[:, 0]]
-    n /= np.linalg.norm(n, axis=1)[:, None]
-    f = np.zeros_like(x)  # force of the trusses on the nodes
-    np.add.at(f, T[:, 0], N[:, None] * n)
-    np.add.at(f, T[:, 1], -N[:, None] * n)
+    r = np.zeros(ci_model.ndof)  # the wrap's internal force; it acts on the nodes as -r
+    compiled.assemble_fibres(x, ci_model.fibre_conn, ci_model.fibre_B, ci_model.fibre_EV, np.zeros((0, 1), np.int64), r, np.zeros(0), False)
+    f = -r.reshape(-1, 3)
     g = ci_model.robot.geometry
     for k in range(g.n_chambers):
-        a = 2 * math.pi * k / g.n_chambers
-        c = g.pitch_radius_mm * np.array([math.cos(a), math.sin(a)])
-        nodes = np.unique(T[mesh.truss_chamber == k])
-        radial = x[nodes, :2] - c
-        assert (np.einsum("ij,ij->i", f[nodes, :2], radial) < 0).all()
+        c = _centre(g, k)
+        for j in range(ci_model.robot.divisions.axial_layers):
+            faces = mesh.wrap_faces[mesh.wrap_chamber == k]
+            layer = faces[np.isclose(mesh.points[faces[:, 0], 2], np.unique(mesh.points[faces[:, 0], 2])[j])]
+            nodes = np.unique(layer[:, [0, 1, 4]])  # the layer's bottom ring (clamped at j = 0)
+            if j == 0:
+                continue
+            radial = x[nodes, :2] - c
+            radial /= np.linalg.norm(radial, axis=1)[:, None]
+            assert np.einsum("ij,ij->", f[nodes, :2], radial) < 0
 
 
 def test_fibre_forces_never_compressive_and_slack_where_squeezed(ci_model):
-    """One chamber inflated: the rings of the squeezed, unpressurised chambers go slack
-    (zero force, not the compression the old linear trusses carried: 41 of 408 on the paper
-    robot), the pressurised chamber's rings are taut."""
+    """One chamber inflated: the wrap of the squeezed, unpressurised chambers goes slack
+    (zero force, not the compression linear trusses would carry: 41 of 408 on the paper
+    robot with linear rings), the pressurised chamber's wrap is taut."""
     res = solve_from_rest(ci_model, [30.0, 0.0, 0.0])
     assert res.converged
-    N = truss_forces(ci_model)
+    N = fibre_tensions(ci_model)
     assert N.min() >= 0.0
-    ch = ci_model.mesh.truss_chamber
+    ch = np.repeat(ci_model.mesh.wrap_chamber, len(kernels.WRAP_FACE.weights))
     assert (N[ch == 0] > 0).all()
     assert (N[ch != 0] == 0).sum() > 0
