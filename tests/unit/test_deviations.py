@@ -95,15 +95,15 @@ def test_zero_deviation_mesh_is_n_fold_symmetric_and_a_deviated_one_is_not(ci_co
     assert np.allclose(ring.mean(axis=0), want, atol=1e-9)
 
 
-def test_wrap_pitch_deviation_scales_the_chamber_wrap_area(ci_config):
+def test_wrap_pitch_deviation_scales_the_chamber_wrap_density(ci_config):
     robot = ci_config.robot
     p = robot.wrapping.wrap_pitch_mm
     m0 = build_mesh(robot)
     m1 = build_mesh(_with_chambers(robot, [ChamberGeometry(wrap_pitch_mm=0.25), ChamberGeometry(), ChamberGeometry()]))
-    a0 = m0.truss_area_mm2[m0.truss_chamber == 0].sum()
-    a1 = m1.truss_area_mm2[m1.truss_chamber == 0].sum()
+    a0 = m0.wrap_density_mm[m0.wrap_chamber == 0].sum()
+    a1 = m1.wrap_density_mm[m1.wrap_chamber == 0].sum()
     assert a1 / a0 == pytest.approx(p / (p + 0.25), rel=1e-12)  # windings per length ~ 1 / pitch
-    assert m1.truss_area_mm2[m1.truss_chamber == 1].sum() == pytest.approx(a0, rel=1e-12)
+    assert m1.wrap_density_mm[m1.wrap_chamber == 1].sum() == pytest.approx(a0, rel=1e-12)
 
 
 # ------------------------------------------------------------------ the rig

@@ -67,6 +67,6 @@ def test_section_and_volume_are_exact(ci_mesh, ci_config):
         rb = np.linalg.norm(P[np.unique(lateral), :2] - c, axis=1)
         np.testing.assert_allclose(rb, g.chamber_inner_radius_mm, rtol=1e-12)
         # and the wrap's nodes on the chamber's outer circle
-        wrap = np.unique(ci_mesh.trusses[ci_mesh.truss_chamber == k])
+        wrap = np.unique(ci_mesh.wrap_faces[ci_mesh.wrap_chamber == k])
         rw = np.linalg.norm(P[wrap, :2] - c, axis=1)
         np.testing.assert_allclose(rw, g.chamber_outer_radius_mm, rtol=1e-12)

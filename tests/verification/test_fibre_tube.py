@@ -32,22 +32,24 @@ FE model: a quarter of the tube (symmetry planes x = 0, y = 0), two element laye
 height H, the axial stretch prescribed on the end planes (z = 0 fixed, z = H moved to
 lambda H: the closed-end condition is then checked as the end's axial reaction force, which
 must be the cap load P pi a^2 / 4), the pressure P(lambda) as a follower load on the bore,
-and the wrap as Kevlar rings (robot fibre, pitch and tributary rule,
-``softnav.mesh.build.hoop_ring_trusses``) on the nodes at R = B of each node layer.
-Own solid kernel (20-node P1 mixed hexahedra, the robot's element) at the robot's K/mu = 500, so the FE is nearly but
-not exactly incompressible (volume change ~ p/K ~ 1e-3).
+and the wrap as the robot's: its 8-node faces at R = B with the robot's Kevlar (density
+A_f / p), as hoop fibres at their 2 x 2 Gauss points (``softnav.fem.kernels.hoop_fibres``).
+Own solid kernel (20-node P1 mixed hexahedra, the robot's element) at the robot's K/mu = 500,
+so the FE is nearly but not exactly incompressible (volume change ~ p/K ~ 1e-3).
 
-The FE ring's force per unit length is N / (h_j lambda): a ring stands for the windings on
-a reference height h_j, which the stretch spreads over lambda h_j (the pitch grows to
-lambda p).
+The hoop tension per unit deformed length is the thread tension E A_f s(e) averaged over
+the fibre volume, over lambda p: the windings on a reference length spread over lambda
+times it.
 
-Tolerances: the FE's error, measured on 3 x 6, 6 x 12 and 12 x 24 cells (across the wall x
-around the quarter) at lambda = 1.2 / 1.5: ring tension -1.6e-2, -4.1e-3, -1.0e-3 /
--1.2e-2, -2.8e-3, -5.8e-4 (second order); the end's axial force -4.3e-4, -8.8e-5, -5.9e-6 /
--6.8e-3, -2.2e-3, -9.8e-4 (tending to the ~1e-3 that K/mu = 500 leaves against the
-incompressible closed form); bore radius <= 4e-5 (set by the kinematics, and the fibre's
-own strain of 2e-5..5e-5). Asserted on the 6 x 12 mesh: ring tension 1e-2, axial force
-5e-3, bore 2e-4.
+Tolerances: the FE's relative error, measured on 3 x 6 / 6 x 12 cells (across the wall x
+around the quarter) at lambda = 1.2: bore 4.6e-5 / 3.9e-5, the end's axial force 1.2e-5 /
+2.5e-5, hoop tension -3.7e-5 / -3.5e-5, wrap radius 2.6e-5 / 1.9e-5 (the thread's own
+strain); at lambda = 1.5: bore 7.6e-6 / -6.7e-6, axial force -6.0e-4 / -5.9e-4 (the ~1e-3
+that K/mu = 500 leaves against the incompressible closed form), hoop tension 1.7e-4 /
+1.7e-4, wrap radius 5.5e-5 / 4.8e-5. (The node rings the wrap was before left, on 6 x 12
+at lambda = 1.2, bore +3.5e-3, axial force +1.1e-2, hoop force -5e-3, and a wrap circle
+zig-zagging by 3.3e-3; at lambda = 1.5 they did not converge.) Asserted on 3 x 6: bore,
+wrap radius and non-uniformity 1e-4, axial force 1.5e-3, hoop tension 5e-4.
 """
 
 from __future__ import annotations
@@ -59,9 +61,9 @@ import pytest
 from scipy.integrate import quad
 
 from softnav.config import Material, Robot, Solver, Wrapping
-from softnav.fem.model import Model, truss_forces
+from softnav.fem.model import Model, fibre_tensions
 from softnav.fem.solve import Newton
-from softnav.mesh.build import Mesh, hoop_ring_trusses
+from softnav.mesh.build import Mesh
 
 try:
     from ._hexblocks import bore_faces, grid_hex20
@@ -93,45 +95,44 @@ def closed_form(lam):
     return MU * (I1 + I2 / B**2), MU * I2 / B, a
 
 
-def wrapped_quarter_tube(nr, nt, nz=2):
-    """20-node cells (midside nodes on the arcs); rings on every node level at R = B (the
-    robot's rule: 2h/3 at midside levels, h/3 at interior corner levels, h/6 at the ends).
-    Returns the mesh, the rings (list of node-id arrays) and their tributary heights."""
+def wrap_faces(idx, nt, nz):
+    """The 8-node faces at R = B (the robot's wrap order: corners a, b bottom then top, then
+    the midsides of edges 0-1, 1-2, 2-3, 3-0) of the grid's outer layer idx[-1]."""
+    o = idx[-1]
+    return np.array(
+        [
+            [o[i, k], o[i + 2, k], o[i + 2, k + 2], o[i, k + 2], o[i + 1, k], o[i + 2, k + 1], o[i + 1, k + 2], o[i, k + 1]]
+            for i in range(0, 2 * nt, 2)
+            for k in range(0, 2 * nz, 2)
+        ],
+        np.int64,
+    )
+
+
+def wrapped_quarter_tube(nr, nt, nz=2, wrapped=True):
+    """20-node cells (midside nodes on the arcs) and, ``wrapped``, the wrap's faces at
+    R = B with the robot's Kevlar (density A_f / p)."""
     r = np.linspace(A, B, 2 * nr + 1)
     t = np.linspace(0, math.pi / 2, 2 * nt + 1)
     z = np.linspace(0, H, 2 * nz + 1)
     Rg, Tg, Zg = np.meshgrid(r, t, z, indexing="ij")
     pts, hexes, idx = grid_hex20(np.stack([Rg * np.cos(Tg), Rg * np.sin(Tg), Zg], axis=-1))
     faces = bore_faces(idx)  # right-hand normal into the bore
-    h = H / nz
-    rings, tributary, trusses, area = [], [], [], []
-    for k in range(2 * nz + 1):
-        nodes = idx[-1, :, k] if k % 2 == 0 else idx[-1, ::2, k]  # the nodes at R = B of level k
-        trib = 2 * h / 3 if k % 2 else (h / 6 if k in (0, 2 * nz) else h / 3)
-        t_k, a_k = hoop_ring_trusses(nodes[None], np.array([trib]), WRAP, closed=False)
-        rings.append(nodes)
-        tributary.append(trib)
-        trusses.append(t_k)
-        area.append(a_k)
-    trusses, area = np.vstack(trusses), np.concatenate(area)
+    wrap = wrap_faces(idx, nt, nz) if wrapped else np.zeros((0, 8), np.int64)
     zero = np.zeros(len(hexes), int)
-    return (
-        Mesh(
-            points=pts,
-            hexes=hexes,
-            hex_part=zero,
-            hex_sector=zero,
-            hex_layer=zero,
-            trusses=trusses,
-            truss_chamber=np.zeros(len(trusses), int),
-            truss_area_mm2=area,
-            base_nodes=np.zeros(0, int),
-            tip_nodes=np.arange(len(pts)),
-            pressure_faces=[faces],
-            n_chambers=1,
-        ),
-        rings,
-        np.array(tributary),
+    return Mesh(
+        points=pts,
+        hexes=hexes,
+        hex_part=zero,
+        hex_sector=zero,
+        hex_layer=zero,
+        wrap_faces=wrap,
+        wrap_chamber=np.zeros(len(wrap), int),
+        wrap_density_mm=np.full(len(wrap), math.pi * WRAP.fibre_diameter_mm**2 / 4 / WRAP.wrap_pitch_mm),
+        base_nodes=np.zeros(0, int),
+        tip_nodes=np.arange(len(pts)),
+        pressure_faces=[faces],
+        n_chambers=1,
     )
 
 
@@ -145,7 +146,7 @@ def robot_stub(k_over_mu=500.0):
 
 
 def solve_tube(lam, nr=6, nt=12, steps=4):
-    mesh, rings, tributary = wrapped_quarter_tube(nr, nt)
+    mesh = wrapped_quarter_tube(nr, nt)
     X = mesh.points
     sym = np.zeros((len(X), 3), bool)
     sym[np.isclose(X[:, 0], 0, atol=1e-12), 0] = True
@@ -178,51 +179,50 @@ def solve_tube(lam, nr=6, nt=12, steps=4):
     free_end = Model.build(mesh, robot, solver, fixed_dofs=sym.ravel())
     free_end.set_displacement(model.u)
     r = free_end.residual(np.array([P]), 0.0, tangent=False)[0].reshape(-1, 3)
-    return model, mesh, rings, tributary, float(r[top, 2].sum())
+    return model, mesh, float(r[top, 2].sum())
 
 
-def test_wrapped_tube_matches_closed_form():
-    """lambda = 1.2 (P = 40 kPa-class chamber pressure). The node rings are not the
-    20-node cells' consistent hoop load: a uniform hoop tension on a quad8 face loads its
-    corners with -1/12 and its midsides with 1/3 of the face's share, which tension-only
-    chords (equal radial pull at every node they join) cannot reproduce, so the wrap circle
-    zig-zags (corner nodes of the corner levels pulled in by 0.33 %) and the tension is
-    shared unevenly between corner-level and midside-level rings (+27 % / -14 %). Measured
-    on 6 x 12 cells: bore +0.35 %, closed end's axial load +1.1 %, total hoop force of the
-    rings -0.5 % against the closed form. (At lambda = 1.5 the zig-zag does not converge.)"""
-    lam = 1.2
+def _errors(lam, nr=6, nt=12):
+    """Relative errors against the closed form: (bore, closed end's axial load, hoop
+    tension per unit length, max |wrap radius / B - 1|, min thread tension)."""
     P, T, a = closed_form(lam)
-    model, mesh, rings, _, axial = solve_tube(lam)
+    model, mesh, axial = solve_tube(lam, nr, nt)
     x = mesh.points + model.u
     R0 = np.hypot(mesh.points[:, 0], mesh.points[:, 1])
     bore = np.hypot(x[np.isclose(R0, A), 0], x[np.isclose(R0, A), 1])
     wrap = np.hypot(x[np.isclose(R0, B), 0], x[np.isclose(R0, B), 1])
-    assert np.abs(wrap / B - 1).max() < 5e-3  # the fibre radius is held, up to the zig-zag
-    assert bore.mean() == pytest.approx(a, rel=5e-3)
-    assert np.ptp(bore) < 1e-3 * a  # axisymmetric, uniform along z
-    assert axial == pytest.approx(P * math.pi * a**2 / 4, rel=2e-2)  # the closed end's load
-    N = truss_forces(model)
-    assert N.min() > 0
-    start = np.cumsum([0] + [len(r) - 1 for r in rings])
-    # the rings' total hoop force per unit deformed length (the windings of reference
-    # height h_j now span lam h_j)
-    total = sum(N[start[j] : start[j + 1]].mean() for j in range(len(rings))) / (lam * H)
-    assert total == pytest.approx(T, rel=1e-2)
+    N = fibre_tensions(model)  # E A_f s(e) per thread
+    # hoop tension per unit deformed length: the fibre volume's windings, 1 / p per unit
+    # reference length, now span lam times that length
+    hoop = float((N * model.fibre_V).sum() / model.fibre_V.sum()) / (WRAP.wrap_pitch_mm * lam)
+    return (
+        bore.mean() / a - 1,
+        axial / (P * math.pi * a**2 / 4) - 1,
+        hoop / T - 1,
+        float(np.abs(wrap / B - 1).max()),
+        float(N.min()),
+        float(np.ptp(bore) / a),
+    )
+
+
+@pytest.mark.parametrize("lam", [1.2, 1.5])
+def test_wrapped_tube_matches_closed_form(lam):
+    """lambda = 1.2 and 1.5 (P = 40 and 104 kPa) on 3 x 6 cells, at the tolerances the
+    module docstring states."""
+    bore, axial, hoop, wrap, n_min, ptp = _errors(lam, 3, 6)
+    assert wrap < 1e-4  # the fibre radius is held (the thread's own strain ~ 2e-5..5e-5)
+    assert abs(bore) < 1e-4
+    assert ptp < 1e-4  # axisymmetric, uniform along z
+    assert abs(axial) < 1.5e-3  # the closed end's load
+    assert n_min > 0
+    assert abs(hoop) < 5e-4
 
 
 def test_unwrapped_tube_would_balloon():
-    """Control: without the rings, half the pressure at the same stretch already opens the
-    outer radius by > 1 % (the rings hold it to 1e-4): the closed form above rests on the wrap."""
+    """Control: without the wrap, half the pressure at the same stretch already opens the
+    outer radius by > 1 % (the wrap holds it to 1e-4): the closed form above rests on the wrap."""
     lam = 1.2
-    mesh, _, _ = wrapped_quarter_tube(6, 12)
-    mesh = Mesh(
-        **{
-            **mesh.__dict__,
-            "trusses": np.zeros((0, 2), int),
-            "truss_chamber": np.zeros(0, int),
-            "truss_area_mm2": np.zeros(0),
-        }
-    )
+    mesh = wrapped_quarter_tube(3, 6, wrapped=False)
     X = mesh.points
     fixed = np.zeros((len(X), 3), bool)
     fixed[np.isclose(X[:, 0], 0, atol=1e-12), 0] = True
