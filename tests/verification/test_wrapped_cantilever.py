@@ -4,15 +4,15 @@ size (the ci config's divisions), against a composite-beam theory of the wrapped
 (tests/verification/test_robot_fem.py has the unwrapped variant on a 2x refined mesh.)
 
 Theory. Timoshenko: delta = q L^4 / (8 EI) + q L^2 / (2 kappa G A), kappa = 0.9, G = mu,
-incompressible silicone E = 3 mu. The wrap (closed, tension-only hoop rings at each chamber's
+incompressible silicone E = 3 mu. The wrap (tension-only hoop fibres on each chamber's
 outer radius B = 4 mm, bore A = 2 mm) changes one thing: a chamber whose mean axial strain
 is compressive wants to grow in hoop (Poisson), its ring goes taut and holds its perimeter.
 The wall annulus A..B then deforms, in small strain, as a tube with r(B) fixed: incompressible,
 u_r = (eps/2)(B^2/r - r), eps_t = (eps/2)(B^2/r^2 - 1), eps_r = -(eps/2)(B^2/r^2 + 1), so its
 energy density is mu (eps_r^2 + eps_t^2 + eps^2) = mu eps^2 (3/2 + B^4/(2 r^4)); averaged
 over the annulus this is mu eps^2 (3/2 + B^2/(2 A^2)): an axial modulus
-E_w = mu (3 + B^2/A^2) = 7 mu instead of 3 mu, for the chamber's mean strain only (a ring
-of trusses keeps its perimeter but not its shape, so the strain's variation across the
+E_w = mu (3 + B^2/A^2) = 7 mu instead of 3 mu, for the chamber's mean strain only (a
+hoop-inextensible wrap keeps its perimeter but not its shape: it can ovalise without hoop strain, so the strain's variation across the
 chamber is unconstrained). A chamber under tension has a slack ring. Bending the section
 towards chamber 0 (gravity along +x), chamber 0 is on the compressed side and chambers 1
 and 2 (x = -2.75 mm) on the stretched side, so the section is the unwrapped one plus
@@ -20,26 +20,26 @@ and 2 (x = -2.75 mm) on the stretched side, so the section is the unwrapped one 
 
     EI_w = 3 mu I + dE A_ann x_c^2 - (dE A_ann x_c)^2 / (3 mu A + dE A_ann),   dE = 4 mu,
 
-14 % above 3 mu I on the ci section (the shear term is unchanged: the rings take no shear).
+14 % above 3 mu I on the ci section (the shear term is unchanged: the wrap takes no shear).
 
-Tolerances, from measurement on the ci cantilever (g = 0.5 m/s^2): the FE tip deflection over
-this theory is 0.930 on the production mesh and 0.949 on the 2x refined one (unwrapped,
-against 3 mu beam theory: 0.953 and 0.963); with second-order convergence the mesh limit is
-0.955, so the production mesh is 2.6 % too stiff (linear hexahedra in bending) and the
-theory leaves 4.5 % (the solid tip cap, the clamped base, the composite-beam idealisation),
-as the unwrapped beam leaves ~3 %. Asserted: 10 %. The ratio wrapped / unwrapped, in which
-the mesh error largely cancels (0.881 on the production mesh, 0.890 refined, theory 0.903),
-to 4 %.
+Tolerances, from measurement on the ci cantilever (g = 0.5 m/s^2, the 20-node element with
+the wrap's hoop fibres): the FE tip deflection over this theory is 0.945 on the production
+mesh (unwrapped, against 3 mu beam theory: 0.958); the theory leaves ~5 % (the solid tip
+cap, the clamped base, the composite-beam idealisation), as the unwrapped beam leaves
+~4 %. Asserted: 10 %. The ratio wrapped / unwrapped, in which the idealisation largely
+cancels (0.890, theory 0.903), to 4 %.
 """
 
 from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 
 from softnav.config import Config
-from softnav.fem.model import Model, truss_forces
+from softnav.fem import kernels
+from softnav.fem.model import Model, fibre_tensions
 from softnav.fem.solve import solve_from_rest
 from softnav.mesh.build import build_mesh
 
@@ -97,10 +97,10 @@ def test_wrapped_cantilever_on_production_mesh_matches_composite_beam(ci_config)
     assert t_on < 0.03 * g.length_mm  # small-deflection regime
     assert d_on == pytest.approx(t_on, rel=0.10)
     assert d_on / d_off == pytest.approx(t_on / t_off, rel=0.04)
-    # the theory's premise: chamber 0 (compressed side) holds taut rings along its length,
+    # the theory's premise: chamber 0 (compressed side) holds a taut wrap along its length,
     # chambers 1 and 2 (stretched side) are slack but near the clamped base
-    N = truss_forces(model)
-    ch = model.mesh.truss_chamber
+    N = fibre_tensions(model)
+    ch = np.repeat(model.mesh.wrap_chamber, len(kernels.WRAP_FACE.weights))
     assert N.min() >= 0.0
     assert (N[ch == 0] > 0).mean() > 0.9
     assert (N[ch != 0] > 0).mean() < 0.5
