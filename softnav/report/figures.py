@@ -101,11 +101,12 @@ def fig6_angle_maps(pressure_kpa, bending_deg, steering_deg, chambers=(0, 1), ti
 
 
 def boundary_faces(hexes: np.ndarray) -> np.ndarray:
-    """(f, 4) int: the quadrilateral faces that belong to exactly one hexahedron (outer surface
-    and chamber walls), oriented as in the owning element."""
+    """(f, 4) int: the quadrilateral faces (by their corners) that belong to exactly one
+    hexahedron (outer surface and chamber walls), oriented as in the owning element.
+    hexes : (h, 8) or (h, 20) int, VTK order (a quadratic cell's corners come first)."""
     h = np.asarray(hexes)
-    if h.ndim != 2 or h.shape[1] != 8:
-        raise ValueError(f"hexes: expected (h, 8), got {h.shape}")
+    if h.ndim != 2 or h.shape[1] not in (8, 20):
+        raise ValueError(f"hexes: expected (h, 8) or (h, 20), got {h.shape}")
     faces = h[:, HEX_FACES].reshape(-1, 4)
     key = np.sort(faces, axis=1)
     _, inv, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
@@ -118,7 +119,7 @@ def fig7_deformed_shapes(shapes, hexes: np.ndarray, title: str = ""):
     Parameters
     ----------
     shapes : list of (label, points (n, 3) float mm) — one panel each
-    hexes : (h, 8) int, VTK order
+    hexes : (h, 8) or (h, 20) int, VTK order
     """
     plt = _plt()
     from mpl_toolkits.mplot3d.art3d import Poly3DCollection

@@ -134,8 +134,9 @@ class OrthoView:
 
 
 def boundary_quads(hexes: np.ndarray) -> np.ndarray:
-    """(f, 4) node indices of the hexahedral mesh's boundary faces (outward)."""
-    faces = hexes[:, HEX_FACES].reshape(-1, 4)
+    """(f, 4) node indices (the corners) of the hexahedral mesh's boundary faces (outward);
+    hexes (h, 8) or (h, 20), VTK order (a quadratic cell's corners come first)."""
+    faces = np.asarray(hexes)[:, :8][:, HEX_FACES].reshape(-1, 4)
     key = np.sort(faces, axis=1)
     _, inverse, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
     return faces[counts[inverse.ravel()] == 1]

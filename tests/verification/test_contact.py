@@ -5,10 +5,11 @@ r"""Contact of the body with a rigid wall (softnav.fem.contact).
    beam theory the tip stops at g0 and the wall takes the rest of the force:
    F_wall = F - g0 / c, c the tip compliance, Timoshenko: c = L^3 / (3 E I) + L / (kappa G A),
    E = 2 mu (1 + nu), kappa = 10 (1 + nu) / (12 + 11 nu). With F = 2 g0 / c the wall takes F / 2.
-   Measured (wall force over the closed form): 0.941 on the 2 x 2 x 20 mesh used here,
-   0.964 on 4 x 4 x 40 (linear hexahedra are stiff in bending; the model's own tip
-   compliance over the closed form is 0.944 and 0.966): asserted 8 %. Against the model's
-   own compliance, where the discretisation cancels, the contact law itself is asserted to 1 %.
+   Measured (wall force over the closed form): 0.961 on the 2 x 2 x 10 mesh of the model's
+   20-node cells used here (linear hexahedra gave 0.941 on 2 x 2 x 20, 0.964 on 4 x 4 x 40;
+   the nodal contact's lumped areas and the short, stubby beam leave the rest): asserted
+   8 %. Against the model's own compliance, where the discretisation cancels, the contact
+   law itself is asserted to 1 %.
 2. Equilibrium: the wall force, the tip force and the clamp's reaction (the internal force
    on the base nodes) sum to zero, forces and moments.
 3. The consistent tangent with contact active (sphere wall: curved, with multipliers)
@@ -37,19 +38,19 @@ from softnav.fem.solve import Newton
 from softnav.mesh.build import Mesh
 
 sys.path.insert(0, str(Path(__file__).parent))
-from _hexblocks import block_mesh
+from _hexblocks import block_mesh, quadratic
 
 ROOT = Path(__file__).resolve().parents[2]
 MU, BULK = 1.0, 1000.0
 A_MM, L_MM, GAP_MM = 2.0, 20.0, 0.5
 
 
-def beam_mesh(n=2, nz=20) -> Mesh:
-    """A square cantilever, clamped at z = 0, the tip face at z = L."""
-    P, cells = block_mesh(n, n, nz, A_MM, A_MM, L_MM)
+def beam_mesh(n=2, nz=10) -> Mesh:
+    """A square cantilever of the model's 20-node cells, clamped at z = 0, the tip face at z = L."""
+    P, cells = quadratic(*block_mesh(n, n, nz, A_MM, A_MM, L_MM))
     z = np.zeros(len(cells), int)
     base, tip = np.flatnonzero(P[:, 2] < 1e-9), np.flatnonzero(P[:, 2] > L_MM - 1e-9)
-    return Mesh(P, cells, z, z, z, np.zeros((0, 2), int), np.zeros(0, int), np.zeros(0), base, tip, [], 0)
+    return Mesh(P, cells, z, z, z, np.zeros((0, 8), int), np.zeros(0, int), np.zeros(0), base, tip, [], 0)
 
 
 def beam_model(fixed_dofs=None) -> Model:
@@ -159,7 +160,9 @@ def test_contact_tangent_matches_finite_differences():
     model.u[:] = u0
     Kc = type(K)((data, model._indices, model._indptr), shape=K.shape)
     fd_c, exact_c = (rc_p - rc_m) / (2 * h), Kc @ du.ravel()
-    assert np.linalg.norm(exact_c) > 1e-3 * np.linalg.norm(exact)  # the contact's part is not negligible
+    # the contact's part is not negligible (1.9e-4 of the whole on these 20-node cells, whose
+    # random-mode stiffness dwarfs a wall's), so the whole's check below sees it too
+    assert np.linalg.norm(exact_c) > 1e-4 * np.linalg.norm(exact)
     assert np.linalg.norm(fd_c - exact_c) <= 1e-6 * np.linalg.norm(exact_c)
     assert np.linalg.norm(fd - exact) <= 1e-6 * np.linalg.norm(exact)
 

@@ -2,10 +2,10 @@ r"""A force on the tip face (softnav.fem.loads.TipLoad) and the exact tip compli
 
 1. The square cantilever of test_contact.py under a small tip force: its tip compliance
    (Newton.sensitivity's dpos_df) against Timoshenko, c = L^3 / (3 E I) + L / (kappa G A);
-   measured 0.944 of it on this 2 x 2 x 20 mesh (0.966 on 4 x 4 x 40: linear hexahedra are
-   stiff in bending): asserted 8 %. The tip rotation per force against Euler-Bernoulli
-   L^2 / (2 E I) (measured 0.953) and the axial compliance against L / (E A) (measured
-   0.993): asserted 8 %.
+   measured 0.963 of it on this 2 x 2 x 10 mesh of 20-node cells (linear hexahedra: 0.944 on
+   2 x 2 x 20): asserted 8 %. The tip rotation per force against Euler-Bernoulli
+   L^2 / (2 E I) (measured 0.975) and the axial compliance against L / (E A) (measured
+   1.013: the clamp's and the tip's end effects on a 10:1 beam): asserted 8 %.
 2. ``softnav solve --tip-force`` on the ci robot: the tip moves along the force, and the
    compliance at a loaded, pressurised state predicts the tip's response to a further
    2 mN to 3 % (the done-when of the loads' issue), against two full solves.
@@ -36,14 +36,16 @@ def test_tip_weights_share_the_tip_face_by_area():
     model = beam_model()
     w = tip_weights(model.mesh)
     assert w.sum() == pytest.approx(1.0)
-    # 2 x 2 cells of 1 mm^2 on the tip: corners a quarter cell, edges a half, the centre one cell
+    # 2 x 2 faces of 1 mm^2 on the tip, each shared by its 8 nodes: a node on x = 1 (the
+    # faces' common edge) lies in two faces' x ranges, any other in one; likewise in y
     x = model.mesh.points[model.mesh.tip_nodes]
-    on_edge = (np.isin(x[:, 0], (0.0, A_MM))).astype(int) + (np.isin(x[:, 1], (0.0, A_MM))).astype(int)
-    assert np.allclose(w, np.choose(on_edge, [1.0, 0.5, 0.25]) / A_MM**2)
+    faces_holding = np.where(x[:, 0] == 1.0, 2, 1) * np.where(x[:, 1] == 1.0, 2, 1)
+    assert np.allclose(w, faces_holding / 8 / A_MM**2)
     nodes, area = outer_surface(model.mesh)
-    # four sides and the tip face, less the clamped base nodes' share: half of the first
-    # layer's side faces (1 mm high)
-    assert area.sum() == pytest.approx(4 * A_MM * L_MM + A_MM**2 - 4 * A_MM * 1.0 / 2)
+    # four sides and the tip face, less the clamped base nodes' share: 3 of the 8 nodes of
+    # each of the first layer's side faces (2 mm high)
+    h = L_MM / 10
+    assert area.sum() == pytest.approx(4 * A_MM * L_MM + A_MM**2 - 4 * A_MM * h * 3 / 8)
     assert not np.isin(model.mesh.base_nodes, nodes).any()
 
 
