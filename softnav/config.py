@@ -623,10 +623,20 @@ class RigDeviations(_Model):
 class TipLoad(_Model):
     """A force on the simulated robot's tip face (N, robot base frame), applied from
     ``start_s`` (s after the start of the run) on, through the tip compliance of its truth
-    sweep (softnav.plant.loads)."""
+    sweep (softnav.plant.loads), or in its own FEM model with ``plant.contact``.
+    ``mass_g``: a payload on the tip, its weight ``mass_g * g`` along the plant's gravity
+    (solver.gravity_direction), added to ``force_n``."""
 
-    force_n: Vec3
+    force_n: Vec3 = (0.0, 0.0, 0.0)
+    mass_g: NonNeg = 0.0
     start_s: NonNeg = 0.0
+
+    @model_serializer(mode="wrap")
+    def _dump(self, handler):
+        d = handler(self)
+        if self.mass_g == 0:  # unset, it stays out of dumps: existing hashes hold
+            d.pop("mass_g", None)
+        return d
 
 
 class Plant(_Model):
@@ -691,6 +701,11 @@ class Plant(_Model):
     rom_tolerance_kpa: NonNeg = 0.05
     # a force on the tip (None: none)
     tip_load: TipLoad | None = None
+    # the simulated robot in contact with the cavity wall: its own full FEM model (the plant
+    # config's robot, cavity.* as the wall, tip_load as a force on the tip face) solved at
+    # every new pressure state on the fake clock (softnav.plant.contact_plant); the track log
+    # gets its true tip and wall forces
+    contact: StrictBool = False
 
     @model_serializer(mode="wrap")
     def _dump(self, handler):
@@ -699,6 +714,8 @@ class Plant(_Model):
         for key in ("robot", "deviations", "common_levels", "sensor_tolerance_kpa", "tip_load"):
             if d.get(key) is None:
                 d.pop(key, None)
+        if not self.contact:
+            d.pop("contact", None)
         if self.model == "table":
             d.pop("model", None)
             d.pop("rom_tolerance_kpa", None)
@@ -711,6 +728,10 @@ class Plant(_Model):
         problems: list[str] = []
         if self.deviations is not None and self.robot is None:
             problems.append("deviations: the rig's deviations need the absolute simulated robot plant.robot")
+        if self.contact and self.model != "table":
+            problems.append(f"contact: true: the contact plant solves the full FEM (drop model = {self.model!r})")
+        if self.contact and self.deviations is not None:
+            problems.append("contact: true: the wall is placed in the robot's base frame; drop plant.deviations")
         if self.robot is not None and "shear_modulus_scale" in self.model_fields_set:
             problems.append(
                 f"shear_modulus_scale = {self.shear_modulus_scale}: a factor on the model's robot; "

@@ -274,6 +274,8 @@ class ClosedLoop:
         load = getattr(getattr(self.robot, "tracker", None), "load", None)
         if load is not None:
             row["true_tip_force_n"] = load.tip_force_n()
+            if hasattr(load, "contact_force_n"):  # plant.contact: the wall's force in the state read
+                row["true_contact_force_n"] = load.contact_force_n()
         if row:
             self.log.loads(**row)
         limit = self.cfg.controller.max_contact_force_n

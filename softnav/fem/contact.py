@@ -191,13 +191,16 @@ class Contact:
         self.lam = self._eval(model)[3]
 
 
-def solve_with_contact(newton, contact: Contact, p_kpa, with_sensitivity: bool = True, tol_mm=PENETRATION_TOL_MM):
+def solve_with_contact(
+    newton, contact: Contact, p_kpa, with_sensitivity: bool = True, tol_mm=PENETRATION_TOL_MM, increments=None
+):
     """Solve ``newton``'s model (``contact`` among its terms) at ``p_kpa`` from its current
-    state, then update the multipliers and re-solve at the full load until the deepest
-    penetration is below ``tol_mm``. Returns the SolveResult (not converged if the
-    penetration stays above ``tol_mm`` after MAX_AUGMENTATIONS updates)."""
+    state (in ``increments`` load steps, default the solver's), then update the multipliers
+    and re-solve at the full load until the deepest penetration is below ``tol_mm``. Returns
+    the SolveResult (not converged if the penetration stays above ``tol_mm`` after
+    MAX_AUGMENTATIONS updates)."""
     model = newton.model
-    res = newton.solve(p_kpa, with_sensitivity=False)
+    res = newton.solve(p_kpa, increments=increments, with_sensitivity=False)
     n_aug = 0
     while res.converged and -contact.state(model).min_gap_mm > tol_mm:
         if n_aug == MAX_AUGMENTATIONS:

@@ -13,7 +13,7 @@ from collections.abc import Callable
 import numpy as np
 from scipy.spatial import cKDTree
 
-__all__ = ["LoadedPlant", "loaded_plant"]
+__all__ = ["LoadedPlant", "loaded_plant", "tip_force_n"]
 
 #: samples blended by the compliance interpolation
 NEIGHBOURS = 4
@@ -65,10 +65,32 @@ class LoadedPlant:
         return x + C @ f, m / np.linalg.norm(m)
 
 
-def loaded_plant(cfg, body, clock: Callable[[], float]):
-    """``body`` under ``cfg.plant.tip_load`` (itself without one); its compliance from the
-    samples the body was built from (``body.samples``)."""
+def tip_force_n(cfg) -> np.ndarray:
+    """(3,) N: ``cfg.plant.tip_load``'s force plus its payload's weight (``mass_g`` g along the
+    plant config's gravity, :func:`softnav.plant.fem_plant.plant_config`); zero without a load."""
+    from .fem_plant import plant_config
+
     load = cfg.plant.tip_load
     if load is None:
+        return np.zeros(3)
+    f = np.asarray(load.force_n, float)
+    solver = plant_config(cfg).solver
+    if load.mass_g > 0 and solver.gravity_m_s2 > 0:
+        g = np.asarray(solver.gravity_direction, float)
+        f = f + load.mass_g * 1e-3 * solver.gravity_m_s2 * g / np.linalg.norm(g)
+    return f
+
+
+def loaded_plant(cfg, body, clock: Callable[[], float]):
+    """``body`` under ``cfg.plant.tip_load`` (itself without one); its compliance from the
+    samples the body was built from (``body.samples``). A body that solves its own loads
+    (``apply_tip_load``: the contact plant, :mod:`softnav.plant.contact_plant`) is handed
+    the load and returned."""
+    load = cfg.plant.tip_load
+    if hasattr(body, "apply_tip_load"):
+        if load is not None:
+            body.apply_tip_load(tip_force_n(cfg), load.start_s, clock)
         return body
-    return LoadedPlant(body, getattr(body, "samples", {}), load.force_n, load.start_s, clock)
+    if load is None:
+        return body
+    return LoadedPlant(body, getattr(body, "samples", {}), tip_force_n(cfg), load.start_s, clock)

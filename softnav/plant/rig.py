@@ -42,5 +42,6 @@ def make_devices(cfg: Config, plant: RobotPlant, clock: Clock = time.monotonic) 
         hysteresis=params.hysteresis(cfg),
         sensor_frame=None if dev is None else sensor_frame(dev),
     )
-    tracker.load = loaded if loaded is not body else None
+    # the plant whose true loads the log records (a LoadedPlant, or a contact plant)
+    tracker.load = loaded if hasattr(loaded, "tip_force_n") else None
     return pump, tracker

@@ -137,7 +137,9 @@ def truth_plant(
     :class:`softnav.plant.rom_plant.RomPlant` on the reduced model at ``rom_path`` (default:
     the ``truth_rom`` stage run through the same cache as ``cache_dir/truth_rom.h5``),
     solving inside ``tip_pose`` when ``blocking`` (a fake clock), else in its own solver
-    process (close it when done)."""
+    process (close it when done). With ``plant.contact`` it is a
+    :class:`softnav.plant.contact_plant.ContactPlant`: the plant config's full FEM model
+    against the cavity wall (``cavity``), the truth sweep's P-V curve, fake clock only."""
     from softnav.hashing import file_hash
     from softnav.plant.fem_plant import FemPlant
     from softnav.stages.cache import run_cached
@@ -155,7 +157,29 @@ def truth_plant(
         raise InputError(f"{truth_path}: {plant.n_chambers} chambers, config has {cfg.robot.geometry.n_chambers}")
     if cfg.plant.model == "rom":
         return rom_plant(cfg, plant, Path(truth_path), cache_dir, ctx, rom_path, blocking), file_hash(truth_path)
+    if cfg.plant.contact:
+        return contact_plant(cfg, plant, ctx, blocking), file_hash(truth_path)
     return plant, file_hash(truth_path)
+
+
+def contact_plant(cfg: Config, table, ctx: RunContext, blocking: bool):
+    """The ContactPlant of ``plant.contact``: the plant config's FEM model in contact with
+    the wall of ``cfg.cavity``, the P-V curve of the truth sweep's ``table`` plant. Its
+    solves block the device, so a real-time run is refused."""
+    from softnav.plant.contact_plant import ContactPlant
+    from softnav.plant.fem_plant import plant_config
+    from softnav.stages.solve import wall_from_config
+
+    if not blocking:
+        raise InputError(
+            "plant.contact: true: the contact plant solves its full FEM model at every new state, "
+            "on a fake clock only (set track.realtime: false)"
+        )
+    log.info("plant.contact: the simulated robot solves its full FEM model with the cavity wall at every new state")
+    try:
+        return ContactPlant.from_config(plant_config(cfg), wall_from_config(cfg, ctx.base_dir), table)
+    except ValueError as exc:
+        raise InputError(f"plant.contact: {exc}") from None
 
 
 def rom_plant(cfg: Config, table, truth_path: Path, cache_dir: Path, ctx: RunContext, rom_path, blocking: bool):
@@ -497,7 +521,8 @@ def run_statistics(parts: list, plant, robot):
     robot's tick statistics (``device_*``); None when there are none."""
     parts = list(parts)
     if plant is not None and hasattr(plant, "stats"):
-        parts.append(lambda: {f"plant_rom_{k}": v for k, v in plant.stats().items()})
+        prefix = getattr(plant, "stats_prefix", "plant_rom_")
+        parts.append(lambda: {f"{prefix}{k}": v for k, v in plant.stats().items()})
     server = getattr(robot, "server", None)
     if server is not None and hasattr(server, "tick_s"):  # the real-time simulated robot
         parts.append(
