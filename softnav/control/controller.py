@@ -28,7 +28,13 @@ from softnav.config import JacobianMode
 from softnav.control.camera import project_points
 from softnav.control.fov import select_neighbours
 from softnav.control.ik import IKParams, OsqpWorkspace, solve_ik
-from softnav.control.jacobian import analytic_jacobian, fit_jacobian, interpolate_sensitivities
+from softnav.control.jacobian import (
+    analytic_jacobian,
+    fit_jacobian,
+    interpolate_compliance,
+    interpolate_sensitivities,
+)
+from softnav.control.load_estimate import wall_force_row
 from softnav.control.operator import feedforward_command, joystick_command
 from softnav.geometry.cavity import Cavity
 from softnav.geometry.frames import tip_frames
@@ -247,6 +253,7 @@ class Controller:
         tip_axis: np.ndarray,
         target_next: np.ndarray,
         target_now: np.ndarray | None = None,
+        wall=None,
     ) -> StepResult:
         """One control iteration.
 
@@ -265,6 +272,10 @@ class Controller:
             ``params.feedforward`` the operator commands the reference's own motion plus
             the feedback term (``dy = dy_ref + gain * e``); without it the paper's
             ``dy = gain * y(target_next)``.
+        wall : softnav.control.load_estimate.WallLimit, optional
+            A detected contact: the QP keeps the wall's predicted push below its limit
+            (:func:`softnav.control.load_estimate.wall_force_row`, with the tip
+            sensitivities and compliance at ``u_current``).
 
         Returns
         -------
@@ -294,7 +305,7 @@ class Controller:
         lin = self._linearise(u, p, rot, pointing, hits.normal[0])
         if lin.reason:
             return self._hold(u, "fov_failed", lin.reason, pointing, dy, lin)
-        ik = solve_ik(lin.jacobian, u, dy, self._ik, self._workspace)
+        ik = solve_ik(lin.jacobian, u, dy, self._ik, self._workspace, self._wall_row(u, wall))
         status = {"optimal": "ok", "fallback_ls": "fallback_ls"}.get(ik.status, "ik_failed")
         return StepResult(
             u_command=ik.u_next,
@@ -313,6 +324,15 @@ class Controller:
             pointing=pointing,
             dy_desired=dy,
         )
+
+    def _wall_row(self, u, wall):
+        """The QP row of a detected contact's force limit (None without one)."""
+        if wall is None:
+            return None
+        live = self.sensitivities(u) if self.sensitivities is not None else None
+        dpos = live[0] if live is not None else interpolate_sensitivities(self.table, u, self.params.sensitivity_k)[0]
+        compliance = interpolate_compliance(self.table, u, self.params.sensitivity_k)[0]
+        return wall_force_row(dpos, compliance, wall)
 
     def _linearise(self, u, p, rot, pointing, normal) -> _Linearisation:
         if self.params.jacobian in ("analytic", "fem_async", "online"):

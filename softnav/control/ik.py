@@ -17,6 +17,11 @@ step plus a pull of ``w / lambda`` kPa per step towards lower pressure along
 the null space of J.  Defaults: ``lambda = 1 kPa^-2``, ``w = 0.1 kPa^-1``
 (image units are the normalised image plane).
 
+An optional linear inequality ``a^T du <= b`` joins the bounds of (1) and (2) (the
+wall-force limit, :func:`softnav.control.load_estimate.wall_force_row`): a bound on a
+combination of the chambers. Its ``b`` is raised to the smallest ``a^T du`` the box allows
+when it lies below it (the step then moves as far along ``-a`` as the box lets it).
+
 If (1) is infeasible (dy out of reach within the bounds, or a rank-deficient
 J), detected by the equality residual ``|J du - dy| > eq_tol`` (whatever the
 solver status), the least-squares step
@@ -148,13 +153,17 @@ def least_squares_qp(jac: np.ndarray, dy: np.ndarray, params: IKParams) -> tuple
     return 2.0 * (jac.T @ jac + params.mu * np.eye(jac.shape[1])), -2.0 * (jac.T @ dy)
 
 
-def _qpsolvers_solve(P, q, A, l, u, settings) -> tuple[np.ndarray | None, str]:
-    """Solve ``min 1/2 x'Px + q'x, l <= A x <= u`` (rows with l == u are equalities) via qpsolvers."""
+def _qpsolvers_solve(P, q, A, l, u, settings, n_ineq: int = 0) -> tuple[np.ndarray | None, str]:
+    """Solve ``min 1/2 x'Px + q'x, l <= A x <= u`` via qpsolvers: A's rows are the
+    equalities (l == u), the box (the identity) and ``n_ineq`` rows ``A x <= u`` last."""
     import qpsolvers
 
-    n_eq = A.shape[0] - q.size
+    n = q.size
+    n_eq = A.shape[0] - n - n_ineq
     eq = (sp.csc_matrix(A[:n_eq]), l[:n_eq]) if n_eq else (None, None)
-    problem = qpsolvers.Problem(sp.csc_matrix(P), q, None, None, eq[0], eq[1], l[n_eq:], u[n_eq:])
+    box = slice(n_eq, n_eq + n)
+    ineq = (sp.csc_matrix(A[n_eq + n :]), u[n_eq + n :]) if n_ineq else (None, None)
+    problem = qpsolvers.Problem(sp.csc_matrix(P), q, ineq[0], ineq[1], eq[0], eq[1], l[box], u[box])
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         sol = qpsolvers.solve_problem(problem, solver="osqp", **settings)
@@ -209,13 +218,26 @@ class OsqpWorkspace:
         return problem.solve(P, q, A, l, u)
 
 
-def _solve_form(form, P, q, eq_rows, eq_rhs, lo, hi, params, workspace) -> tuple[np.ndarray | None, str]:
+def _solve_form(form, P, q, eq_rows, eq_rhs, lo, hi, params, workspace, ineq=None) -> tuple[np.ndarray | None, str]:
     n = q.size
     A = np.vstack([eq_rows, np.eye(n)])
     l, u = np.concatenate([eq_rhs, lo]), np.concatenate([eq_rhs, hi])
+    if ineq is not None:
+        A = np.vstack([A, ineq[0][None]])
+        l, u = np.append(l, -np.inf), np.append(u, ineq[1])
     if workspace is None:
-        return _qpsolvers_solve(P, q, A, l, u, params.osqp_settings)
-    return workspace.solve((form, n, eq_rows.shape[0]), P, q, A, l, u, params.osqp_settings)
+        return _qpsolvers_solve(P, q, A, l, u, params.osqp_settings, int(ineq is not None))
+    return workspace.solve((form, n, eq_rows.shape[0], ineq is not None), P, q, A, l, u, params.osqp_settings)
+
+
+def _check_inequality(ineq, n: int, lo: np.ndarray, hi: np.ndarray):
+    """``(a (n,), b)`` finite, b raised to the box's smallest a^T du; None passes through."""
+    if ineq is None:
+        return None
+    a, b = np.asarray(ineq[0], float), float(ineq[1])
+    if a.shape != (n,) or not (np.all(np.isfinite(a)) and np.isfinite(b)):
+        raise ValueError(f"inequality: expected a finite (a ({n},), b), got {ineq!r}")
+    return a, max(b, float(np.sum(np.where(a > 0, a * lo, a * hi))))
 
 
 def _usable(x: np.ndarray | None, lo: np.ndarray, hi: np.ndarray) -> np.ndarray | None:
@@ -242,6 +264,7 @@ def solve_ik(
     dy_desired: np.ndarray,
     params: IKParams,
     workspace: OsqpWorkspace | None = None,
+    inequality: tuple[np.ndarray, float] | None = None,
 ) -> IKResult:
     """Pressure step realising an image displacement (problem (1), fallback (2)).
 
@@ -256,6 +279,8 @@ def solve_ik(
     params : IKParams
     workspace : OsqpWorkspace, optional
         Reuse OSQP problems across calls (same results, less set-up time).
+    inequality : (a (N,) float, b float), optional
+        A further constraint ``a^T du <= b`` of both problems (module docstring).
 
     Returns
     -------
@@ -268,16 +293,18 @@ def solve_ik(
     """
     jac, u, dy = _check_inputs(jacobian, u_current, dy_desired, params)
     lo, hi = step_bounds(u, params.u_max_kpa, params.du_max_kpa)
+    ineq = _check_inequality(inequality, u.size, lo, hi)
     x = _closed_form(jac, dy, lo, hi, params)
-    if x is not None:
+    if x is not None and (ineq is None or ineq[0] @ x < ineq[1]):
         return _finish(jac, u, dy, x, params, "optimal", "closed_form")
     P, q = equality_qp(jac, params)
-    x, solver_status = _solve_form("eq", P, q, jac, dy, lo, hi, params, workspace)
+    x, solver_status = _solve_form("eq", P, q, jac, dy, lo, hi, params, workspace, ineq)
     du = _usable(x, lo, hi)
     status = "optimal"
     if du is None or np.linalg.norm(jac @ du - dy) > params.eq_tol:
         P, q = least_squares_qp(jac, dy, params)
-        x, solver_status = _solve_form("ls", P, q, np.empty((0, u.size)), np.empty(0), lo, hi, params, workspace)
+        no_eq = (np.empty((0, u.size)), np.empty(0))
+        x, solver_status = _solve_form("ls", P, q, *no_eq, lo, hi, params, workspace, ineq)
         du = _usable(x, lo, hi)
         status = "fallback_ls" if du is not None else "failed"
         logger.debug("IK equality infeasible; %s (solver: %s)", status, solver_status)

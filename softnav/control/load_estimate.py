@@ -23,6 +23,15 @@ the estimate with its covariance. Contact: a wall pushes the tip along its inwar
 normal, so an estimate whose direction lies within ``CONTACT_ANGLE_DEG`` of the wall's
 normal at the tip and whose size exceeds ``CONTACT_SIGMAS`` of its standard deviation
 along that normal is reported as contact (:func:`contact_detected`).
+
+The force limit. In contact the wall holds the tip: a pressure step du that would move the
+free tip by dx = dpos_du du into the wall (along -nu, nu the wall's inward normal) instead
+raises the wall's push f_n nu until the tip stays, nu . (dx + C nu df_n) = 0, so
+df_n = a^T du with a = -dpos_du^T nu / (nu^T C nu), C = dpos_df the tip compliance
+(:func:`wall_force_row`). The QP (:func:`softnav.control.ik.solve_ik`) keeps the predicted
+push below ``controller.max_contact_force_n``: a^T du <= F_max - f_n, f_n the estimate's
+component along nu. The wall is taken as a push at the tip (the estimator's model of it);
+the body touches near the tip, where a push moves the tip almost as much.
 """
 
 from __future__ import annotations
@@ -41,7 +50,9 @@ __all__ = [
     "ForceEstimate",
     "LoadEstimator",
     "LoadedModelPose",
+    "WallLimit",
     "contact_detected",
+    "wall_force_row",
 ]
 
 #: the random walk's rate (N / sqrt(s)): a 20 mN change is ~1 sigma of the walk over 1 s
@@ -138,3 +149,30 @@ def contact_detected(est: ForceEstimate, wall_normal: np.ndarray) -> bool:
     along = float(f @ nrm)
     sigma = float(np.sqrt(max(nrm @ est.covariance_n2 @ nrm, 0.0)))
     return size > 0 and along >= size * np.cos(np.radians(CONTACT_ANGLE_DEG)) and along > CONTACT_SIGMAS * sigma
+
+
+@dataclass(frozen=True)
+class WallLimit:
+    """A detected contact for the QP: ``normal`` (3,) the wall's inward unit normal at the
+    tip, ``force_n`` the estimated push along it (N), ``limit_n`` the most it may reach."""
+
+    normal: np.ndarray
+    force_n: float
+    limit_n: float
+
+
+def wall_force_row(dpos_du: np.ndarray, compliance: np.ndarray, wall: WallLimit) -> tuple[np.ndarray, float]:
+    """The force limit as a row of the QP, ``a^T du <= b`` (module docstring).
+
+    dpos_du : (3, N) mm/kPa, the tip's pressure sensitivities; compliance : (3, 3) mm/N,
+    the tip compliance dpos_df. Returns a (N,) N/kPa (the push's growth per pressure step)
+    and b = limit_n - force_n (N)."""
+    dpos_du, compliance = np.asarray(dpos_du, float), np.asarray(compliance, float)
+    if dpos_du.ndim != 2 or dpos_du.shape[0] != 3 or compliance.shape != (3, 3):
+        raise ValueError(f"expected dpos_du (3, N), compliance (3, 3); got {dpos_du.shape}, {compliance.shape}")
+    nu = np.asarray(wall.normal, float)
+    nu = nu / np.linalg.norm(nu)
+    c = float(nu @ compliance @ nu)
+    if not c > 0:
+        raise ValueError(f"the tip compliance along the wall's normal must be > 0 mm/N, got {c}")
+    return -(dpos_du.T @ nu) / c, float(wall.limit_n - wall.force_n)

@@ -232,6 +232,7 @@ class ClosedLoop:
         self.estimator = self._load_estimator(cfg, controller)
         self._t_estimate: float | None = None
         self._estimate: Any = None  # the estimator's last ForceEstimate (softnav.control.load_estimate)
+        self._load_row: dict = {}  # the step's estimate columns (TRACK_LOAD_FIELDS), logged after the step
 
     def _load_estimator(self, cfg: Config, controller: Controller):
         """controller.load_estimation: the tip force's Kalman filter on the table's model, its
@@ -251,26 +252,35 @@ class ClosedLoop:
             self.feedback = LoadedModelPose(self.feedback, est)
         return est
 
-    def _log_loads(self, t: float, pose, state, fresh: bool) -> None:
-        """Log the step's force estimate (a fresh reading updates it), the contact it shows
-        against the wall's normal at the tip, and the simulated robot's true tip force; stop
-        safe (``contact_force``) on a contact above ``controller.max_contact_force_n``."""
-        row: dict = {}
-        est: Any = None
-        if self.estimator is not None:
-            from softnav.control.load_estimate import contact_detected
+    def _estimate_loads(self, t: float, pose, state, fresh: bool):
+        """Update the force estimate with the step's reading (when fresh) and test it for a
+        contact against the wall's inward normal at the nearest wall point; returns the
+        contact for the QP's force limit (a :class:`softnav.control.load_estimate.WallLimit`),
+        None without one."""
+        self._load_row = {}
+        if self.estimator is None:
+            return None
+        from softnav.control.load_estimate import WallLimit, contact_detected
 
-            if fresh:
-                dt = 0.0 if self._t_estimate is None else t - self._t_estimate
-                self._t_estimate = t
-                self._estimate = self.estimator.step(state.measured_kpa, pose.position_mm, pose.axis, dt)
-            est = self._estimate
-            inward = -np.asarray(self.cavity.normal_at(np.asarray(pose.position_mm, float)[None])[0], float)
-            row.update(
-                force_estimate_n=est.force_n,
-                force_covariance_n2=est.covariance_n2,
-                contact_detected=contact_detected(est, inward),
-            )
+        if fresh:
+            dt = 0.0 if self._t_estimate is None else t - self._t_estimate
+            self._t_estimate = t
+            self._estimate = self.estimator.step(state.measured_kpa, pose.position_mm, pose.axis, dt)
+        est = self._estimate
+        inward = -np.asarray(self.cavity.normal_at(np.asarray(pose.position_mm, float)[None])[0], float)
+        touching = contact_detected(est, inward)
+        self._load_row = dict(
+            force_estimate_n=est.force_n, force_covariance_n2=est.covariance_n2, contact_detected=touching
+        )
+        if not touching:
+            return None
+        return WallLimit(inward, float(est.force_n @ inward), self.cfg.controller.max_contact_force_n)
+
+    def _log_loads(self) -> None:
+        """Log the step's force estimate and the contact it showed (:meth:`_estimate_loads`),
+        and the simulated robot's true tip and wall forces; stop safe (``contact_force``) on
+        a contact above ``controller.max_contact_force_n``."""
+        row: dict = dict(self._load_row)
         load = getattr(getattr(self.robot, "tracker", None), "load", None)
         if load is not None:
             row["true_tip_force_n"] = load.tip_force_n()
@@ -279,6 +289,7 @@ class ClosedLoop:
         if row:
             self.log.loads(**row)
         limit = self.cfg.controller.max_contact_force_n
+        est = self._estimate if self._load_row else None
         if est is not None and row["contact_detected"] and float(np.linalg.norm(est.force_n)) > limit:
             raise PoseFault(
                 "contact_force",
@@ -424,15 +435,16 @@ class ClosedLoop:
         true_pointing = self._true_pointing()
         pointing = self._pointing(pose.position_mm, pose.axis)
         target, target_next = self.targets[k], self.targets[k + 1]
+        wall = self._estimate_loads(t, pose, state, self._fresh or k == 0)
         t_c = time.perf_counter()
         if self.feedback is not None:  # open loop: the model's pose at the command
-            res = self.controller.step(self.u, *self.feedback(self.u), target_next, target)
+            res = self.controller.step(self.u, *self.feedback(self.u), target_next, target, wall=wall)
             status = res.status
         elif self._fresh:
             position, axis = pose.position_mm, pose.axis
             if self.filter is not None:
                 position, axis = self._filtered(state, position, axis)
-            res = self.controller.step(self.u, position, axis, target_next, target)
+            res = self.controller.step(self.u, position, axis, target_next, target, wall=wall)
             status = res.status
         else:  # a repeated reading: acting on it again would double the last step
             res = self.controller.hold(self.u, POSE_REPEATED, "tracker reading not new")
@@ -454,7 +466,7 @@ class ClosedLoop:
             jacobian_cond=res.cond,
             step_seconds=step_s,
         )
-        self._log_loads(t, pose, state, self._fresh or k == 0)
+        self._log_loads()
         self.publish(t, pose, target, pointing, state.measured_kpa)
         if k >= self.n_approach:
             self.monitor.error(t, float(np.linalg.norm(pointing - target)))

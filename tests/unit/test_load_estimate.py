@@ -120,3 +120,57 @@ def test_a_table_without_compliance_is_refused():
     bare = SampleTable(t.pressure_kpa, t.tip_position_mm, t.tip_axis, t.target_point_mm, t.hit)
     with pytest.raises(ValueError, match="dpos_df"):
         LoadEstimator(free_model, bare, SIG_X, SIG_N)
+
+
+# ---- the force limit in the QP
+
+
+def _kkt_with_active_row(J, a, b, dy, lam, w):
+    """The optimum of min 1/2 lam |du|^2 + w 1.du, J du = dy, a.du = b (the row active,
+    no box): one linear KKT system, solved apart from the IK's code."""
+    m, n = J.shape
+    G = np.vstack([J, a[None]])
+    K = np.block([[lam * np.eye(n), G.T], [G, np.zeros((m + 1, m + 1))]])
+    sol = np.linalg.solve(K, np.concatenate([np.full(n, -w), dy, [b]]))
+    return sol[:n], sol[-1]  # du, the row's multiplier
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_an_active_force_limit_holds_the_predicted_push_at_its_bound(seed):
+    from softnav.control.ik import IKParams, solve_ik
+    from softnav.control.load_estimate import WallLimit, wall_force_row
+
+    rng = np.random.default_rng(seed)
+    J, dy = rng.standard_normal((2, 3)), 0.3 * rng.standard_normal(2)
+    dpos, C = rng.standard_normal((3, 3)), np.diag([50.0, 50.0, 1.0])  # mm/kPa, mm/N
+    u, params = np.full(3, 25.0), IKParams(u_max_kpa=55.0, lam=1.0, w=0.1)
+    free = solve_ik(J, u, dy, params)
+    nu = rng.standard_normal(3)
+    nu /= np.linalg.norm(nu)
+    a, _ = wall_force_row(dpos, C, WallLimit(nu, 0.0, 1.0))
+    if a @ free.du < 0:  # a step that pushes the wall
+        nu = -nu
+        a = -a
+    push = float(a @ free.du)
+    wall = WallLimit(nu, force_n=0.3, limit_n=0.3 + 0.5 * push)  # half the free step's push allowed
+    row = wall_force_row(dpos, C, wall)
+    assert np.allclose(row[0], -(dpos.T @ nu) / (nu @ C @ nu)) and row[1] == pytest.approx(0.5 * push)
+    held = solve_ik(J, u, dy, params, inequality=row)
+    ref, mult = _kkt_with_active_row(J, row[0], row[1], dy, params.lam, params.w)
+    assert mult > 0  # the row binds
+    assert np.allclose(held.du, ref, atol=1e-6)
+    assert wall.force_n + row[0] @ held.du == pytest.approx(wall.limit_n, abs=1e-6)  # the push at the limit
+    assert held.status == "optimal" and np.linalg.norm(J @ held.du - dy) < 1e-6
+    # a limit the free step keeps: the same step as without it
+    loose = solve_ik(J, u, dy, params, inequality=(row[0], 2.0 * push))
+    assert np.allclose(loose.du, free.du, atol=1e-9)
+
+
+def test_a_push_already_above_the_limit_backs_off_as_far_as_the_box_allows():
+    from softnav.control.ik import IKParams, solve_ik
+
+    J, dy = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]), np.array([0.0, 0.0])
+    params = IKParams(u_max_kpa=55.0, du_max_kpa=2.0)
+    a = np.array([0.0, 0.0, 0.01])  # N/kPa: chamber 3 alone pushes the wall
+    res = solve_ik(J, np.full(3, 10.0), dy, params, inequality=(a, -1.0))  # 1 N over: out of reach
+    assert res.du[2] == pytest.approx(-2.0, abs=1e-6)  # the whole trust region away from the wall
