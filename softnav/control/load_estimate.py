@@ -29,9 +29,11 @@ free tip by dx = dpos_du du into the wall (along -nu, nu the wall's inward norma
 raises the wall's push f_n nu until the tip stays, nu . (dx + C nu df_n) = 0, so
 df_n = a^T du with a = -dpos_du^T nu / (nu^T C nu), C = dpos_df the tip compliance
 (:func:`wall_force_row`). The QP (:func:`softnav.control.ik.solve_ik`) keeps the predicted
-push below ``controller.max_contact_force_n``: a^T du <= F_max - f_n, f_n the estimate's
-component along nu. The wall is taken as a push at the tip (the estimator's model of it);
-the body touches near the tip, where a push moves the tip almost as much.
+push below ``controller.max_contact_force_n`` by CONTACT_SIGMAS of the estimate's standard
+deviation along nu: a^T du <= F_max - f_n - 3 sigma_n, f_n the estimate's component along
+nu. The wall is taken as a push at the tip (the estimator's model of it); the body touches
+near the tip, where a push moves the tip almost as much (measured on the ci plant: the row
+predicts 6.0 mN/kPa where the FEM with the wall gives 5.0, tests/verification/test_contact_plant.py).
 """
 
 from __future__ import annotations
@@ -154,11 +156,21 @@ def contact_detected(est: ForceEstimate, wall_normal: np.ndarray) -> bool:
 @dataclass(frozen=True)
 class WallLimit:
     """A detected contact for the QP: ``normal`` (3,) the wall's inward unit normal at the
-    tip, ``force_n`` the estimated push along it (N), ``limit_n`` the most it may reach."""
+    tip, ``force_n`` the estimated push along it (N) and ``sigma_n`` its standard deviation
+    (N), ``limit_n`` the most it may reach."""
 
     normal: np.ndarray
     force_n: float
     limit_n: float
+    sigma_n: float = 0.0
+
+    @classmethod
+    def of(cls, est: ForceEstimate, wall_normal: np.ndarray, limit_n: float) -> "WallLimit":
+        """The contact of estimate ``est`` against the wall's inward normal (3,)."""
+        nu = np.asarray(wall_normal, float)
+        nu = nu / np.linalg.norm(nu)
+        sigma = float(np.sqrt(max(nu @ est.covariance_n2 @ nu, 0.0)))
+        return cls(nu, float(est.force_n @ nu), float(limit_n), sigma)
 
 
 def wall_force_row(dpos_du: np.ndarray, compliance: np.ndarray, wall: WallLimit) -> tuple[np.ndarray, float]:
@@ -166,7 +178,7 @@ def wall_force_row(dpos_du: np.ndarray, compliance: np.ndarray, wall: WallLimit)
 
     dpos_du : (3, N) mm/kPa, the tip's pressure sensitivities; compliance : (3, 3) mm/N,
     the tip compliance dpos_df. Returns a (N,) N/kPa (the push's growth per pressure step)
-    and b = limit_n - force_n (N)."""
+    and b = limit_n - force_n - CONTACT_SIGMAS sigma_n (N)."""
     dpos_du, compliance = np.asarray(dpos_du, float), np.asarray(compliance, float)
     if dpos_du.ndim != 2 or dpos_du.shape[0] != 3 or compliance.shape != (3, 3):
         raise ValueError(f"expected dpos_du (3, N), compliance (3, 3); got {dpos_du.shape}, {compliance.shape}")
@@ -175,4 +187,4 @@ def wall_force_row(dpos_du: np.ndarray, compliance: np.ndarray, wall: WallLimit)
     c = float(nu @ compliance @ nu)
     if not c > 0:
         raise ValueError(f"the tip compliance along the wall's normal must be > 0 mm/N, got {c}")
-    return -(dpos_du.T @ nu) / c, float(wall.limit_n - wall.force_n)
+    return -(dpos_du.T @ nu) / c, float(wall.limit_n - wall.force_n - CONTACT_SIGMAS * wall.sigma_n)

@@ -233,6 +233,7 @@ class ClosedLoop:
         self._t_estimate: float | None = None
         self._estimate: Any = None  # the estimator's last ForceEstimate (softnav.control.load_estimate)
         self._load_row: dict = {}  # the step's estimate columns (TRACK_LOAD_FIELDS), logged after the step
+        self._wall: Any = None  # the step's detected contact (a load_estimate.WallLimit) or None
 
     def _load_estimator(self, cfg: Config, controller: Controller):
         """controller.load_estimation: the tip force's Kalman filter on the table's model, its
@@ -257,7 +258,7 @@ class ClosedLoop:
         contact against the wall's inward normal at the nearest wall point; returns the
         contact for the QP's force limit (a :class:`softnav.control.load_estimate.WallLimit`),
         None without one."""
-        self._load_row = {}
+        self._load_row, self._wall = {}, None
         if self.estimator is None:
             return None
         from softnav.control.load_estimate import WallLimit, contact_detected
@@ -274,12 +275,14 @@ class ClosedLoop:
         )
         if not touching:
             return None
-        return WallLimit(inward, float(est.force_n @ inward), self.cfg.controller.max_contact_force_n)
+        self._wall = WallLimit.of(est, inward, self.cfg.controller.max_contact_force_n)
+        return self._wall
 
     def _log_loads(self) -> None:
         """Log the step's force estimate and the contact it showed (:meth:`_estimate_loads`),
         and the simulated robot's true tip and wall forces; stop safe (``contact_force``) on
-        a contact above ``controller.max_contact_force_n``."""
+        a contact whose estimated push (along the wall's normal) is above
+        ``controller.max_contact_force_n``."""
         row: dict = dict(self._load_row)
         load = getattr(getattr(self.robot, "tracker", None), "load", None)
         if load is not None:
@@ -288,13 +291,11 @@ class ClosedLoop:
                 row["true_contact_force_n"] = load.contact_force_n()
         if row:
             self.log.loads(**row)
-        limit = self.cfg.controller.max_contact_force_n
-        est = self._estimate if self._load_row else None
-        if est is not None and row["contact_detected"] and float(np.linalg.norm(est.force_n)) > limit:
+        wall = self._wall
+        if wall is not None and wall.force_n > wall.limit_n:
             raise PoseFault(
                 "contact_force",
-                f"estimated wall force {np.linalg.norm(est.force_n):.3f} N above "
-                f"controller.max_contact_force_n = {limit} N",
+                f"estimated wall force {wall.force_n:.3f} N above controller.max_contact_force_n = {wall.limit_n} N",
             )
 
     def start(self) -> None:

@@ -76,12 +76,16 @@ def run_variant(
         )
     except SoftnavError as exc:
         emit(f"failed: {exc}")
+        summary = getattr(exc, "summary", None)  # a track that stopped safe: its log up to the stop
+        if summary is not None and getattr(summary, "output", None) is not None:
+            out.update(_track_stats(Path(summary.output)))
+            return dict(out, status=f"stopped: {summary.status} at step {summary.steps}")
         return dict(out, status=f"failed: {exc}")
     out["stages"] = {k: v.status for k, v in done.items()}
     if "track" in done:
         out.update(_track_stats(done["track"].output))
     if "report" in done:
-        out["columns"] = report_columns(Path(done["report"].output) / "stats.json")
+        out["columns"] = out.get("columns", {}) | report_columns(Path(done["report"].output) / "stats.json")
     return out
 
 
@@ -114,11 +118,14 @@ def report_columns(stats_path: Path) -> dict:
 
 def _track_stats(path: Path) -> dict:
     from softnav.io import schema
-    from softnav.report.stats import error_stats
+    from softnav.report.stats import error_stats, load_stats
 
     tr = schema.read_track(path).steps
     true = error_stats(tr["true_error_mm"], tr["time_s"])
-    return error_stats(tr["error_mm"], tr["time_s"]) | {k: true[k.removeprefix("true_")] for k in TRUE_STATS}
+    out = error_stats(tr["error_mm"], tr["time_s"]) | {k: true[k.removeprefix("true_")] for k in TRUE_STATS}
+    if any(k in tr for k in schema.TRACK_LOAD_FIELDS):  # a run with loads: their columns too
+        out["columns"] = load_stats(tr)
+    return out
 
 
 def _payloads(study_path: Path, force: bool) -> tuple[list[dict], StudyFile, Path]:

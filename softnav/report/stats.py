@@ -254,3 +254,46 @@ def table_error_markdown(t: dict) -> str:
         f"| tip axis (deg) | {t['holdout_axis_max_deg']:.4f} | {t['holdout_axis_rms_deg']:.4f} |",
     ]
     return "\n".join(lines) + "\n"
+
+
+#: the columns of :func:`load_stats`
+LOAD_STATS = (
+    "force_error_rms_n",
+    "true_tip_force_max_n",
+    "contact_force_max_n",
+    "contact_fraction",
+    "contact_detected_fraction",
+)
+
+
+def load_stats(steps: dict) -> dict:
+    """Statistics of a run with loads from its track.h5 rows (``steps``: TRACK_FIELDS and
+    the TRACK_LOAD_FIELDS it logged); NaN for what the run did not log.
+
+    ``force_error_rms_n``: RMS of |estimate - true|, the true force being the tip load plus
+    the wall's resultant, across the measured tip axis (the estimator's component, see
+    :mod:`softnav.control.load_estimate`); ``true_tip_force_max_n`` and
+    ``contact_force_max_n``: the largest true tip load and wall force (N);
+    ``contact_fraction``: the steps with a wall force; ``contact_detected_fraction``: the
+    steps the estimate reported a contact."""
+    nan = float("nan")
+    out = dict.fromkeys(LOAD_STATS, nan)
+    tip, wall = steps.get("true_tip_force_n"), steps.get("true_contact_force_n")
+    true = None
+    if tip is not None:
+        true = np.asarray(tip, float)
+        out["true_tip_force_max_n"] = float(np.linalg.norm(true, axis=1).max())
+    if wall is not None:
+        w = np.linalg.norm(np.asarray(wall, float), axis=1)
+        out["contact_force_max_n"] = float(w.max())
+        out["contact_fraction"] = float(np.mean(w > 0))
+        true = np.asarray(wall, float) if true is None else true + np.asarray(wall, float)
+    est = steps.get("force_estimate_n")
+    if est is not None:
+        out["contact_detected_fraction"] = float(np.mean(np.asarray(steps["contact_detected"], bool)))
+        if true is not None:
+            a = np.asarray(steps["tip_axis"], float)
+            a = a / np.linalg.norm(a, axis=1, keepdims=True)
+            lateral = true - np.sum(true * a, axis=1, keepdims=True) * a
+            out["force_error_rms_n"] = float(np.sqrt(np.mean(np.sum((np.asarray(est) - lateral) ** 2, axis=1))))
+    return out

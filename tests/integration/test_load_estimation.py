@@ -118,3 +118,42 @@ def test_in_open_loop_the_estimate_keeps_a_load_from_bending_the_path(tmp_path, 
         after = (s["time_s"] > 4.0) & np.array([st != "approach" for st in s["status"]])
         rms[estimate] = float(np.sqrt(np.mean(s["true_error_mm"][after] ** 2)))
     assert rms[True] < 1.5 and rms[True] < 0.3 * rms[False], rms
+
+
+@pytest.mark.slow  # shares the ci sweep; two 200-step tracks against the plant's FEM with the wall (~90 s)
+def test_against_the_wall_the_qp_holds_the_push_at_the_limit(tmp_path, ci_sweep):
+    """plant.contact: the ci plant (the model's own material) solves its FEM with a wall
+    1.5-3 mm from its side at rest (configs/studies/interaction.yaml's "lumen"); the
+    figure-eight's -x half presses the body on it. With the default 0.4 N limit the path's
+    push stays far below it; with a 0.05 N limit below that push, the QP's force row holds
+    the estimated push under the limit (the run completes, no safe stop), and the true wall
+    force ends near the limit (the estimate lags it by a few mN)."""
+    cfg = load_config(ROOT / "configs" / "ci.yaml")
+    peak = {}
+    for limit in (0.4, 0.05):
+        d = cfg.model_dump()
+        d["cavity"] = {"shape": "sphere", "diameter_mm": 600.0, "center_mm": [286.0, 0.0, 30.0]}
+        d["controller"].update(load_estimation=True, max_contact_force_n=limit)
+        d["plant"].update(contact=True, shear_modulus_scale=1.0)
+        d["track"]["realtime"] = False
+        run = Config.model_validate(d)
+        LOOKUP.run(run, {"sweep": ci_sweep}, tmp_path / "lookup.h5", RunContext())  # targets on the lumen
+        out = tmp_path / f"track-{limit}.h5"
+        inputs = {"lookup": tmp_path / "lookup.h5", "truth": ci_sweep}
+        info = TRACK.run(run, inputs, out, RunContext())
+        assert info.status == "completed"
+        data = schema.read_track(out)
+        s = data.steps
+        wall = np.linalg.norm(s["true_contact_force_n"], axis=1)
+        assert s["true_contact_force_n"].shape == (len(s["time_s"]), 3)
+        assert np.all(np.linalg.norm(s["true_tip_force_n"], axis=1) == 0.0)  # no tip load here
+        assert (wall > 0).any() and s["contact_detected"].any()
+        # detection (3 sigma along the normal, sigma ~2.5 mN): every push above 4 sigma is
+        # reported, and a free body at most on the step after it leaves the wall (the lag)
+        det = s["contact_detected"]
+        assert det[wall > 0.01].all()
+        assert np.count_nonzero(det & (wall == 0)) <= 2
+        assert data.attrs["plant_contact_failures"] == 0
+        peak[limit] = float(wall.max())
+    assert peak[0.4] < 0.4 and peak[0.4] > 1.5 * 0.05  # the path's own push: far below 0.4, above 0.05
+    assert 0.8 * 0.05 <= peak[0.05] <= 1.1 * 0.05

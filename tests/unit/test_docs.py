@@ -13,6 +13,7 @@ from __future__ import annotations
 import csv
 import importlib
 import json
+import math
 import re
 from pathlib import Path
 
@@ -291,3 +292,33 @@ def test_readme_tick_table_is_the_committed_benchmark():
             cells = _row(rows, f"{label}: {what}")[1:]
             variants = ("own_process", "own_thread", "inline")
             assert cells == [f"{bench[key][f'{stat}_{v}_ms']:.1f} ms" for v in variants], (label, what)
+
+
+def _interaction_cells(r: dict) -> list[str]:
+    """A row of the interaction tables from its study.csv row."""
+
+    def force(v: str) -> str:
+        return "-" if v in ("", "nan") or math.isnan(float(v)) else f"{1000 * float(v):.1f} mN"
+
+    status = r["status"]
+    return [
+        f"{float(r['plant.tip_load.mass_g']):g} g",
+        "on" if r["controller.load_estimation"] == "True" else "off",
+        f"{1000 * float(r['controller.max_contact_force_n']):g} mN",
+        "completed" if status == "ok" else status.removeprefix("stopped: "),
+        f"{float(r['true_error_rms_mm']):.2f} mm",
+        force(r["force_error_rms_n"]),
+        force(r["contact_force_max_n"]),
+        f"{100 * float(r['contact_fraction']):.0f} %",
+    ]
+
+
+@pytest.mark.parametrize("page", ["README.md", "docs/track.md"])
+def test_interaction_tables_are_the_committed_study(page):
+    source = "results/reference/studies/interaction/study.csv"
+    rows = _table_after(_text(ROOT / page), f"study: {source}")
+    study = {r["variant"].split("_", 1)[1]: r for r in _study(source)}
+    for row in rows:
+        label = row[0].strip("`")
+        assert label in study, f"{page}: no variant {label!r} in {source}"
+        assert row[1:] == _interaction_cells(study[label]), f"{page}: {label}"

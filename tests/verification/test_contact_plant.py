@@ -98,3 +98,28 @@ def test_the_contact_plant_refuses_what_it_does_not_model(plant, key):
         d["plant"].pop("shear_modulus_scale")
     with pytest.raises(ValidationError, match=f"contact: true.*{key}|{key}.*contact"):
         Config.model_validate(d)
+
+
+@pytest.mark.slow  # the ci plant against the wall (6 warm solves) and one free solve (~8 s)
+def test_the_qp_force_row_predicts_the_walls_push_conservatively():
+    """The force limit's row (softnav.control.load_estimate.wall_force_row) from the free
+    model's tip sensitivities and compliance at u0 against the plant's FEM with the wall:
+    the push's growth per kPa of the chamber pressing the body on the wall. Measured at
+    u0 = (30, 0, 0) kPa: 5.0 mN/kPa in the FEM, 6.0 predicted (the wall holds the body's
+    side below the tip face, not the tip: the row overestimates, so the limit errs safe)."""
+    from softnav.control.load_estimate import WallLimit, wall_force_row
+
+    cfg = _config({"shape": "sphere", "diameter_mm": 600.0, "center_mm": [286.0, 0.0, 30.0]})
+    plant = _plant(cfg)
+    u0 = np.array([30.0, 0.0, 0.0])
+    for k in range(1, 6):
+        x, _ = plant.tip_pose(u0 * k / 5)
+    f0 = plant.contact_force_n()
+    nu = -(x - np.array([286.0, 0.0, 30.0]))
+    nu /= np.linalg.norm(nu)  # the wall's inward normal at its point nearest the tip
+    plant.tip_pose(u0 + np.array([1.0, 0.0, 0.0]))
+    measured = float((plant.contact_force_n() - f0) @ nu)
+    free = solve(plant_config(cfg), u0, tip_force_n=[0.0, 0.0, 0.0]).result
+    a, _ = wall_force_row(free.dpos_du, free.dpos_df, WallLimit(nu, 0.0, 1.0))
+    assert f0 @ nu > 0.05 and measured > 0.0
+    assert measured <= a[0] <= 1.3 * measured
