@@ -26,6 +26,9 @@ from softnav._optional import require
 from softnav.view.scene import OrthoView, Shot, cast_image, fov_footprint, shade_quads
 from softnav.view.status import LEVEL_COLOURS, RunState, log_state
 
+#: the wall-force and force-estimate arrows' length per newton (mm/N): 0.1 N is 10 mm
+WALL_ARROW_MM_PER_N = 100.0
+
 
 @dataclass(frozen=True)
 class ViewSettings:
@@ -161,6 +164,10 @@ class Renderer:
         (self.out_trail,) = self.ax_out.plot([], [], "-", color="#f2c200", lw=1.8, zorder=5, **a)
         (self.out_target,) = self.ax_out.plot([], [], "o", ms=7, mfc="none", mec="#0047ff", mew=2, zorder=6, **a)
         (self.out_point,) = self.ax_out.plot([], [], "+", ms=11, color="#d4a000", mew=2, zorder=6, **a)
+        # the wall's push on the body (plant.contact's true_contact_force_n) and the estimate
+        # (controller.load_estimation), arrows from the tip in the body's inset
+        (self.wall_arrow,) = self.ax_zoom.plot([], [], "-", color="#c0392b", lw=2.2, zorder=6, **a)
+        (self.estimate_arrow,) = self.ax_zoom.plot([], [], "--", color="#8e44ad", lw=1.6, zorder=6, **a)
         self.cursor = self.ax_err.axvline(self.t[0] if self.t.size else 0.0, color="k", lw=1.0, **a)
         (self.err_dot,) = self.ax_err.plot([], [], "o", color="#c0392b", ms=5, **a)
         self.err_text = self.ax_err.text(
@@ -188,6 +195,8 @@ class Renderer:
             self.out_trail,
             self.out_target,
             self.out_point,
+            self.wall_arrow,
+            self.estimate_arrow,
             self.cursor,
             self.err_dot,
             self.err_text,
@@ -350,12 +359,30 @@ class Renderer:
         self.out_target.set_data(xy[:, 0], xy[:, 1])
         xy, _ = self.view.project(pointing[k])
         self.out_point.set_data(xy[:, 0], xy[:, 1])
+        forces = self._update_forces(k, pos)
         err = float(s["error_mm"][k])
         self.cursor.set_xdata([self.t[k], self.t[k]])
         self.err_dot.set_data([self.t[k]], [err])
         pk = ", ".join(f"{v:4.1f}" for v in u)
-        self.cam_text.set_text(f"t {self.t[k]:6.2f} s  step {k}\nu [{pk}] kPa  status {s['status'][k]}")
+        self.cam_text.set_text(f"t {self.t[k]:6.2f} s  step {k}\nu [{pk}] kPa  status {s['status'][k]}{forces}")
         self.err_text.set_text(f"t = {self.t[k]:.2f} s   error {err:5.2f} mm")
+
+    def _update_forces(self, k: int, pos: np.ndarray) -> str:
+        """The wall-force and estimate arrows of step ``k`` (WALL_ARROW_MM_PER_N, from the
+        tip ``pos``) where the log has them; returns their sizes as a line of text."""
+        text = ""
+        for name, arrow, label in (
+            ("true_contact_force_n", self.wall_arrow, "wall"),
+            ("force_estimate_n", self.estimate_arrow, "estimate"),
+        ):
+            f = np.asarray(self.s[name][k], float) if name in self.s else np.zeros(3)
+            if not np.linalg.norm(f) > 0:
+                arrow.set_data([], [])
+                continue
+            xy, _ = self.view.project(np.vstack([pos, pos + WALL_ARROW_MM_PER_N * f]))
+            arrow.set_data(xy[:, 0], xy[:, 1])
+            text += f"  {label} {1e3 * np.linalg.norm(f):.0f} mN"
+        return "\n" + text.strip() if text else ""
 
     def _update_strip(self, time_s: float) -> None:
         """The status strip at ``time_s``: its pieces side by side, each in its level's colour."""

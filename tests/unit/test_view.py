@@ -498,3 +498,19 @@ def test_view_stage_draws_the_log_state_and_the_config_ceiling(ci_config, tmp_pa
     for level in ("alarm", "warn"):  # the fault and the saturated chamber 1
         rgb = [int(LEVEL_COLOURS[level][i : i + 2], 16) for i in (1, 3, 5)]
         assert np.any(np.all(top == rgb, axis=1)), level
+
+
+def test_the_wall_force_is_drawn_where_the_log_has_one(ci_config):
+    data = _track(ci_config)
+    n = len(data.steps["time_s"])
+    wall = np.zeros((n, 3))
+    wall[10:] = (-0.05, 0.0, 0.0)  # the wall pushes back along -x from step 10 on
+    steps = dict(data.steps, true_contact_force_n=wall)
+    r = Renderer(steps, cavity_from_config(ci_config.cavity), ArcBody(60, 11), SMALL, "test")
+    r.render(5)
+    assert r.wall_arrow.get_xydata().size == 0 and "wall" not in r.cam_text.get_text()  # no push yet
+    r.render(20)
+    tip = steps["tip_position_mm"][20]
+    ends, _ = r.view.project(np.vstack([tip, tip + np.array([-5.0, 0.0, 0.0])]))
+    np.testing.assert_allclose(r.wall_arrow.get_xydata(), ends, atol=1e-9)  # 0.05 N: 5 mm along the push
+    assert "wall 50 mN" in r.cam_text.get_text()
