@@ -100,7 +100,7 @@ def test_in_open_loop_the_estimate_keeps_a_load_from_bending_the_path(tmp_path, 
     """``--open-loop``: the controller acts on its model's pose, not the tracker's. Under the
     20 mN load the model's pose is wrong by ~1 mm at the tip, ~7 mm at the pointing point;
     with load_estimation the forward map is the pose under the estimate. Measured: true
-    RMS from 1 s after the load 0.83 mm with the estimate, 6.73 mm without."""
+    RMS from 1 s after the load 0.76 mm with the estimate, 6.75 mm without."""
     cfg = load_config(ROOT / "configs" / "ci.yaml")
     LOOKUP.run(cfg, {"sweep": ci_sweep}, tmp_path / "lookup.h5", RunContext())
     rms = {}
