@@ -2,7 +2,9 @@
 
 The robot's physics: ``robot`` (the :class:`RobotPlant` protocol, :class:`LinearPlant`),
 ``fem_plant`` (the truth-sweep interpolant and P-V relation, ``plant_config``),
-``hysteresis`` (play operator), ``synthetic`` (PCC sweeps for tests).
+``hysteresis`` (play operator), ``synthetic`` (PCC sweeps for tests), ``loads`` (a tip force
+through the truth sweep's compliance), ``contact_plant`` (the plant's own FEM against the
+cavity wall, ``plant.contact``).
 The devices on the line: ``framing`` (request handling both share), ``pump`` (the pump
 firmware: arming, setpoint check, watchdog, fault latch), ``tracker`` (EM tracker with
 noise); ``params`` builds their parameters from the config, ``rig`` wires both to a plant.
