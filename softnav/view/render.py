@@ -164,10 +164,6 @@ class Renderer:
         (self.out_trail,) = self.ax_out.plot([], [], "-", color="#f2c200", lw=1.8, zorder=5, **a)
         (self.out_target,) = self.ax_out.plot([], [], "o", ms=7, mfc="none", mec="#0047ff", mew=2, zorder=6, **a)
         (self.out_point,) = self.ax_out.plot([], [], "+", ms=11, color="#d4a000", mew=2, zorder=6, **a)
-        # the wall's push on the body (plant.contact's true_contact_force_n) and the estimate
-        # (controller.load_estimation), arrows from the tip in the body's inset
-        (self.wall_arrow,) = self.ax_zoom.plot([], [], "-", color="#c0392b", lw=2.2, zorder=6, **a)
-        (self.estimate_arrow,) = self.ax_zoom.plot([], [], "--", color="#8e44ad", lw=1.6, zorder=6, **a)
         self.cursor = self.ax_err.axvline(self.t[0] if self.t.size else 0.0, color="k", lw=1.0, **a)
         (self.err_dot,) = self.ax_err.plot([], [], "o", color="#c0392b", ms=5, **a)
         self.err_text = self.ax_err.text(
@@ -195,8 +191,7 @@ class Renderer:
             self.out_trail,
             self.out_target,
             self.out_point,
-            self.wall_arrow,
-            self.estimate_arrow,
+            *self._force_arrows(),
             self.cursor,
             self.err_dot,
             self.err_text,
@@ -291,6 +286,14 @@ class Renderer:
         ax.tick_params(labelsize=7)
         ax.legend(fontsize=7, loc="upper left")
         ax.grid(alpha=0.3)
+
+    def _force_arrows(self) -> tuple:
+        """Make ``wall_arrow`` and ``estimate_arrow`` and return them: the wall's push on the
+        body (plant.contact's ``true_contact_force_n``) and the estimate
+        (controller.load_estimation), arrows from the tip in the body's inset."""
+        (self.wall_arrow,) = self.ax_zoom.plot([], [], "-", color="#c0392b", lw=2.2, zorder=6, animated=True)
+        (self.estimate_arrow,) = self.ax_zoom.plot([], [], "--", color="#8e44ad", lw=1.6, zorder=6, animated=True)
+        return self.wall_arrow, self.estimate_arrow
 
     # --------------------------------------------------------------- moving layer
 
