@@ -168,6 +168,8 @@ class ClosedLoop:
         (``--publish-igtl``: :class:`softnav.view.igtl_publish.IgtlPublisher`, which never
         waits).
 
+    Notes
+    -----
     A tracker source of :mod:`softnav.plant.trackers` also gives each reading's age
     (``age_s(now)``, on the host clock): the monitor refuses a reading older than
     ``track.clock_tolerance_s``, and the pose filter is predicted to the pressures
