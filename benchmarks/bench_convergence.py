@@ -6,8 +6,10 @@ The robot of CONFIG (a path, or ``ci`` / ``paper`` for configs/NAME.yaml) is sol
 rest at PRESSURE (kPa; default [u_max/2, 0, ..., 0]) with the config's gravity, on its own
 mesh (level 1) and on meshes with every ``robot.divisions`` count times the level
 (level 2: every division doubled; ``chamber_segments`` 8 -> 16 keeps its multiple of 8).
-Printed per level: dofs, the tip displacement |x_tip - X_tip| (mm), the bending angle
-(deg), Newton iterations and seconds; then the change of level 1 against level 2 (the
+Level 1 is solved from rest, the finer levels by Newton at the full load from level 1's
+solution interpolated onto their mesh (``--check``: also from rest, to show it is the same
+equilibrium). Printed per level: dofs, the tip displacement |x_tip - X_tip| (mm), the
+bending angle (deg), Newton iterations and seconds; then the change of level 1 against level 2 (the
 acceptance figure: <= 2 % for a shipped config) and the Richardson estimate of the
 level-1 error, e_1 = |f_1 - f_2| 2^p / (2^p - 1), with the order p observed from three
 levels when given (``--levels 1 2 3``) or ``--order`` (default 1.6: the order
@@ -46,16 +48,33 @@ def refined(cfg, level: int):
     return Config.model_validate(d)
 
 
-def tip(cfg, p) -> dict:
-    """Solve ``cfg``'s robot from rest at ``p`` (kPa); the tip figures of one level."""
+def tip(cfg, p, start=None) -> dict:
+    """Solve ``cfg``'s robot at ``p`` (kPa); the tip figures of one level. From rest, or,
+    with ``start`` = (points (n, 3), displacements (n, 3)) of a coarser level's solution,
+    by Newton at the full load from that solution interpolated onto this mesh (linear
+    inside the coarse nodes' Delaunay hull, the nearest coarse node outside it): the same
+    equilibrium in a fraction of the iterations (checked on the ci robot: ``--check``)."""
     from softnav.fem.model import Model
-    from softnav.fem.solve import solve_from_rest
+    from softnav.fem.solve import Newton, solve_from_rest
     from softnav.mesh.build import build_mesh
 
     t0 = time.perf_counter()
     mesh = build_mesh(cfg.robot)
     model = Model.build(mesh, cfg.robot, cfg.solver)
-    res = solve_from_rest(model, p)
+    if start is None:
+        res = solve_from_rest(model, p)
+    else:
+        from scipy.interpolate import LinearNDInterpolator, NearestNDInterpolator
+
+        P0, U0 = start
+        u = LinearNDInterpolator(P0, U0)(mesh.points)
+        out = np.isnan(u).any(axis=1)
+        u[out] = NearestNDInterpolator(P0, U0)(mesh.points[out])
+        u[mesh.base_nodes] = 0.0
+        model.set_displacement(u)
+        newton = Newton(model)
+        newton.p_kpa, newton.gscale = np.asarray(p, float), 1.0
+        res = newton.solve(p, increments=1)
     if not res.converged:
         raise SystemExit(f"level with {model.ndof} dofs did not converge: {res.message}")
     X = mesh.points[mesh.tip_nodes].mean(0)
@@ -66,6 +85,8 @@ def tip(cfg, p) -> dict:
         "bending_deg": res.pose.bending_deg,
         "newton": res.newton_iterations,
         "seconds": time.perf_counter() - t0,
+        "from": "rest" if start is None else "level 1, interpolated",
+        "_state": (mesh.points, model.u.copy()),
     }
 
 
@@ -89,6 +110,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--pressure", default=None, help="chamber pressures in kPa, e.g. 27.5,0,0")
     ap.add_argument("--levels", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--order", type=float, default=1.6, help="assumed order when only two levels are solved")
+    ap.add_argument("--check", action="store_true", help="also solve the finer levels from rest (the same equilibrium?)")
     a = ap.parse_args(argv)
     cfg = load(a.config)
     n = cfg.robot.geometry.n_chambers
@@ -96,8 +118,15 @@ def main(argv=None) -> dict:
     rows = []
     print(f"{cfg.name}: pressure {p} kPa, gravity {cfg.solver.gravity_m_s2} m/s^2 along {cfg.solver.gravity_direction}")
     print(f"{'level':>5}{'dofs':>8}{'|tip| mm':>12}{'bend deg':>10}{'Newton':>8}{'s':>8}")
+    start = None
     for s in a.levels:
-        r = dict(level=s, **tip(refined(cfg, s), p))
+        r = dict(level=s, **tip(refined(cfg, s), p, start))
+        if start is None:
+            start = r["_state"]
+        del r["_state"]
+        if a.check and r["from"] != "rest":
+            rest = tip(refined(cfg, s), p)
+            r["from_rest_tip_mm"], r["from_rest_newton"] = rest["tip_mm"], rest["newton"]
         rows.append(r)
         print(
             f"{s:>5}{r['dofs']:>8}{r['tip_mm']:>12.4f}{r['bending_deg']:>10.3f}{r['newton']:>8}{r['seconds']:>8.1f}",
