@@ -52,8 +52,9 @@ def tip(cfg, p, start=None) -> dict:
     """Solve ``cfg``'s robot at ``p`` (kPa); the tip figures of one level. From rest, or,
     with ``start`` = (points (n, 3), displacements (n, 3)) of a coarser level's solution,
     by Newton at the full load from that solution interpolated onto this mesh (linear
-    inside the coarse nodes' Delaunay hull, the nearest coarse node outside it): the same
-    equilibrium in a fraction of the iterations (checked on the ci robot: ``--check``)."""
+    by the coarse cells' own shape functions at the fine nodes, each at its nearest point of
+    the coarse cells sampled at the fine mesh's parametric spacing): the same equilibrium
+    in a fraction of the iterations (``--check``)."""
     from softnav.fem.model import Model
     from softnav.fem.solve import Newton, solve_from_rest
     from softnav.mesh.build import build_mesh
@@ -64,12 +65,7 @@ def tip(cfg, p, start=None) -> dict:
     if start is None:
         res = solve_from_rest(model, p)
     else:
-        from scipy.interpolate import LinearNDInterpolator, NearestNDInterpolator
-
-        P0, U0 = start
-        u = LinearNDInterpolator(P0, U0)(mesh.points)
-        out = np.isnan(u).any(axis=1)
-        u[out] = NearestNDInterpolator(P0, U0)(mesh.points[out])
+        u = prolong(*start, mesh.points)
         u[mesh.base_nodes] = 0.0
         model.set_displacement(u)
         newton = Newton(model)
@@ -86,8 +82,26 @@ def tip(cfg, p, start=None) -> dict:
         "newton": res.newton_iterations,
         "seconds": time.perf_counter() - t0,
         "from": "rest" if start is None else "level 1, interpolated",
-        "_state": (mesh.points, model.u.copy()),
+        "_state": (mesh.points, mesh.hexes, model.u.copy()),
     }
+
+
+def prolong(P0, cells, U0, points, per_edge: int = 13) -> np.ndarray:
+    """Displacements at ``points`` (n, 3) from a coarse solution: the coarse 20-node cells'
+    own interpolation, sampled at ``per_edge``^3 parametric points per cell (a fine mesh
+    with every division doubled or tripled has its nodes at or next to them), each point
+    taking the nearest sample. Returns (n, 3)."""
+    from scipy.spatial import cKDTree
+
+    from softnav.fem.solid import HEX20
+
+    t = np.linspace(-1.0, 1.0, per_edge)
+    xi = np.stack(np.meshgrid(t, t, t, indexing="ij"), -1).reshape(-1, 3)
+    N, _ = HEX20.shape(xi)
+    Xs = np.einsum("qa,hai->hqi", N, P0[cells]).reshape(-1, 3)
+    Us = np.einsum("qa,hai->hqi", N, U0[cells]).reshape(-1, 3)
+    _, nearest = cKDTree(Xs).query(points)
+    return Us[nearest]
 
 
 def observed_order(f: list[float], ratio: float = 2.0) -> float:

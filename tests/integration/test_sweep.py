@@ -183,13 +183,17 @@ def test_tip_compliance_of_solved_rotated_and_mirrored_rows_equals_direct_solves
 
 
 def test_rest_chamber_volume_is_the_meshed_prism(ci_sweep):
-    """At rest the chamber volume is the volume of the meshed polygonal prism:
-    (ns/2) sin(2 pi/ns) r_i^2 (L - cap) with ns chamber segments."""
+    """At rest the chamber volume is the volume of the meshed prism, whose section is the
+    ns-gon of the corner nodes plus ns parabolic segments through the midside nodes
+    (Archimedes: 2/3 of chord x height each): (ns/2) sin(2t) r^2 + ns (4/3) r^2 sin(t)
+    (1 - cos(t)), t = pi/ns, times L - cap."""
     cfg = load_config(CI)
     g, ns = cfg.robot.geometry, cfg.robot.divisions.chamber_segments
     s = read_sweep(ci_sweep[0]).samples
     rest = int(np.flatnonzero((s["pressure_kpa"] == 0).all(axis=1))[0])
-    exact = ns / 2 * math.sin(2 * math.pi / ns) * g.chamber_inner_radius_mm**2 * (g.length_mm - g.tip_cap_mm)
+    r, t = g.chamber_inner_radius_mm, math.pi / ns
+    section = ns / 2 * math.sin(2 * t) * r**2 + ns * 4 / 3 * r**2 * math.sin(t) * (1 - math.cos(t))
+    exact = section * (g.length_mm - g.tip_cap_mm)
     # self weight (-z) compresses the body: the axial strain is at most the base strain
     # rho g L / E (E = 3 mu) = 0.55 %; the volume change is bounded by twice that
     rho_g_l = cfg.robot.material.density_kg_m3 * 9.81 * g.length_mm * 1e-9  # MPa
