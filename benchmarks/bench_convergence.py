@@ -61,7 +61,12 @@ def tip(cfg, p, start=None) -> dict:
 
     t0 = time.perf_counter()
     mesh = build_mesh(cfg.robot)
-    model = Model.build(mesh, cfg.robot, cfg.solver)
+    solver = cfg.solver
+    if start is not None:
+        # the interpolated hoop strains are off by ~5e-4, so the stiff wrap's first Newton
+        # steps are large (ci, chamber segments doubled, 10 kPa: 13 iterations): room for them
+        solver = solver.model_copy(update={"max_newton": 100})
+    model = Model.build(mesh, cfg.robot, solver)
     if start is None:
         res = solve_from_rest(model, p)
     else:
