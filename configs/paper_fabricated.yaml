@@ -10,7 +10,7 @@ robot:
     chamber_outer_radius_mm: 4.0     # paper: 8 mm outer diameter
     pitch_radius_mm: 5.5             # chosen: 1.5 mm web to the axis, 1.5 mm between chambers
     outer_radius_mm: 11.0            # chosen: 1.5 mm secondary moulding skin
-    length_mm: 120.0                 # chosen: ~94 deg bending at u_max (docs/model.md)
+    length_mm: 120.0                 # chosen: 115 deg bending at u_max, upright (docs/model.md)
     tip_cap_mm: 6.0
   divisions:
     chamber_segments: 8
@@ -27,7 +27,7 @@ robot:
     fibre_modulus_mpa: 70000.0       # Kevlar 29
     fibre_diameter_mm: 0.25
     wrap_pitch_mm: 1.0
-  u_max_kpa: 55.0                  # chosen: 104 deg upright; no limit point below ~148 kPa (docs/model.md)
+  u_max_kpa: 55.0                  # chosen: 115 deg upright; no limit point near it (docs/model.md)
 solver:
   # gravity in the robot frame (base at z = 0, axis +z): [0, 0, -1] = the robot points up.
   # Hanging ([0, 0, 1]) halves the bending at u_max (docs/model.md, Geometry)
