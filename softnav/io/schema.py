@@ -261,15 +261,21 @@ def _read_optional(group) -> dict:
     return {name: group[name][()] for name in COMPLIANCE_FIELDS if name in group}
 
 
-#: Per-point datasets of /holdout: the sweep's held-out FEM solves (softnav.sweep.holdout)
-#: and the table's error there, with dtype and trailing shape ("N" = chambers).
-HOLDOUT_FIELDS: dict[str, tuple[str, tuple[Any, ...]]] = {
+#: The per-solve datasets /holdout and /lookup share: the pressure, the tip pose and its
+#: sensitivities, and whether the solve converged, with dtype and trailing shape ("N" = chambers).
+TIP_SOLVE_FIELDS: dict[str, tuple[str, tuple[Any, ...]]] = {
     "pressure_kpa": ("f8", ("N",)),
     "tip_position_mm": ("f8", (3,)),
     "tip_axis": ("f8", (3,)),
     "dpos_du": ("f8", (3, "N")),
     "daxis_du": ("f8", (3, "N")),
     "converged": ("bool", ()),
+}
+
+#: Per-point datasets of /holdout: the sweep's held-out FEM solves (softnav.sweep.holdout)
+#: and the table's error there, with dtype and trailing shape ("N" = chambers).
+HOLDOUT_FIELDS: dict[str, tuple[str, tuple[Any, ...]]] = {
+    **TIP_SOLVE_FIELDS,
     "newton_iterations": ("i4", ()),
     "table_position_error_mm": ("f8", ()),
     "table_axis_error_deg": ("f8", ()),
@@ -387,12 +393,7 @@ def read_sweep(path: str | Path, displacements: bool = False) -> SweepData:
 
 #: Per-sample datasets of /lookup, with dtype and trailing shape ("N" = chambers).
 LOOKUP_FIELDS: dict[str, tuple[str, tuple[Any, ...]]] = {
-    "pressure_kpa": ("f8", ("N",)),
-    "tip_position_mm": ("f8", (3,)),
-    "tip_axis": ("f8", (3,)),
-    "dpos_du": ("f8", (3, "N")),
-    "daxis_du": ("f8", (3, "N")),
-    "converged": ("bool", ()),
+    **TIP_SOLVE_FIELDS,
     "derived": ("bool", ()),
     "target_point_mm": ("f8", (3,)),
     "target_distance_mm": ("f8", ()),

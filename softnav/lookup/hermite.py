@@ -156,15 +156,13 @@ def bicubic_hermite(
     qx: np.ndarray,
     qy: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Bicubic Hermite interpolant and its first derivatives at query points.
+    """Bicubic Hermite interpolant and its first derivatives at query points: the patches of
+    :func:`coefficients` evaluated by :func:`evaluate`.
 
     Parameters
     ----------
-    x : (nx,) float
-    y : (ny,) float
-        Strictly increasing grid levels.
-    f, fx, fy, fxy : (nx, ny, k) float
-        Values, first derivatives and twist at the nodes.
+    x, y, f, fx, fy, fxy
+        The grid and its node data, as for :func:`coefficients`.
     qx, qy : (q,) float
         Query coordinates.
 

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from softnav.io.schema import HOLDOUT_ATTRS
+
 #: the paper's +-10 mm band (Fig. 9)
 BAND_MM = 10.0
 
@@ -214,23 +216,12 @@ def compare_stats(ours: dict, reference: dict, tolerances: dict = REFERENCE_TOLE
     return bad
 
 
-#: the sweep's held-out table error (sweep.h5 attributes, softnav.sweep.holdout.summary)
-TABLE_ERROR_KEYS = (
-    "holdout_points",
-    "holdout_converged",
-    "holdout_position_max_mm",
-    "holdout_position_rms_mm",
-    "holdout_axis_max_deg",
-    "holdout_axis_rms_deg",
-)
-
-
 def table_error(attrs: dict) -> dict | None:
     """The table's held-out error of a sweep's attributes (stats.json ``table_error``), or
     None when the sweep holds none (``sweep.holdout_points: 0``)."""
     if "holdout_position_max_mm" not in attrs or not attrs.get("holdout_points"):
         return None
-    return {k: (int(attrs[k]) if k in TABLE_ERROR_KEYS[:2] else float(attrs[k])) for k in TABLE_ERROR_KEYS}
+    return {k: (int(attrs[k]) if k in HOLDOUT_ATTRS[:2] else float(attrs[k])) for k in HOLDOUT_ATTRS}
 
 
 def table_error_line(t: dict) -> str:
