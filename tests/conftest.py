@@ -29,6 +29,23 @@ LONG_FILES_FIRST = (
 )
 
 
+def _threads_shared_between_workers() -> None:
+    """On a pytest-xdist worker, MKL/OpenMP/OpenBLAS get ``cores // workers`` threads (the
+    sweep executors' rule, softnav.sweep.executors), set before numpy and PARDISO load: the
+    workers already fill the cores, and PARDISO's second thread on the ci mesh only spins
+    (measured: 1.37 s of CPU per ci solve from rest with 2 threads, 1.00 s with 1, the same
+    wall; tests/integration/test_sweep.py 36 s of CPU against 24 s). Variables already set win."""
+    workers = os.environ.get("PYTEST_XDIST_WORKER_COUNT")
+    if not workers:
+        return
+    threads = str(max(1, (os.cpu_count() or 1) // int(workers)))
+    for name in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        os.environ.setdefault(name, threads)
+
+
+_threads_shared_between_workers()
+
+
 def _pardiso_library_found_once() -> None:
     """pypardiso looks for the MKL library anew for every solver it makes (ctypes'
     find_library, which runs ldconfig and the C compiler, then a recursive glob of the

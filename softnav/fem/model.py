@@ -181,7 +181,10 @@ class Model(LoadedModel):
         faces are hex faces, so they fall inside it) and the scatter positions."""
         hd = _dofs(self.conn)
         rows, cols = np.repeat(hd, 24, axis=1).ravel(), np.tile(hd, (1, 24)).ravel()
-        keys = np.unique(rows.astype(np.int64) * self.ndof + cols)
+        keys = np.sort(rows.astype(np.int64) * self.ndof + cols)
+        # the distinct keys by sorting: np.unique (numpy 2.4's hash path) took 3.3 s of CPU
+        # on the 2.3M entries of a 4663-node mesh, the sort 0.06 s
+        keys = keys[np.concatenate([[True], keys[1:] != keys[:-1]])]
         r, c = keys // self.ndof, keys % self.ndof
         self._keys = keys
         self._indptr = np.concatenate([[0], np.cumsum(np.bincount(r, minlength=self.ndof))]).astype(np.int32)

@@ -124,7 +124,8 @@ def run_sweep(
     config or mesh: "refuse" (the CLI: an InputError naming which differs) or "restart"
     (``softnav run``, which has already decided the stage is stale). ``table_error``: compute
     the table's error at the held-out points (off for a sector sweep's part file, whose one
-    face is no table: the merged file's is computed)."""
+    face is no table: the merged file's is computed). An ``executor`` passed in is the
+    caller's to close (a sector sweep runs all its parts on one); one made here is closed here."""
     from softnav.mesh.build import build_mesh
     from softnav.sweep.executors import make_executor
 
@@ -155,6 +156,7 @@ def run_sweep(
     plan = _ChainPlan(cfg, journal, P, ij, len(levels), skip=set(mirror))
     n_resumed = len(plan.done)
     n_solve = len(P) - len(mirror)
+    own = executor is None
     if executor is None:
         executor = make_executor(workers, scheduler)
     update = _progress(n_solve, n_resumed, progress)
@@ -167,9 +169,11 @@ def run_sweep(
         _drive_holdout(executor, plan, H)
         hold_s = time.perf_counter() - t_hold
     except BaseException:
-        executor.close(cancel=True)
+        if own:
+            executor.close(cancel=True)
         raise
-    executor.close()
+    if own:
+        executor.close()
 
     attrs = {
         "config_sha256": chash,

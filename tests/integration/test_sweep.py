@@ -331,7 +331,8 @@ def test_retry_ladder_and_failed_points(ci_sweep, tmp_path, monkeypatch):
     """A point whose continuation fails is retried (alternate neighbour, then from rest)
     and still gives the equilibrium; a point that fails every attempt is stored as not
     converged, with NaN poses and its residual, and the sweep reports it. On the 3-level grid
-    (0, 27.5, 55 kPa), checked against the ci sweep's solves at the same pressures."""
+    (0, 27.5, 55 kPa) without held-out points (the ladder is the grid's), checked against the
+    ci sweep's solves at the same pressures."""
     from dataclasses import replace
 
     from softnav.sweep import worker
@@ -352,7 +353,7 @@ def test_retry_ladder_and_failed_points(ci_sweep, tmp_path, monkeypatch):
     monkeypatch.setattr(worker, "_attempt", flaky)
     out = tmp_path / "retry.h5"
     cfg = load_config(CI)
-    cfg = cfg.model_copy(update={"sweep": cfg.sweep.model_copy(update={"points_per_axis": 3})})
+    cfg = cfg.model_copy(update={"sweep": cfg.sweep.model_copy(update={"points_per_axis": 3, "holdout_points": 0})})
     summary = SWEEP.run(cfg, {}, out, RunContext(workers=0, resume=False))
     s, ref = read_sweep(out).samples, read_sweep(ci_sweep[0]).samples
 
@@ -381,11 +382,11 @@ def test_a_sweep_without_copies_solves_every_sector(tmp_path):
     """symmetry_copies false (a calibrated model with unequal chamber gains): the sweep stage
     solves the sectors (0, 1), (1, 2), (2, 0) itself, so the table still covers every chamber
     pair, and the directly solved points of chambers 2 and 3 are those of chamber 1 turned by
-    120 and 240 deg about the axis (the ci mesh is 3-fold symmetric)."""
+    120 and 240 deg about the axis (the ci mesh is 3-fold symmetric). No held-out points: the
+    sectors are the grid's."""
     cfg = load_config(CI)
-    cfg = cfg.model_copy(
-        update={"sweep": cfg.sweep.model_copy(update={"levels_kpa": (0.0, 27.5), "symmetry_copies": False})}
-    )
+    sweep = cfg.sweep.model_copy(update={"levels_kpa": (0.0, 27.5), "symmetry_copies": False, "holdout_points": 0})
+    cfg = cfg.model_copy(update={"sweep": sweep})
     summary = SWEEP.run(cfg, {}, tmp_path / "sectors.h5", RunContext(workers=0, resume=False))
     s = read_sweep(tmp_path / "sectors.h5").samples
     got = {tuple(p) for p in s["pressure_kpa"]}

@@ -68,8 +68,10 @@ def test_linear_at_small_pressure(ci_config):
     cfg = variant(ci_config, solver__gravity_m_s2=0.0)
     model = Model.build(build_mesh(cfg.robot), cfg.robot, cfg.solver)
     X = model.mesh.points[model.mesh.tip_nodes].mean(0)
-    d1 = solve_from_rest(model, [0.2, 0, 0]).pose.position_mm - X
-    d2 = solve_from_rest(model, [0.4, 0, 0]).pose.position_mm - X
+    # one load increment each: a linear response needs no continuation (8 increments reach
+    # the same equilibrium within the solver's tolerance, at 4x the Newton iterations)
+    d1 = solve_from_rest(model, [0.2, 0, 0], increments=1).pose.position_mm - X
+    d2 = solve_from_rest(model, [0.4, 0, 0], increments=1).pose.position_mm - X
     assert np.linalg.norm(d2 - 2 * d1) < 0.01 * np.linalg.norm(d2)
 
 
@@ -101,7 +103,9 @@ def test_cantilever_under_transverse_gravity_matches_beam_theory(ci_config):
     )
     g, m = cfg.robot.geometry, cfg.robot.material
     model = Model.build(build_mesh(cfg.robot), cfg.robot, cfg.solver)
-    res = solve_from_rest(model, [0.0, 0.0, 0.0])
+    # one load increment: the deflection is small (asserted below), so the continuation's 8
+    # increments reach the same tip (measured: equal to 1e-15 mm) at 4x the Newton iterations
+    res = solve_from_rest(model, [0.0, 0.0, 0.0], increments=1)
     assert res.converged
     X = model.mesh.points[model.mesh.tip_nodes].mean(0)
     delta_fe = res.pose.position_mm[0] - X[0]
