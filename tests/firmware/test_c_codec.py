@@ -1,8 +1,9 @@
 """The reference C codec (firmware/) against the Python codec and the spec's test vectors.
 
 The C side runs as a small CLI harness (firmware/harness.c, hex on stdin/stdout),
-compiled here with the machine's gcc (skipped, with the reason, without it). The libFuzzer
-harness of the C parser runs for a bounded 10 s when clang supports -fsanitize=fuzzer.
+compiled here with the machine's gcc (skipped, with the reason, without it). The fuzz runs
+(the libFuzzer harness of the C parser for a bounded 10 s when clang supports
+-fsanitize=fuzzer, the sanitizer-built driver, run_fuzzer.sh) are in the slow lane.
 """
 
 from __future__ import annotations
@@ -418,6 +419,9 @@ def _clang_fuzzer() -> tuple[str | None, str]:
     return clang, ""
 
 
+# a fuzz campaign (a sanitizer build and 10^5 generated inputs, ~6 s of CPU): the slow lane,
+# with the libFuzzer run below; the fast lane keeps the vectors and the random frames both ways
+@pytest.mark.slow
 def test_fuzz_driver_with_gcc_sanitizers(tmp_path):
     """fuzz_parser.c's checks on 10^5 generated inputs (valid, damaged, truncated frames, noise),
     built by gcc with AddressSanitizer and UBSan where available: runs where clang is absent."""
@@ -432,8 +436,8 @@ def test_fuzz_driver_with_gcc_sanitizers(tmp_path):
     assert run.returncode == 0 and "100000 inputs, no failure" in run.stdout, run.stderr[-2000:]
 
 
-# 10 s of fuzzing plus a sanitizer build: the slow lane (the fast lane keeps run_fuzzer.sh's
-# bounded 3 s run below, the same build and harness; .ci/run fuzzes 30 s)
+# 10 s of fuzzing plus a sanitizer build: the slow lane (.ci/run also fuzzes 30 s with
+# run_fuzzer.sh, whose own test is below)
 @pytest.mark.slow
 def test_libfuzzer_parser_bounded_run(tmp_path):
     clang, why = _clang_fuzzer()
@@ -467,6 +471,7 @@ def test_libfuzzer_parser_bounded_run(tmp_path):
     assert run.returncode == 0, run.stderr[-2000:]
 
 
+@pytest.mark.slow  # a sanitizer build and 3 s of fuzzing (~5.5 s of CPU); .ci/run runs the script for 30 s
 def test_ci_fuzzer_script_runs_bounded_or_says_why_not(tmp_path):
     """firmware/run_fuzzer.sh (the CI's bounded libFuzzer run): a clean run, or a skip message."""
     run = subprocess.run(
