@@ -331,14 +331,39 @@ def winding_number(points: np.ndarray, triangles: np.ndarray) -> np.ndarray:
 
 
 def _segment_closest(x: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Closest points to x (n, 1, 3) on segments a-b (F, 3) -> (n, F, 3)."""
+    """Closest points to x (P, 3) on segments a-b (P, 3), pair by pair -> (P, 3)."""
     ab = b - a
-    t = np.einsum("nfk,fk->nf", x - a[None], ab) / np.maximum(np.einsum("fk,fk->f", ab, ab), 1e-300)
-    return a[None] + np.clip(t, 0.0, 1.0)[..., None] * ab[None]
+    t = np.einsum("pk,pk->p", x - a, ab) / np.maximum(np.einsum("pk,pk->p", ab, ab), 1e-300)
+    return a + np.clip(t, 0.0, 1.0)[:, None] * ab
+
+
+def _closest_on_pairs(x: np.ndarray, tri: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For each pair of a point x (P, 3) and a triangle tri (P, 3, 3): the closest point of
+    the triangle (P, 3), which candidate gave it (P,) (0 the face, 1-3 its edges; the first
+    of equal distances) and its distance (P,)."""
+    v0, v1, v2 = tri[:, 0], tri[:, 1], tri[:, 2]
+    normal = np.cross(v1 - v0, v2 - v0)
+    normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+    height = np.einsum("pk,pk->p", x - v0, normal)
+    plane = x - height[:, None] * normal
+    inside = _inside_triangle(plane, v0, v1, v2)
+    cands = [np.where(inside[:, None], plane, np.inf)]
+    cands += [_segment_closest(x, a, b) for a, b in ((v0, v1), (v1, v2), (v2, v0))]
+    stacked = np.stack(cands, axis=0)  # (4, P, 3)
+    dist = np.linalg.norm(stacked - x[None], axis=-1)
+    dist = np.where(np.isfinite(dist), dist, np.inf)
+    kind = np.argmin(dist, axis=0)
+    rows = np.arange(len(x))
+    return stacked[kind, rows], kind, dist[kind, rows]
 
 
 def closest_point_on_triangles(points: np.ndarray, triangles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Closest point of a triangle soup to each point (brute force).
+    """Closest point of a triangle soup to each point (exact).
+
+    A triangle is examined only where its bounding ball (centroid c, radius r) can hold
+    the nearest point: its distance is at least ``|x - c| - r``, and the nearest centroid
+    (a point of its triangle) is at ``min |x - c|``. Of equal distances, the face before its
+    edges and the lowest face index win (as a search of every pair would pick).
 
     Parameters
     ----------
@@ -351,36 +376,32 @@ def closest_point_on_triangles(points: np.ndarray, triangles: np.ndarray) -> tup
     face : (n,) int
         Triangle on which the closest point lies.
     """
-    v0, v1, v2 = triangles[:, 0], triangles[:, 1], triangles[:, 2]
-    normal = np.cross(v1 - v0, v2 - v0)
-    normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+    n_faces = triangles.shape[0]
+    centre = triangles.mean(axis=1)
+    radius = np.linalg.norm(triangles - centre[:, None], axis=2).max(axis=1)
     closest = np.empty_like(points)
     face = np.empty(points.shape[0], dtype=np.int64)
-    for sl in _chunks(points.shape[0], 4 * triangles.shape[0]):
-        x = points[sl, None, :]
-        height = np.einsum("nfk,fk->nf", x - v0[None], normal)
-        plane = x - height[..., None] * normal[None]
-        inside = _inside_triangle(plane, v0, v1, v2)
-        cands = [np.where(inside[..., None], plane, np.inf)]
-        cands += [_segment_closest(x, a, b) for a, b in ((v0, v1), (v1, v2), (v2, v0))]
-        stacked = np.stack(cands, axis=0)  # (4, n, F, 3)
-        dist = np.linalg.norm(stacked - x[None], axis=-1)
-        dist = np.where(np.isfinite(dist), dist, np.inf).reshape(4, dist.shape[1], -1)
-        flat = dist.transpose(1, 0, 2).reshape(dist.shape[1], -1)
-        best = np.argmin(flat, axis=1)
-        kind, f = np.divmod(best, triangles.shape[0])
-        rows = np.arange(flat.shape[0])
-        closest[sl] = stacked[kind, rows, f]
-        face[sl] = f
+    for sl in _chunks(points.shape[0], n_faces):
+        x = points[sl]
+        dc = np.linalg.norm(x[:, None, :] - centre[None], axis=2)  # (m, F)
+        reach = dc.min(axis=1)
+        # rounding slack on the bound: a triangle at the bound itself stays a candidate
+        rows, f = np.nonzero(dc - radius <= reach[:, None] * (1.0 + 1e-12) + 1e-12)
+        cp, kind, dist = _closest_on_pairs(x[rows], triangles[f])
+        order = np.lexsort((kind * n_faces + f, dist, rows))  # per point: nearest, then face before edge, lowest f
+        first = order[np.r_[True, rows[order][1:] != rows[order][:-1]]]
+        closest[sl] = cp[first]
+        face[sl] = f[first]
     return closest, face
 
 
 def _inside_triangle(q: np.ndarray, v0: np.ndarray, v1: np.ndarray, v2: np.ndarray) -> np.ndarray:
-    """(n, F) whether in-plane points q (n, F, 3) lie in triangles (barycentric test)."""
+    """(P,) whether in-plane points q (P, 3) lie in their triangles (v0, v1, v2 (P, 3) each;
+    barycentric test)."""
     e1, e2 = v1 - v0, v2 - v0
-    w = q - v0[None]
-    d11, d12, d22 = (np.einsum("fk,fk->f", a, b) for a, b in ((e1, e1), (e1, e2), (e2, e2)))
-    w1, w2 = np.einsum("nfk,fk->nf", w, e1), np.einsum("nfk,fk->nf", w, e2)
+    w = q - v0
+    d11, d12, d22 = (np.einsum("pk,pk->p", a, b) for a, b in ((e1, e1), (e1, e2), (e2, e2)))
+    w1, w2 = np.einsum("pk,pk->p", w, e1), np.einsum("pk,pk->p", w, e2)
     den = d11 * d22 - d12 * d12
     s = (d22 * w1 - d12 * w2) / den
     t = (d11 * w2 - d12 * w1) / den
