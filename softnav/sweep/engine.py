@@ -127,7 +127,7 @@ def run_sweep(
     face is no table: the merged file's is computed). An ``executor`` passed in is the
     caller's to close (a sector sweep runs all its parts on one); one made here is closed here."""
     from softnav.mesh.build import build_mesh
-    from softnav.sweep.executors import make_executor
+    from softnav.sweep.executors import executor_for
 
     output = Path(output)
     t_start = time.perf_counter()
@@ -156,24 +156,15 @@ def run_sweep(
     plan = _ChainPlan(cfg, journal, P, ij, len(levels), skip=set(mirror))
     n_resumed = len(plan.done)
     n_solve = len(P) - len(mirror)
-    own = executor is None
-    if executor is None:
-        executor = make_executor(workers, scheduler)
     update = _progress(n_solve, n_resumed, progress)
     H = holdout.holdout_pressures(cfg, levels)
-    try:
-        peak_worker, loop_s = _drive(executor, plan, journal, update)
+    with executor_for(executor, workers, scheduler) as ex:
+        peak_worker, loop_s = _drive(ex, plan, journal, update)
         n_new = len(plan.done) - n_resumed
         update(len(plan.done), len(plan.failed), n_new / max(loop_s, 1e-9), final=True)
         t_hold = time.perf_counter()
-        _drive_holdout(executor, plan, H)
+        _drive_holdout(ex, plan, H)
         hold_s = time.perf_counter() - t_hold
-    except BaseException:
-        if own:
-            executor.close(cancel=True)
-        raise
-    if own:
-        executor.close()
 
     attrs = {
         "config_sha256": chash,
@@ -185,8 +176,8 @@ def run_sweep(
         "n_grid": len(P),
         "n_solved": n_solve,
         "n_failed": len(plan.failed),
-        "executor": executor.name,
-        "workers": executor.workers,
+        "executor": ex.name,
+        "workers": ex.workers,
     }
     n_copies = assemble(output, journal, P, cfg, attrs, mirror, mesh, H, table_error)
     errors = holdout_attrs(output)
@@ -205,8 +196,8 @@ def run_sweep(
         "points_per_second": n_new / max(loop_s, 1e-9),
         "holdout_seconds": hold_s,
         **errors,
-        "executor": executor.name,
-        "workers": executor.workers,
+        "executor": ex.name,
+        "workers": ex.workers,
         "peak_rss_parent_mb": _peak_rss_mb(),
         "peak_rss_worker_mb": peak_worker,
     }

@@ -216,6 +216,22 @@ class DaskExecutor:
             self.client.close()
 
 
+@contextlib.contextmanager
+def executor_for(executor=None, workers: int | None = None, scheduler: str | None = None):
+    """``executor`` as it is (its owner closes it), or one made by :func:`make_executor` for
+    the block and closed after it (its queued tasks cancelled when the block raises)."""
+    if executor is not None:
+        yield executor
+        return
+    made = make_executor(workers, scheduler)
+    try:
+        yield made
+    except BaseException:
+        made.close(cancel=True)
+        raise
+    made.close()
+
+
 def make_executor(workers: int | None = None, scheduler: str | None = None, client=None):
     """The executor for the run: Dask with a ``client`` or ``scheduler``, else serial for
     ``workers`` = 0 and local processes otherwise (default: one per core)."""

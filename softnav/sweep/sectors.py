@@ -41,23 +41,14 @@ def run_sector_sweeps(cfgs: list[Config], output: str | Path, **kwargs) -> dict:
     ``executor``): worker processes started once, not once per part (the ci truth sweep has 15
     parts; a spawned worker's start, imports and compiled-kernel load cost ~1.6 s of CPU)."""
     from softnav.sweep.engine import run_sweep, sweep_hash
-    from softnav.sweep.executors import make_executor
+    from softnav.sweep.executors import executor_for
 
     output = Path(output)
     cfgs = spread_holdout(cfgs)
     parts = [sector_path(output, k) for k in range(len(cfgs))]
-    executor = kwargs.pop("executor", None)
-    own = executor is None
-    if own:
-        executor = make_executor(kwargs.pop("workers", None), kwargs.pop("scheduler", None))
-    try:
+    given = kwargs.pop("executor", None)
+    with executor_for(given, kwargs.pop("workers", None), kwargs.pop("scheduler", None)) as executor:
         summaries = [run_sweep(c, p, executor=executor, table_error=False, **kwargs) for c, p in zip(cfgs, parts)]
-    except BaseException:
-        if own:
-            executor.close(cancel=True)
-        raise
-    if own:
-        executor.close()
     chash = content_hash([sweep_hash(c) for c in cfgs])
     n_rows = merge_sweeps(parts, output, chash)
     for p in parts:
