@@ -169,11 +169,11 @@ def test_watchdog_trips_when_the_loop_freezes(files, ci_config, captured, monkey
     original = Controller.step
     calls = [0]
 
-    def freezing_step(self, *args):
+    def freezing_step(self, *args, **kwargs):
         calls[0] += 1
         if calls[0] == 8:
             time.sleep(2.5 * watchdog)  # the loop hangs inside the control law
-        return original(self, *args)
+        return original(self, *args, **kwargs)
 
     monkeypatch.setattr(Controller, "step", freezing_step)
     out = files / "frozen.h5"
@@ -306,11 +306,11 @@ def _ctrl_c_at_step(monkeypatch, step: int) -> None:
     """Make the controller's ``step``-th call raise KeyboardInterrupt (an operator's Ctrl-C)."""
     original, calls = Controller.step, [0]
 
-    def interrupted_step(self, *args):
+    def interrupted_step(self, *args, **kwargs):
         calls[0] += 1
         if calls[0] == step:
             raise KeyboardInterrupt
-        return original(self, *args)
+        return original(self, *args, **kwargs)
 
     monkeypatch.setattr(Controller, "step", interrupted_step)
 
