@@ -35,13 +35,20 @@ def sector_path(output: Path, k: int) -> Path:
 
 def run_sector_sweeps(cfgs: list[Config], output: str | Path, **kwargs) -> dict:
     """Run the sector configs ``cfgs`` (:func:`softnav.plant.deviations.sector_configs`) and
-    merge them into ``output``; returns the engine's summary keys summed over the sectors."""
+    merge them into ``output``; returns the engine's summary keys summed over the sectors.
+
+    Every part runs on one executor (``kwargs``' ``workers`` / ``scheduler``, or its
+    ``executor``): worker processes started once, not once per part (the ci truth sweep has 15
+    parts; a spawned worker's start, imports and compiled-kernel load cost ~1.6 s of CPU)."""
     from softnav.sweep.engine import run_sweep, sweep_hash
+    from softnav.sweep.executors import executor_for
 
     output = Path(output)
     cfgs = spread_holdout(cfgs)
     parts = [sector_path(output, k) for k in range(len(cfgs))]
-    summaries = [run_sweep(c, p, table_error=False, **kwargs) for c, p in zip(cfgs, parts)]
+    given = kwargs.pop("executor", None)
+    with executor_for(given, kwargs.pop("workers", None), kwargs.pop("scheduler", None)) as executor:
+        summaries = [run_sweep(c, p, executor=executor, table_error=False, **kwargs) for c, p in zip(cfgs, parts)]
     chash = content_hash([sweep_hash(c) for c in cfgs])
     n_rows = merge_sweeps(parts, output, chash)
     for p in parts:
