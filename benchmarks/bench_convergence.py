@@ -129,7 +129,9 @@ def main(argv=None) -> dict:
     ap.add_argument("--pressure", default=None, help="chamber pressures in kPa, e.g. 27.5,0,0")
     ap.add_argument("--levels", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--order", type=float, default=1.6, help="assumed order when only two levels are solved")
-    ap.add_argument("--check", action="store_true", help="also solve the finer levels from rest (the same equilibrium?)")
+    ap.add_argument(
+        "--check", action="store_true", help="also solve the finer levels from rest (the same equilibrium?)"
+    )
     a = ap.parse_args(argv)
     cfg = load(a.config)
     n = cfg.robot.geometry.n_chambers

@@ -129,7 +129,9 @@ def residual_derivatives(model: Model, p_kpa: np.ndarray, loads: list, which: np
             solid.assemble_residual(model.conn, model.dNdX, model.dV, model.u, law, bulk, r, v, g, model.basis)
         elif j == 5:  # fibre modulus
             x = model.mesh.points + model.u
-            compiled.assemble_fibres(x, model.fibre_conn, model.fibre_B, model.fibre_V, model._pos_fibre, r, np.zeros(0), False)
+            compiled.assemble_fibres(
+                x, model.fibre_conn, model.fibre_B, model.fibre_V, model._pos_fibre, r, np.zeros(0), False
+            )
         elif j < 6 + n:  # gain of chamber k: -(p_k - b_k) f_k (loads hold g_k f_k)
             k = j - 6
             gk = float(model.chamber_gain[k])

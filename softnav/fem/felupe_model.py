@@ -171,4 +171,3 @@ class FelupeModel(LoadedModel):
         data[self._bc_offdiag] = 0.0
         data[self._bc_diag] = 1.0
         return r, K, [fk for fk, _ in loads]
-

@@ -73,7 +73,7 @@ def hoop_fibres(X: np.ndarray, density_mm: np.ndarray, element: Element = WRAP_F
     V = density w J (J the face's area element), so the fibres' energy
     sum V E/2 s(lambda - 1)^2 is the membrane int (E A_f / p) / 2 s(e)^2 dA of the wound
     thread. Returns B (f q, m) and V (f q,) mm^3 (face-major)."""
-    N, dN = element.shape(element.points)
+    _, dN = element.shape(element.points)
     G1 = np.einsum("qa,fai->fqi", dN[:, :, 0], X)
     G2 = np.einsum("qa,fai->fqi", dN[:, :, 1], X)
     nrm = np.cross(G1, G2)

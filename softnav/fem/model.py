@@ -108,9 +108,13 @@ def fibre_tensions(model, u: np.ndarray | None = None) -> np.ndarray:
     u = model.u if u is None else np.asarray(u, float).reshape(-1, 3)
     x = mesh.points[model.fibre_conn] + u[model.fibre_conn]
     w = model.robot.wrapping
-    return w.fibre_modulus_mpa * math.pi * w.fibre_diameter_mm**2 / 4 * kernels.slack_ramp(
-        kernels.fibre_strain(x, model.fibre_B)
-    )[0]
+    return (
+        w.fibre_modulus_mpa
+        * math.pi
+        * w.fibre_diameter_mm**2
+        / 4
+        * kernels.slack_ramp(kernels.fibre_strain(x, model.fibre_B))[0]
+    )
 
 
 @dataclass
@@ -279,7 +283,9 @@ class Model(LoadedModel):
             )
         sink = data if tangent else np.zeros(0)
         if len(self.fibre_conn):
-            compiled.assemble_fibres(X + self.u, self.fibre_conn, self.fibre_B, self.fibre_EV, self._pos_fibre, r, sink, tangent)
+            compiled.assemble_fibres(
+                X + self.u, self.fibre_conn, self.fibre_B, self.fibre_EV, self._pos_fibre, r, sink, tangent
+            )
         loads = []
         for pk, gk, bk, faces, pos in zip(
             p_mpa, self.chamber_gain, self.chamber_offset_kpa, self._faces, self._pos_faces

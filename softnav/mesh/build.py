@@ -391,7 +391,14 @@ def _wrap(outer: list[np.ndarray], n2: int, na: int, w) -> tuple[np.ndarray, np.
             lo, mid, hi = 2 * j, 2 * j + 1, 2 * j + 2
             faces.append(
                 np.c_[
-                    node(a, lo), node(b, lo), node(b, hi), node(a, hi), node(m, lo), node(b, mid), node(m, hi), node(a, mid)
+                    node(a, lo),
+                    node(b, lo),
+                    node(b, hi),
+                    node(a, hi),
+                    node(m, lo),
+                    node(b, mid),
+                    node(m, hi),
+                    node(a, mid),
                 ]
             )
         n = na * len(a)

@@ -101,7 +101,16 @@ def wrap_faces(idx, nt, nz):
     o = idx[-1]
     return np.array(
         [
-            [o[i, k], o[i + 2, k], o[i + 2, k + 2], o[i, k + 2], o[i + 1, k], o[i + 2, k + 1], o[i + 1, k + 2], o[i, k + 1]]
+            [
+                o[i, k],
+                o[i + 2, k],
+                o[i + 2, k + 2],
+                o[i, k + 2],
+                o[i + 1, k],
+                o[i + 2, k + 1],
+                o[i + 1, k + 2],
+                o[i, k + 1],
+            ]
             for i in range(0, 2 * nt, 2)
             for k in range(0, 2 * nz, 2)
         ],

@@ -213,7 +213,16 @@ def _cylinder_faces(r=4.0, h=3.0, n=8):
     d = np.pi / n
     p = lambda a, z: np.stack([r * np.cos(a), r * np.sin(a), np.full_like(a, z)], -1)
     return np.stack(
-        [p(phi, 0), p(phi + 2 * d, 0), p(phi + 2 * d, h), p(phi, h), p(phi + d, 0), p(phi + 2 * d, h / 2), p(phi + d, h), p(phi, h / 2)],
+        [
+            p(phi, 0),
+            p(phi + 2 * d, 0),
+            p(phi + 2 * d, h),
+            p(phi, h),
+            p(phi + d, 0),
+            p(phi + 2 * d, h / 2),
+            p(phi + d, h),
+            p(phi, h / 2),
+        ],
         axis=1,
     )
 

@@ -46,7 +46,9 @@ def test_wrap_covers_each_chamber_with_the_windings_hoop_stiffness(ci_mesh, ci_m
         mine = ci_mesh.wrap_chamber == k
         faces = ci_mesh.wrap_faces[mine]
         assert len(faces) == d.chamber_segments * d.axial_layers
-        np.testing.assert_allclose(np.linalg.norm(P[faces][..., :2] - c, axis=-1), g.chamber_outer_radius_mm, rtol=1e-12)
+        np.testing.assert_allclose(
+            np.linalg.norm(P[faces][..., :2] - c, axis=-1), g.chamber_outer_radius_mm, rtol=1e-12
+        )
         assert P[faces][..., 2].min() == 0.0 and P[faces][..., 2].max() == pytest.approx(zc, rel=1e-12)
         np.testing.assert_allclose(ci_mesh.wrap_density_mm[mine], a_f / w.wrap_pitch_mm, rtol=1e-12)
         pts = np.repeat(mine, q)
@@ -95,7 +97,9 @@ def test_inflated_wrap_is_taut_and_pulls_the_wall_in(ci_model):
     assert (N > 0).all()
     mesh, x = ci_model.mesh, ci_model.mesh.points + ci_model.u
     r = np.zeros(ci_model.ndof)  # the wrap's internal force; it acts on the nodes as -r
-    compiled.assemble_fibres(x, ci_model.fibre_conn, ci_model.fibre_B, ci_model.fibre_EV, np.zeros((0, 1), np.int64), r, np.zeros(0), False)
+    compiled.assemble_fibres(
+        x, ci_model.fibre_conn, ci_model.fibre_B, ci_model.fibre_EV, np.zeros((0, 1), np.int64), r, np.zeros(0), False
+    )
     f = -r.reshape(-1, 3)
     g = ci_model.robot.geometry
     for k in range(g.n_chambers):
