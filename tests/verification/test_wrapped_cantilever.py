@@ -14,7 +14,8 @@ over the annulus this is mu eps^2 (3/2 + B^2/(2 A^2)): an axial modulus
 E_w = mu (3 + B^2/A^2) = 7 mu instead of 3 mu, for the chamber's mean strain only (a
 hoop-inextensible wrap keeps its perimeter but not its shape: it can ovalise without hoop
 strain, so the strain's variation across the chamber is unconstrained). A chamber under
-tension has a slack wrap. Bending the section towards chamber 0 (gravity along +x), chamber 0 is on the compressed side and chambers 1
+tension has a slack wrap. Bending the section towards chamber 0 (gravity along +x), chamber 0
+is on the compressed side and chambers 1
 and 2 (x = -2.75 mm) on the stretched side, so the section is the unwrapped one plus
 (E_w - 3 mu) on chamber 0's annulus area at x = pitch radius, about the shifted neutral axis:
 
