@@ -20,7 +20,7 @@ lower corner; basis the orthonormalised [every other corner's state minus u0, h 
 every corner] (h the mean level spacing; 31 vectors for three chambers), zero on the
 clamp (the same affine space whichever corner is the offset); the physics the same
 :class:`~softnav.rom.model.ReducedModel` (the rubber cells sampled per box by
-:mod:`softnav.rom.box_ecsw`, the trusses complete, the faces as their exact polynomial)
+:mod:`softnav.rom.box_ecsw`, the fibre points complete, the faces as their exact polynomial)
 solved by the same reduced Newton.
 Measured on the paper robot (``benchmarks/bench_rom.py``, 20 random held-out pressures):
 tip error max 0.181 mm, axis max 0.136 deg with the default ECSW (0.171 mm / 0.124 deg
@@ -295,7 +295,7 @@ class LocalRom:
         if self.boxes is not None:
             ids, w = self.boxes[lo]
             full = self.sample
-            sample = RomSample(ids, w, full.trusses, full.truss_w, full.faces, full.face_w)
+            sample = RomSample(ids, w, full.fibres, full.fibre_w, full.faces, full.face_w)
         rm = ReducedModel(self.model, B, sample, offset=u0)
         rm.faces = [QuadraticFaces(f) if isinstance(f, FaceFamily) else f for f in rm.faces]
         out = (rm, u0, B)

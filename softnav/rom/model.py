@@ -1,8 +1,8 @@
 """The hyper-reduced model and its Newton solver: the full model's physics in reduced
 coordinates q (u = Phi q, Phi orthonormal, zero on the clamp).
 
-Residual R(q, p) = f_solid,r(q) + f_truss,r(q) - sum_k p_k l_k(q) - g_r, with the solid cells,
-the fibre trusses and each chamber's pressure faces hyper-reduced by ECSW samples and
+Residual R(q, p) = f_solid,r(q) + f_fibre,r(q) - sum_k p_k l_k(q) - g_r, with the solid cells,
+the wrap's fibre points and each chamber's pressure faces hyper-reduced by ECSW samples and
 weights (:mod:`softnav.rom.sampled`), and the gravity load g_r = Phi^T f_g projected once
 (a dead load: exact). Its tangent K_r = dR/dq is exact (consistent cell pressures, the
 sampled load stiffness of the follower pressure), so Newton converges quadratically and
@@ -21,20 +21,21 @@ import numba as nb
 import numpy as np
 
 from softnav.fem.solve import TipPose
-from softnav.rom.sampled import FaceFamily, QuadraticFaces, SolidFamily, TrussFamily, node_dofs
+from softnav.rom.sampled import FaceFamily, FibreFamily, QuadraticFaces, SolidFamily, node_dofs
 
 
 @dataclass
 class RomSample:
     """The ECSW sample: element ids and weights of each family.
 
-    hexes, hex_w : (E_h,) int, float; trusses, truss_w : (E_t,); faces[k], face_w[k] :
-    chamber k's sampled faces (row ids in ``mesh.pressure_faces[k]``) and weights."""
+    hexes, hex_w : (E_h,) int, float (rows of ``model.conn``); fibres, fibre_w : (E_f,) the
+    wrap's fibre points (rows of ``model.fibre_conn``); faces[k], face_w[k] : chamber k's
+    sampled faces (row ids in ``mesh.pressure_faces[k]``) and weights."""
 
     hexes: np.ndarray
     hex_w: np.ndarray
-    trusses: np.ndarray
-    truss_w: np.ndarray
+    fibres: np.ndarray
+    fibre_w: np.ndarray
     faces: list
     face_w: list
 
@@ -45,16 +46,16 @@ class RomSample:
         return cls(
             np.arange(len(model.conn)),
             np.ones(len(model.conn)),
-            np.arange(len(model.mesh.trusses)),
-            np.ones(len(model.mesh.trusses)),
+            np.arange(len(model.fibre_conn)),
+            np.ones(len(model.fibre_conn)),
             [np.arange(k) for k in nf],
             [np.ones(k) for k in nf],
         )
 
     @property
     def n_elements(self) -> int:
-        """Number of sampled elements: cells, trusses and the faces of every chamber."""
-        return int(len(self.hexes) + len(self.trusses) + sum(len(f) for f in self.faces))
+        """Number of sampled elements: cells, fibre points and the faces of every chamber."""
+        return int(len(self.hexes) + len(self.fibres) + sum(len(f) for f in self.faces))
 
 
 @nb.njit(cache=True)
@@ -101,7 +102,7 @@ class ReducedModel:
         self.n_chambers = model.mesh.n_chambers
         self.sample = sample
         self.solid = SolidFamily(model, sample.hexes, basis, sample.hex_w, u0)
-        self.truss = TrussFamily(model, sample.trusses, basis, sample.truss_w, u0)
+        self.fibre = FibreFamily(model, sample.fibres, basis, sample.fibre_w, u0)
         # each chamber's sampled faces, or their exact polynomial (softnav.rom.local)
         self.faces: list[FaceFamily | QuadraticFaces] = [
             FaceFamily(model, k, sample.faces[k], basis, sample.face_w[k], u0) for k in range(self.n_chambers)
@@ -120,7 +121,7 @@ class ReducedModel:
         R = np.zeros(n)
         K = np.zeros((n, n))
         self.solid.add(q, R, K, tangent)
-        self.truss.add(q, R, K, tangent)
+        self.fibre.add(q, R, K, tangent)
         L = np.zeros((n, self.n_chambers))
         for k, fam in enumerate(self.faces):
             fam.p_mpa = float(p_kpa[k]) * 1e-3

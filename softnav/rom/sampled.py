@@ -10,12 +10,17 @@ leave each element's force and matrix unscattered (the force in r, the matrix in
 ``data`` array at positions 0..), so the weights are applied in the projection, and the
 same code serves every element type.
 
-Mixed u/p: the Q1/P0 cell pressure and dilatation are cell-local, so they condense per
-sampled cell. The reduced model uses the consistent cell pressure p = K (v(u)/V - 1)
-(its geometric term too), so that K_r is the exact Hessian of the reduced potential:
-the exact reduced tangent gives the exact tip sensitivities (the full Newton carries a
-linearised p instead, which agrees at equilibrium; ``solid.assemble_residual_tangent``).
-The cell volume v(u) is one cheap pass (:func:`cell_volumes`, the kernel's own Q1 volume).
+Mixed u/p: the cells' discontinuous pressure / dilatation field (the model's own basis,
+``model.basis`` of :func:`softnav.fem.solid.pressure_basis`: P1 on the robot, P0 on
+request) is cell-local, so it condenses per sampled cell. The reduced model uses the
+consistent pressure coefficients p = K Minv (v(u) - M0) (v the cell's volume moments
+int Np J dV) in its geometric term too, so that K_r is the exact Hessian of the reduced
+potential: the exact reduced tangent gives the exact tip sensitivities (the full Newton
+carries a linearised p instead, which agrees at equilibrium;
+``solid.assemble_residual_tangent``). The moments v(u) are one cheap pass
+(:func:`cell_moments`, the kernel's own). Every size (nodes per cell, quadrature points,
+pressure modes, nodes per face and per fibre point) is the model's: the families hold no
+element of their own.
 """
 
 from __future__ import annotations
@@ -74,26 +79,30 @@ def element_contributions(Phi, re, out):
 
 
 @nb.njit(cache=True)
-def cell_volumes(dNdX, dV, u, out):
-    """out (E,) = deformed volumes sum_q det(F_q) dV_q of the private-node cells
-    (cell e owns nodes 8e..8e+7 of u (8E, 3))."""
+def cell_moments(conn, dNdX, dV, Np, u, out):
+    """out (E, m) = deformed volume moments sum_q Np_qm det(F_q) dV_q of the cells
+    (conn (E, k) node ids into u (., 3); dNdX (E, q, k, 3), dV (E, q), Np (E, q, m): the
+    model's element gradients and pressure basis), as the solid kernel computes them."""
     F = np.empty((3, 3))
+    nq, na, nm = dNdX.shape[1], dNdX.shape[2], Np.shape[2]
     for e in range(dV.shape[0]):
-        v = 0.0
-        for q in range(8):
+        for m in range(nm):
+            out[e, m] = 0.0
+        for q in range(nq):
             for i in range(3):
                 for j in range(3):
                     s = 1.0 if i == j else 0.0
-                    for a in range(8):
-                        s += u[8 * e + a, i] * dNdX[e, q, a, j]
+                    for a in range(na):
+                        s += u[conn[e, a], i] * dNdX[e, q, a, j]
                     F[i, j] = s
             det = (
                 F[0, 0] * (F[1, 1] * F[2, 2] - F[1, 2] * F[2, 1])
                 + F[0, 1] * (F[1, 2] * F[2, 0] - F[1, 0] * F[2, 2])
                 + F[0, 2] * (F[1, 0] * F[2, 1] - F[1, 1] * F[2, 0])
             )
-            v += det * dV[e, q]
-        out[e] = v
+            jdv = det * dV[e, q]
+            for m in range(nm):
+                out[e, m] += Np[e, q, m] * jdv
 
 
 def _private(conn: np.ndarray, k: int) -> np.ndarray:
@@ -110,7 +119,7 @@ def node_dofs(nodes: np.ndarray) -> np.ndarray:
 
 
 class Family:
-    """One kind of element (solid cells, fibre trusses, one chamber's pressure faces) on a
+    """One kind of element (solid cells, fibre points, one chamber's pressure faces) on a
     sample ``ids`` with weights ``w``, and the basis at their dofs.
 
     Parameters
@@ -144,7 +153,7 @@ class Family:
         return (self._Phi2 @ q).reshape(-1, 3) + self.u0
 
     def evaluate(self, u: np.ndarray, tangent: bool) -> None:
-        """Fill self.r (element forces) and self.data (element matrices) at u (k*E, 3)."""
+        """Fill self.r (element forces) and self.data (element matrices) at u (kE, 3)."""
         raise NotImplementedError
 
     def add(self, q, fr, Kr, tangent: bool) -> None:
@@ -154,7 +163,7 @@ class Family:
         self.evaluate(self.local_u(q), tangent)
         kd = self.Phi.shape[1]
         # the projection as BLAS products: fr += Phi^T (w r); Kr += Phi^T [w_e K_e Phi_e]_e, the
-        # last one (24 n^2 per cell, most of the work at n ~ 50) one (n, kE) x (kE, n) product
+        # last one (3k n^2 per element, most of the work at n ~ 50) one (n, 3kE) x (3kE, n) product
         # (measured: 3-6x faster than the numba loop of :func:`project`, the reference)
         fr += self._Phi2.T @ (self.r.reshape(self.E, kd) * self.w[:, None]).ravel()
         if tangent:
@@ -172,28 +181,33 @@ class Family:
 
 
 class SolidFamily(Family):
-    """Solid cells (Q1/P0) of the model's law."""
+    """Solid cells of the model's element, law and pressure field (``model.conn``,
+    ``dNdX``, ``dV``, ``basis``)."""
 
     def __init__(self, model, ids: np.ndarray, basis: np.ndarray, w: np.ndarray, offset=None):
         ids = np.asarray(ids, np.int64)
         conn = model.conn[ids]
         super().__init__(conn, basis, w, offset)
-        self.conn = _private(conn, 8)
+        self.conn = _private(conn, conn.shape[1])
         self.law, self.bulk = model.law, model.bulk
         self.dNdX = np.ascontiguousarray(model.dNdX[ids])
         self.dV = np.ascontiguousarray(model.dV[ids])
-        self.Vcell = self.dV.sum(1)
-        self.v = self.Vcell.copy()
-        self.g = np.zeros((self.E, 24))
-        self.p = np.zeros(self.E)
+        #: the cells' pressure basis (Np (E, q, m), M0 (E, m), Minv (E, m, m))
+        self.pbasis = tuple(np.ascontiguousarray(a[ids]) for a in model.basis)
+        M0 = self.pbasis[1]
+        self.v = M0.copy()
+        self.g = np.zeros((*M0.shape, 3 * conn.shape[1]))
+        self.p = np.zeros(M0.shape)
 
     def evaluate(self, u, tangent):
-        """Cell forces at u (8E, 3) mm; with ``tangent``, the matrices at the consistent cell pressure."""
+        """Cell forces at u (kE, 3) mm; with ``tangent``, the matrices at the consistent
+        pressure coefficients K Minv (v(u) - M0)."""
         self.r[:] = 0.0
         if tangent:
             self.data[:] = 0.0
-            cell_volumes(self.dNdX, self.dV, u, self.v)
-            self.p[:] = self.bulk * (self.v / self.Vcell - 1.0)
+            _, M0, Minv = self.pbasis
+            cell_moments(self.conn, self.dNdX, self.dV, self.pbasis[0], u, self.v)
+            self.p[:] = self.bulk * np.einsum("hij,hj->hi", Minv, self.v - M0)
             solid.assemble_residual_tangent(
                 self.conn,
                 self.dNdX,
@@ -207,28 +221,34 @@ class SolidFamily(Family):
                 self.data,
                 self.v,
                 self.g,
+                self.pbasis,
             )
         else:
-            solid.assemble_residual(self.conn, self.dNdX, self.dV, u, self.law, self.bulk, self.r, self.v, self.g)
+            solid.assemble_residual(
+                self.conn, self.dNdX, self.dV, u, self.law, self.bulk, self.r, self.v, self.g, self.pbasis
+            )
 
 
-class TrussFamily(Family):
-    """Tension-only fibre trusses (``compiled.assemble_trusses``)."""
+class FibreFamily(Family):
+    """The wrap's tension-only fibre points (``model.fibre_conn``, ``fibre_B``,
+    ``fibre_EV``; ``compiled.assemble_fibres``): each point is one element of the family,
+    with the nodes of its wrap face."""
 
     def __init__(self, model, ids: np.ndarray, basis: np.ndarray, w: np.ndarray, offset=None):
         ids = np.asarray(ids, np.int64)
-        lines = np.asarray(model.mesh.trusses, np.int64)[ids].reshape(-1, 2)
-        super().__init__(lines, basis, w, offset)
-        self.lines = _private(lines, 2)
-        self.X = np.ascontiguousarray(model.mesh.points[lines].reshape(-1, 3))
-        self.EA = np.ascontiguousarray(np.asarray(model.truss_EA, float)[ids])
+        conn = np.asarray(model.fibre_conn, np.int64)[ids]
+        super().__init__(conn, basis, w, offset)
+        self.conn = _private(conn, conn.shape[1])
+        self.X = np.ascontiguousarray(model.mesh.points[conn].reshape(-1, 3))
+        self.B = np.ascontiguousarray(np.asarray(model.fibre_B, float)[ids])
+        self.EV = np.ascontiguousarray(np.asarray(model.fibre_EV, float)[ids])
 
     def evaluate(self, u, tangent):
-        """Truss forces (tension only) at u (2E, 3) mm; with ``tangent``, their matrices."""
+        """Fibre forces (tension only) at u (kE, 3) mm; with ``tangent``, their matrices."""
         self.r[:] = 0.0
         if tangent:
             self.data[:] = 0.0
-        compiled.assemble_trusses(u, self.X, self.lines, self.EA, self.pos, self.r, self.data, tangent, SLACK_STRAIN)
+        compiled.assemble_fibres(self.X + u, self.conn, self.B, self.EV, self.pos, self.r, self.data, tangent, SLACK_STRAIN)
 
 
 class FaceFamily(Family):
@@ -238,14 +258,15 @@ class FaceFamily(Family):
 
     def __init__(self, model, chamber: int, ids: np.ndarray, basis: np.ndarray, w: np.ndarray, offset=None):
         ids = np.asarray(ids, np.int64)
-        faces = np.asarray(model.mesh.pressure_faces[chamber], np.int64)[ids].reshape(-1, 4)
+        every = np.asarray(model.mesh.pressure_faces[chamber], np.int64)
+        faces = every[ids].reshape(-1, every.shape[1])
         super().__init__(faces, basis, w, offset)
-        self.faces = _private(faces, 4)
+        self.faces = _private(faces, faces.shape[1])
         self.X = np.ascontiguousarray(model.mesh.points[faces].reshape(-1, 3))
         self.p_mpa = 0.0
 
     def evaluate(self, u, tangent):
-        """Load per unit pressure at u (4E, 3) mm; with ``tangent``, -p dF/dx at ``self.p_mpa``."""
+        """Load per unit pressure at u (kE, 3) mm; with ``tangent``, -p dF/dx at ``self.p_mpa``."""
         self.r[:] = 0.0
         if tangent:
             self.data[:] = 0.0
@@ -257,12 +278,13 @@ class QuadraticFaces:
     """A chamber's complete follower-pressure load in reduced coordinates as its exact
     quadratic polynomial: L(q) = L0 + M q + Q(q, q) / 2, the load stiffness -p (M + Q q).
 
-    Exact because the load on a bilinear face, -sum_gauss N_a (x_xi x x_eta), is quadratic
-    in the nodal positions and the 2 x 2 Gauss rule integrates it exactly (degree 2 per
-    direction). Built from a :class:`FaceFamily` (every face, weight 1): L0 and M at q = 0,
+    Exact because the discrete load on a face, -sum_gauss w N_a (x_xi x x_eta), is a
+    quadratic form of the nodal positions (x_xi and x_eta are linear in them) whatever the
+    face's shape functions and quadrature (the 8-node faces' 3 x 3 points here), and
+    u = u0 + B q is affine in q. Built from a :class:`FaceFamily` (every face, weight 1): L0 and M at q = 0,
     Q by differences of M along each mode, exact for a linear M whatever the step.
-    Evaluating it costs ~n^3 flops (0.03 ms at n = 31) against ~0.4 ms per chamber for the
-    faces themselves (measured on the paper robot)."""
+    Evaluating it costs ~n^3 flops (0.03 ms at n = 31) against the faces' own kernel
+    (``benchmarks/bench_rom.py`` prints both)."""
 
     def __init__(self, fam: FaceFamily):
         n = fam.n
