@@ -183,7 +183,7 @@ def main() -> None:
             if getattr(rom, "boxes", None) is None
             else [int(min(len(b[0]) for b in rom.boxes.values())), int(max(len(b[0]) for b in rom.boxes.values()))]
         ),
-        "sampled_trusses": len(rom.sample.trusses),
+        "sampled_fibre_points": len(rom.sample.fibres),
         "sampled_faces": int(sum(len(f) for f in rom.sample.faces)),
         "rom_build_s": build_s,
         "load_average": load_avg(),

@@ -1016,7 +1016,7 @@ class Rom(_Model):
     #: 8 levels 0, .1, .25, ... gave 0.31 mm at 1.1 kPa; these 9 give 0.17 mm)
     lattice_levels: list[Finite] = [0.0, 0.04, 0.1, 0.2, 0.35, 0.5, 0.65, 0.8, 1.0]
     #: the local model's ECSW of the rubber cells per lattice box (softnav.rom.box_ecsw),
-    #: relative tolerance in the energy norm; null: every cell (the trusses and faces are
+    #: relative tolerance in the energy norm; null: every cell (the fibre points and faces are
     #: always complete). Measured on the paper robot (prototype, 20 held-out points):
     #: 5e-4 keeps 276-350 of 1152 cells, tip error max 0.177 mm, a warm step 15.8 ms (every
     #: cell: 0.171 mm, 74 ms); 1e-3 keeps 224-301, 0.318 mm, 14.2 ms

@@ -815,8 +815,8 @@ ROM_FIELDS: dict[str, str] = {
     "singular_values": "f8",  # (r,) of the rotated snapshot set
     "hexes": "i8",  # (E_h,) sampled solid cells
     "hex_weights": "f8",  # (E_h,) their ECSW weights
-    "trusses": "i8",  # (E_t,) sampled fibre trusses
-    "truss_weights": "f8",
+    "fibre_points": "i8",  # (E_f,) sampled fibre points of the wrap (rows of the model's fibre_conn)
+    "fibre_point_weights": "f8",
     "validation_pressure_kpa": "f8",  # (V, N) held-out random pressures
     "validation_tip_error_mm": "f8",  # (V,) reduced vs full FEM tip position
     "validation_axis_error_deg": "f8",  # (V,) reduced vs full FEM tip axis

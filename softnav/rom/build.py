@@ -25,6 +25,7 @@ from softnav.config import Config
 from softnav.errors import InputError
 from softnav.hashing import sections_hash
 from softnav.rom.model import RomSample
+from softnav.rom.sampled import element_name
 
 log = logging.getLogger(__name__)
 
@@ -121,6 +122,8 @@ class RomBuild:
     rotation_copies: bool = True
     #: the lattice (rom.h5's LOCAL_ROM_FIELDS)
     lattice: dict = field(default_factory=dict)
+    #: the full model's solid element (rom.h5's ``element``, softnav.rom.sampled.element_name)
+    element: str = ""
 
 
 def rotation_copies(cfg: Config, points: np.ndarray):
@@ -260,6 +263,7 @@ def build_rom(cfg: Config, sweep_path: Path, progress=None, workers: int = 1) ->
         timing,
         maps is not None,
         lattice=arrays,
+        element=element_name(model),
     )
 
 

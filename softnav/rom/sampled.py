@@ -105,6 +105,18 @@ def cell_moments(conn, dNdX, dV, Np, u, out):
                 out[e, m] += Np[e, q, m] * jdv
 
 
+#: the pressure degree of the cells' discontinuous field by its number of modes
+#: (``solid.pressure_basis``: P0 the constant, P1 the complete linear polynomial)
+_PRESSURE_DEGREE_OF_MODES = {1: 0, 4: 1}
+
+
+def element_name(model) -> str:
+    """The solid element of a full model, as rom.h5 records it: ``hex<nodes per cell>p<pressure
+    degree>``, e.g. ``hex20p1`` (the robot's 20-node cells with the P1 pressure field)."""
+    modes = int(model.basis[1].shape[1])
+    return f"hex{int(model.conn.shape[1])}p{_PRESSURE_DEGREE_OF_MODES.get(modes, modes)}"
+
+
 def _private(conn: np.ndarray, k: int) -> np.ndarray:
     return np.arange(len(conn) * k, dtype=np.int64).reshape(len(conn), k)
 

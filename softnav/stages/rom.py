@@ -25,14 +25,14 @@ __all__ = ["RomStage", "RomSummary", "TruthRomStage", "build_rom_file", "load_ro
 
 @dataclass(frozen=True)
 class RomSummary(Summary):
-    """A reduced model: the size of a cell's basis and the elements, trusses and faces it
+    """A reduced model: the size of a cell's basis and the cells, fibre points and faces it
     integrates, the largest tip position and axis errors on the held-out validation points,
     the lattice's full FEM states and how the cells are sampled (``cells``)."""
 
     name: str
     basis_size: int
     hexes: int
-    trusses: int
+    fibre_points: int
     faces: int
     validation_tip_error_max_mm: float
     validation_axis_error_max_deg: float
@@ -146,7 +146,7 @@ def build_rom_file(cfg: Config, sweep_path: Path, output: Path, ctx: RunContext)
         "config_sha256": rom_hash(cfg),
         "sweep_sha256": file_hash(sweep_path),
         "mesh_sha256": schema.mesh_sha256(build_mesh(cfg.robot)),
-        "element": "q1p0",  # the solid element (softnav.fem.solid), the only one
+        "element": b.element,  # the full model's solid element (softnav.rom.sampled.element_name)
         "law": cfg.robot.material.law,
         "n_chambers": cfg.robot.geometry.n_chambers,
         "basis_size": cell_basis,
@@ -161,8 +161,8 @@ def build_rom_file(cfg: Config, sweep_path: Path, output: Path, ctx: RunContext)
         "singular_values": b.singular_values,
         "hexes": s.hexes,
         "hex_weights": s.hex_w,
-        "trusses": s.trusses,
-        "truss_weights": s.truss_w,
+        "fibre_points": s.fibres,
+        "fibre_point_weights": s.fibre_w,
         "validation_pressure_kpa": b.validation_pressure_kpa,
         "validation_tip_error_mm": b.validation_tip_error_mm,
         "validation_axis_error_deg": b.validation_axis_error_deg,
@@ -175,7 +175,7 @@ def build_rom_file(cfg: Config, sweep_path: Path, output: Path, ctx: RunContext)
         name=cfg.name,
         basis_size=cell_basis,
         hexes=len(s.hexes),
-        trusses=len(s.trusses),
+        fibre_points=len(s.fibres),
         faces=int(sum(len(f) for f in s.faces)),
         validation_tip_error_max_mm=float(b.errors["validation_tip_error_max_mm"]),
         validation_axis_error_max_deg=float(b.errors["validation_axis_error_max_deg"]),
@@ -184,6 +184,6 @@ def build_rom_file(cfg: Config, sweep_path: Path, output: Path, ctx: RunContext)
         cells=(
             "every element"
             if cfg.rom.local_ecsw_tolerance is None
-            else f"ECSW {b.errors['box_cells_min']}-{b.errors['box_cells_max']} cells per box (all trusses, faces)"
+            else f"ECSW {b.errors['box_cells_min']}-{b.errors['box_cells_max']} cells per box (all fibre points, faces)"
         ),
     )

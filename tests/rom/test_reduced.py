@@ -75,7 +75,7 @@ def test_hyper_reduced_tangent_is_the_derivative_of_its_residual(fem):
         sel = np.sort(rng.choice(ids, size=max(1, len(ids) // 5), replace=False))
         return sel, rng.uniform(0.5, 3.0, size=len(sel))
 
-    h, t = pick(full.hexes), pick(full.trusses)
+    h, t = pick(full.hexes), pick(full.fibres)
     faces = [pick(f) for f in full.faces]
     sample = RomSample(*h, *t, [f[0] for f in faces], [f[1] for f in faces])
     rom = ReducedModel(model, Phi, sample)
@@ -163,7 +163,7 @@ def test_blas_projection_matches_the_element_loop(fem):
     rng = np.random.default_rng(3)
     rom = ReducedModel(model, Phi, RomSample.full(model))
     q = Phi.T @ states[-1].ravel()
-    for fam in (rom.solid, rom.truss, rom.faces[0]):
+    for fam in (rom.solid, rom.fibre, rom.faces[0]):
         fam.w = rng.uniform(0.5, 2.0, size=fam.E)
         fam.p_mpa = 0.02
         n = Phi.shape[1]
