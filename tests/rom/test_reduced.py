@@ -14,6 +14,10 @@ from softnav.mesh.build import build_mesh
 from softnav.rom.basis import rotate_field, rotation_maps
 from softnav.rom.model import ReducedModel, ReducedNewton, RomSample
 
+#: the module fixture's three full solves of the ci robot (20-node cells): ~110 s at load 8
+#: (tests/rom/test_sampled.py is the fast full-sampling check)
+pytestmark = pytest.mark.slow
+
 P_STAR = np.array([22.0, 14.0, 6.0])
 
 
