@@ -154,6 +154,13 @@ class Family:
         u0 = np.zeros(basis.shape[0]) if offset is None else np.asarray(offset, float).ravel()
         self.u0 = np.ascontiguousarray(u0[dofs.ravel()].reshape(-1, 3))
         self.w = np.ascontiguousarray(w, float)
+        # runs of consecutive elements on the same nodes (the fibre points of one wrap face)
+        # are summed before the projection: one basis block per run instead of per element
+        same = np.all(nodes[1:] == nodes[:-1], axis=1) if self.E > 1 else np.zeros(0, bool)
+        self._starts = np.flatnonzero(np.concatenate([[True], ~same])) if self.E else np.zeros(0, np.int64)
+        self._runs = len(self._starts) < self.E
+        self._PhiR = np.ascontiguousarray(self.Phi[self._starts]) if self._runs else self.Phi
+        self._PhiR2 = self._PhiR.reshape(-1, self.n)
         kd = dofs.shape[1]
         self.r = np.zeros(self.E * kd)
         self.data = np.zeros(self.E * kd * kd)
@@ -176,11 +183,17 @@ class Family:
         kd = self.Phi.shape[1]
         # the projection as BLAS products: fr += Phi^T (w r); Kr += Phi^T [w_e K_e Phi_e]_e, the
         # last one (3k n^2 per element, most of the work at n ~ 50) one (n, 3kE) x (3kE, n) product
-        # (measured: 3-6x faster than the numba loop of :func:`project`, the reference)
-        fr += self._Phi2.T @ (self.r.reshape(self.E, kd) * self.w[:, None]).ravel()
+        # (measured: 3-6x faster than the numba loop of :func:`project`, the reference); the
+        # elements of a run on the same nodes summed first
+        re = self.r.reshape(self.E, kd) * self.w[:, None]
+        if self._runs:
+            re = np.add.reduceat(re, self._starts, axis=0)
+        fr += self._PhiR2.T @ re.ravel()
         if tangent:
             Ke = self.data.reshape(self.E, kd, kd) * self.w[:, None, None]
-            Kr += self._Phi2.T @ np.matmul(Ke, self.Phi).reshape(-1, self.n)
+            if self._runs:
+                Ke = np.add.reduceat(Ke, self._starts, axis=0)
+            Kr += self._PhiR2.T @ np.matmul(Ke, self._PhiR).reshape(-1, self.n)
 
     def contributions(self, q) -> np.ndarray:
         """(E, n): Phi_e^T f_e(Phi q) of each element, unweighted (ECSW training)."""

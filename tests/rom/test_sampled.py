@@ -104,3 +104,27 @@ def test_cell_moments_are_the_solid_kernels(tiny):
     cell_moments(model.conn, model.dNdX, model.dV, model.basis[0], u, got)
     np.testing.assert_allclose(got, v, rtol=1e-13, atol=1e-13 * np.abs(v).max())
     assert np.abs(v - model.basis[1]).max() > 1e-3 * np.abs(model.basis[1]).max()  # it did deform
+
+
+def test_projection_matches_the_element_loop(tiny):
+    """Family.add's BLAS products (a wrap face's fibre points summed before projecting)
+    against the plain per-element loop (sampled.project), with random positive weights."""
+    from softnav.rom.sampled import project
+
+    model = tiny
+    u0, Phi = _state_and_basis(model)
+    rom = ReducedModel(model, Phi, RomSample.full(model), offset=u0)
+    q = np.random.default_rng(1).normal(size=Phi.shape[1]) * 0.05
+    rng = np.random.default_rng(3)
+    assert rom.fibre._runs and not rom.solid._runs  # 4 fibre points per wrap face
+    for fam in (rom.solid, rom.fibre, rom.faces[0]):
+        fam.w = rng.uniform(0.5, 2.0, size=fam.E)
+        fam.p_mpa = 0.02
+        n = Phi.shape[1]
+        R, K = np.zeros(n), np.zeros((n, n))
+        fam.add(q, R, K, True)
+        kd = fam.Phi.shape[1]
+        R2, K2 = np.zeros(n), np.zeros((n, n))
+        project(fam.Phi, fam.w, fam.r.reshape(fam.E, kd), fam.data.reshape(fam.E, kd, kd), R2, K2, True)
+        np.testing.assert_allclose(R, R2, rtol=0, atol=1e-12 * np.abs(R2).max())
+        np.testing.assert_allclose(K, K2, rtol=0, atol=1e-12 * np.abs(K2).max())
