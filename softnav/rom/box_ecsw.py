@@ -1,9 +1,11 @@
 """ECSW of the solid cells per lattice box of the local model (``rom.local_ecsw_tolerance``).
 
-The rubber's 1152 cells cost ~90 % of an evaluation of the local model (measured on the
-paper robot: 44.5 of 50 ms with the tangent; the trusses 0.5 ms, each chamber's faces
-0.6 ms), so only the cells are sampled: the fibre trusses and the pressure faces stay
-complete and exact.
+The rubber cells cost ~90 % of an evaluation of the local model (measured on the paper
+robot with the 8-node element: 44.5 of 50 ms with the tangent; the trusses 0.5 ms, each
+chamber's faces 0.6 ms; on the ci robot with the 20-node element, one BLAS thread, CPU
+time at n = 31: the 552 cells 73 ms, the 768 fibre points 4.9 ms, a chamber's faces 0.7 ms,
+their polynomial 0.03 ms), so only the cells are sampled: the wrap's fibre points and the
+pressure faces stay complete and exact.
 
 Training (per box; Farhat, Avery, Chapman & Cortial 2014, with the rows in the energy
 norm): the states are the box's 2^N corner states, N tangent states per corner

@@ -22,7 +22,9 @@ clamp (the same affine space whichever corner is the offset); the physics the sa
 :class:`~softnav.rom.model.ReducedModel` (the rubber cells sampled per box by
 :mod:`softnav.rom.box_ecsw`, the fibre points complete, the faces as their exact polynomial)
 solved by the same reduced Newton.
-Measured on the paper robot (``benchmarks/bench_rom.py``, 20 random held-out pressures):
+Measured on the paper robot with the 8-node Q1/P0 cells and the wrap's hoop-ring trusses
+(``benchmarks/bench_rom.py``, 20 random held-out pressures; not yet re-measured on the
+20-node element, docs/rom.md "Element"):
 tip error max 0.181 mm, axis max 0.136 deg with the default ECSW (0.171 mm / 0.124 deg
 with every cell); with the uniform-ish levels 0, .1, .25, .4, ... (unreduced prototype)
 0.31 mm, at a chamber at 1.1 kPa, the rings' band.

@@ -238,8 +238,8 @@ def test_rotated_box_samples_give_the_rotated_solution(hyper):
 
 @pytest.mark.slow  # the local model's lattice sweep (module fixture)
 def test_quadratic_faces_are_the_pressure_faces_exactly(local):
-    """The follower load on bilinear faces is quadratic in the positions and the 2 x 2 Gauss
-    rule integrates it exactly: the polynomial equals the faces' own load and load
+    """The discrete follower load on the 8-node faces (3 x 3 Gauss points) is a quadratic
+    form of the nodal positions: the polynomial equals the faces' own load and load
     stiffness at states far from the expansion point."""
     from softnav.rom.sampled import FaceFamily, QuadraticFaces
 

@@ -128,3 +128,28 @@ def test_projection_matches_the_element_loop(tiny):
         project(fam.Phi, fam.w, fam.r.reshape(fam.E, kd), fam.data.reshape(fam.E, kd, kd), R2, K2, True)
         np.testing.assert_allclose(R, R2, rtol=0, atol=1e-12 * np.abs(R2).max())
         np.testing.assert_allclose(K, K2, rtol=0, atol=1e-12 * np.abs(K2).max())
+
+
+def test_quadratic_faces_are_the_8_node_faces_exactly(tiny):
+    """The discrete follower load on the 8-node faces (3 x 3 Gauss points) is a quadratic
+    form of the nodal positions, so its polynomial in q (built from the load and load
+    stiffness at q = 0 and at the unit vectors) equals the faces' own kernel far away."""
+    from softnav.rom.sampled import FaceFamily, QuadraticFaces
+
+    model = tiny
+    u0, Phi = _state_and_basis(model)
+    n = Phi.shape[1]
+    rng = np.random.default_rng(9)
+    for k in range(model.mesh.n_chambers):
+        every = np.arange(len(model.mesh.pressure_faces[k]))
+        poly = QuadraticFaces(FaceFamily(model, k, every, Phi, np.ones(len(every)), u0))
+        ref = FaceFamily(model, k, every, Phi, np.ones(len(every)), u0)
+        q = rng.normal(size=n) * 2.0  # mm per mode
+        ref.p_mpa = poly.p_mpa = 0.03
+        a, Ka = np.zeros(n), np.zeros((n, n))
+        b, Kb = np.zeros(n), np.zeros((n, n))
+        ref.add(q, a, Ka, True)
+        poly.add(q, b, Kb, True)
+        np.testing.assert_allclose(b, a, rtol=0, atol=1e-10 * np.abs(a).max())
+        np.testing.assert_allclose(Kb, Ka, rtol=0, atol=1e-10 * np.abs(Ka).max())
+        assert np.abs(Ka).max() / ref.p_mpa > 1e-3 * np.abs(a).max()  # a load stiffness there to compare
