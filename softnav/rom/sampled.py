@@ -273,7 +273,9 @@ class FibreFamily(Family):
         self.r[:] = 0.0
         if tangent:
             self.data[:] = 0.0
-        compiled.assemble_fibres(self.X + u, self.conn, self.B, self.EV, self.pos, self.r, self.data, tangent, SLACK_STRAIN)
+        compiled.assemble_fibres(
+            self.X + u, self.conn, self.B, self.EV, self.pos, self.r, self.data, tangent, SLACK_STRAIN
+        )
 
 
 class FaceFamily(Family):

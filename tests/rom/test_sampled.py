@@ -99,7 +99,9 @@ def test_cell_moments_are_the_solid_kernels(tiny):
     u = u0.reshape(-1, 3)
     v = np.zeros(model.basis[1].shape)
     g = np.zeros((*v.shape, 3 * model.conn.shape[1]))
-    solid.assemble_residual(model.conn, model.dNdX, model.dV, u, model.law, model.bulk, np.zeros(model.ndof), v, g, model.basis)
+    solid.assemble_residual(
+        model.conn, model.dNdX, model.dV, u, model.law, model.bulk, np.zeros(model.ndof), v, g, model.basis
+    )
     got = np.zeros_like(v)
     cell_moments(model.conn, model.dNdX, model.dV, model.basis[0], u, got)
     np.testing.assert_allclose(got, v, rtol=1e-13, atol=1e-13 * np.abs(v).max())
