@@ -91,7 +91,7 @@ def test_non_blocking_rom_plant_carries_to_first_order_then_serves_the_solve(tin
         first, _ = plant.tip_pose(p)
         served_in = time.perf_counter() - t0
         np.testing.assert_allclose(first, rest.pose.position_mm + rest.dpos_du @ p, atol=2e-3)
-        deadline = time.monotonic() + 20.0
+        deadline = time.monotonic() + 120.0  # until the first solve is in (20 s on the 8-node element)
         while plant.stats()["solves"] < 2 and time.monotonic() < deadline:
             time.sleep(0.01)
         pos, _ = plant.tip_pose(p)
@@ -155,7 +155,10 @@ def test_budgeted_online_jacobian_serves_the_solve_at_its_own_pressures_or_the_n
 
     cfg, _, rom_path, rom = tiny
     cfg_json = Config.model_validate(cfg.model_dump()).model_dump_json()
-    with BudgetedRomSensitivities(cfg_json, str(rom_path), budget_s=5.0) as online:
+    # a budget every solve fits in: 5 s on the 8-node element; on the 20-node one a cold
+    # solve in a new box took > 5 s on the shared machine (load 12), hence 60 s (the step
+    # returns as soon as its solve is in, so the budget costs nothing when it is fast)
+    with BudgetedRomSensitivities(cfg_json, str(rom_path), budget_s=60.0) as online:
         for p in PATH_KPA[1:]:
             dpos, daxis = online(p)
             ref = _cold(rom, cfg.solver, p)
@@ -167,7 +170,7 @@ def test_budgeted_online_jacobian_serves_the_solve_at_its_own_pressures_or_the_n
         t0 = time.perf_counter()
         assert online(PATH_KPA[1]) is None  # nothing solved yet, and no waiting for it
         waited = time.perf_counter() - t0
-        deadline = time.monotonic() + 20.0
+        deadline = time.monotonic() + 120.0  # until the first solve is in (20 s on the 8-node element)
         while online.stats()["solves"] < 1 and time.monotonic() < deadline:
             online._collect(0.05)
         dpos, _ = online(PATH_KPA[2])  # the solve at PATH_KPA[1], handed to a step at PATH_KPA[2]
