@@ -67,8 +67,10 @@ def test_local_model_is_exact_at_its_lattice_states(local):
 def test_local_model_matches_the_full_fem_between_lattice_states(local):
     """Random pressures (not lattice nodes) against full solves from rest. The bound is
     about 3x the one measured on this 5-level lattice (max 0.018 mm, 0.024 deg over these
-    points; the paper robot's 9-level default: 0.17 mm at 20 points, docs/rom.md); a broken
-    basis, offset or state transfer is millimetres off (the 3-level lattice: 0.6 mm)."""
+    points with the 8-node Q1/P0 cells and hoop rings; 0.017 mm, 0.025 deg with the 20-node
+    P1 cells and the wrap's fibre points; the paper robot's 9-level default: 0.17 mm at 20
+    points, docs/rom.md); a broken basis, offset or state transfer is millimetres off (the
+    3-level lattice: 0.6 mm, 8-node element)."""
     cfg, _, rom, _ = local
     rng = np.random.default_rng(3)
     newton = rom.newton(cfg.solver)
