@@ -125,3 +125,23 @@ def test_cli_refuses_a_rom_of_another_config_and_a_sweep_without_snapshots(tmp_p
     res = runner.invoke(app, ["rom", str(ci), "--sweep", str(sweep), "-o", str(tmp_path / "out.h5")])
     assert res.exit_code == 2
     assert "made from another config" in res.output
+
+
+@pytest.mark.slow  # builds a tiny model (~2 s)
+def test_load_rom_refuses_a_file_of_another_element(tmp_path, ci_config):
+    """A rom.h5 of the 8-node Q1/P0 element (an earlier softnav's) is refused by name, not
+    evaluated on the 20-node model's arrays."""
+    from softnav.config import Config
+    from softnav.rom.load import load_rom
+
+    raw = ci_config.model_dump()
+    raw["robot"]["divisions"] = {"chamber_segments": 8, "axial_layers": 2, "cap_layers": 1}
+    raw["robot"]["geometry"].update(length_mm=20.0, tip_cap_mm=4.0)
+    cfg = Config.model_validate(raw)
+    data = _rom_data(10, rom_hash(cfg))
+    data.attrs.update(element="q1p0", model_kind="local")
+    data.arrays.update({name: np.zeros(0) for name in schema.LOCAL_ROM_FIELDS})
+    path = tmp_path / "rom.h5"
+    schema.write_rom(path, data)
+    with pytest.raises(InputError, match=r"element = 'q1p0', the model's is 'hex20p1'"):
+        load_rom(cfg, path)
