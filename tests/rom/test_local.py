@@ -208,7 +208,9 @@ def hyper(local, tmp_path_factory):
 def test_box_ecsw_samples_few_cells_and_stays_near_every_cell(hyper):
     """The hyper-reduced model against the same boxes with every cell (what it
     approximates): measured 0.004-0.011 mm over these points with 305-346 of the 552
-    cells; the bound is ~5x that (a wrong weight or cell map is millimetres off)."""
+    cells (8-node Q1/P0 cells, hoop rings), 0.005-0.012 mm with 272-301 (20-node P1 cells,
+    the wrap's fibre points); the bound is ~5x that (a wrong weight or cell map is
+    millimetres off)."""
     cfg, rom, full, model = hyper
     sizes = [len(ids) for ids, _ in rom.boxes.values()]
     assert len(rom.boxes) == 8 and max(sizes) < len(model.conn)
