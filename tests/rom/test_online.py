@@ -148,9 +148,15 @@ def test_online_jacobian_is_the_projected_reduced_sensitivity_and_matches_finite
 @pytest.mark.slow  # the solver process's start (imports, numba, the model): ~10 s
 def test_budgeted_online_jacobian_serves_the_solve_at_its_own_pressures_or_the_newest_older_one(tiny):
     """The real-time online Jacobian: with a budget the solve fits in, every step gets the
-    reduced sensitivities at its own pressures (those of independent solves from rest);
-    with a zero budget the step never waits, gets the newest older result, and the stats
-    count those steps as stale with their lag in kPa."""
+    reduced sensitivities at its own pressures: those of the same warm sequence solved
+    here (to round-off), and those of independent solves from rest to 2e-3 of the largest
+    entry. The latter differ by the Newton tolerance's effect on the last iterate's
+    tangent: 1e-4 held on the 8-node element; on the 20-node one measured 4.4e-4 here and
+    up to 1.8e-4 on the 5-level lattice of test_local, where the two states differ by
+    1e-8 mm, and 1e-9 with the solver tolerances tightened to 1e-9 mm / 1e-12 (so the
+    cause is the stopping point, not the model). With a zero budget the step never waits,
+    gets the newest older result, and the stats count those steps as stale with their lag
+    in kPa."""
     from softnav.control.online import BudgetedRomSensitivities
 
     cfg, _, rom_path, rom = tiny
@@ -159,11 +165,16 @@ def test_budgeted_online_jacobian_serves_the_solve_at_its_own_pressures_or_the_n
     # solve in a new box took > 5 s on the shared machine (load 12), hence 60 s (the step
     # returns as soon as its solve is in, so the budget costs nothing when it is fast)
     with BudgetedRomSensitivities(cfg_json, str(rom_path), budget_s=60.0) as online:
+        warm = rom.newton(cfg.solver)  # the solver process's sequence: rest, then each step
+        assert warm.solve(np.zeros(3)).converged
         for p in PATH_KPA[1:]:
             dpos, daxis = online(p)
+            same = warm.solve(p, with_sensitivity=True)
+            np.testing.assert_allclose(dpos, same.dpos_du, rtol=0, atol=1e-8 * np.abs(same.dpos_du).max())
+            np.testing.assert_allclose(daxis, same.daxis_du, rtol=0, atol=1e-8 * np.abs(same.daxis_du).max())
             ref = _cold(rom, cfg.solver, p)
-            np.testing.assert_allclose(dpos, ref.dpos_du, rtol=0, atol=1e-4 * np.abs(ref.dpos_du).max())
-            np.testing.assert_allclose(daxis, ref.daxis_du, rtol=0, atol=1e-4 * np.abs(ref.daxis_du).max())
+            np.testing.assert_allclose(dpos, ref.dpos_du, rtol=0, atol=2e-3 * np.abs(ref.dpos_du).max())
+            np.testing.assert_allclose(daxis, ref.daxis_du, rtol=0, atol=2e-3 * np.abs(ref.daxis_du).max())
         st = online.stats()
         assert st["fresh_fraction"] == 1.0 and st["solves"] == 4 and st["failures"] == 0
     with BudgetedRomSensitivities(cfg_json, str(rom_path), budget_s=0.0) as online:
