@@ -50,8 +50,8 @@ def _rom_data(n_nodes: int, cfg_hash: str) -> schema.RomData:
         "singular_values": np.array([3.0, 2.0, 1.0, 0.5]),
         "hexes": np.array([0, 5]),
         "hex_weights": np.array([1.5, 2.0]),
-        "trusses": np.array([1]),
-        "truss_weights": np.array([3.0]),
+        "fibre_points": np.array([1]),
+        "fibre_point_weights": np.array([3.0]),
         "validation_pressure_kpa": np.zeros((2, 3)),
         "validation_tip_error_mm": np.array([0.1, 0.2]),
         "validation_axis_error_deg": np.array([0.1, 0.3]),
@@ -61,7 +61,7 @@ def _rom_data(n_nodes: int, cfg_hash: str) -> schema.RomData:
         "config_sha256": cfg_hash,
         "sweep_sha256": "s" * 64,
         "mesh_sha256": "m" * 64,
-        "element": "q1p0",
+        "element": "hex20p1",
         "law": "neo_hooke",
         "n_chambers": 3,
         "basis_size": 4,
@@ -125,3 +125,23 @@ def test_cli_refuses_a_rom_of_another_config_and_a_sweep_without_snapshots(tmp_p
     res = runner.invoke(app, ["rom", str(ci), "--sweep", str(sweep), "-o", str(tmp_path / "out.h5")])
     assert res.exit_code == 2
     assert "made from another config" in res.output
+
+
+@pytest.mark.slow  # builds a tiny model (~2 s)
+def test_load_rom_refuses_a_file_of_another_element(tmp_path, ci_config):
+    """A rom.h5 of the 8-node Q1/P0 element (an earlier softnav's) is refused by name, not
+    evaluated on the 20-node model's arrays."""
+    from softnav.config import Config
+    from softnav.rom.load import load_rom
+
+    raw = ci_config.model_dump()
+    raw["robot"]["divisions"] = {"chamber_segments": 8, "axial_layers": 2, "cap_layers": 1}
+    raw["robot"]["geometry"].update(length_mm=20.0, tip_cap_mm=4.0)
+    cfg = Config.model_validate(raw)
+    data = _rom_data(10, rom_hash(cfg))
+    data.attrs.update(element="q1p0", model_kind="local")
+    data.arrays.update({name: np.zeros(0) for name in schema.LOCAL_ROM_FIELDS})
+    path = tmp_path / "rom.h5"
+    schema.write_rom(path, data)
+    with pytest.raises(InputError, match=r"element = 'q1p0', the model's is 'hex20p1'"):
+        load_rom(cfg, path)

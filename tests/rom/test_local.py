@@ -67,8 +67,10 @@ def test_local_model_is_exact_at_its_lattice_states(local):
 def test_local_model_matches_the_full_fem_between_lattice_states(local):
     """Random pressures (not lattice nodes) against full solves from rest. The bound is
     about 3x the one measured on this 5-level lattice (max 0.018 mm, 0.024 deg over these
-    points; the paper robot's 9-level default: 0.17 mm at 20 points, docs/rom.md); a broken
-    basis, offset or state transfer is millimetres off (the 3-level lattice: 0.6 mm)."""
+    points with the 8-node Q1/P0 cells and hoop rings; 0.017 mm, 0.025 deg with the 20-node
+    P1 cells and the wrap's fibre points; the paper robot's 9-level default: 0.17 mm at 20
+    points, docs/rom.md); a broken basis, offset or state transfer is millimetres off (the
+    3-level lattice: 0.6 mm, 8-node element)."""
     cfg, _, rom, _ = local
     rng = np.random.default_rng(3)
     newton = rom.newton(cfg.solver)
@@ -206,7 +208,9 @@ def hyper(local, tmp_path_factory):
 def test_box_ecsw_samples_few_cells_and_stays_near_every_cell(hyper):
     """The hyper-reduced model against the same boxes with every cell (what it
     approximates): measured 0.004-0.011 mm over these points with 305-346 of the 552
-    cells; the bound is ~5x that (a wrong weight or cell map is millimetres off)."""
+    cells (8-node Q1/P0 cells, hoop rings), 0.005-0.012 mm with 272-301 (20-node P1 cells,
+    the wrap's fibre points); the bound is ~5x that (a wrong weight or cell map is
+    millimetres off)."""
     cfg, rom, full, model = hyper
     sizes = [len(ids) for ids, _ in rom.boxes.values()]
     assert len(rom.boxes) == 8 and max(sizes) < len(model.conn)
@@ -238,8 +242,8 @@ def test_rotated_box_samples_give_the_rotated_solution(hyper):
 
 @pytest.mark.slow  # the local model's lattice sweep (module fixture)
 def test_quadratic_faces_are_the_pressure_faces_exactly(local):
-    """The follower load on bilinear faces is quadratic in the positions and the 2 x 2 Gauss
-    rule integrates it exactly: the polynomial equals the faces' own load and load
+    """The discrete follower load on the 8-node faces (3 x 3 Gauss points) is a quadratic
+    form of the nodal positions: the polynomial equals the faces' own load and load
     stiffness at states far from the expansion point."""
     from softnav.rom.sampled import FaceFamily, QuadraticFaces
 

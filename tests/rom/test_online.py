@@ -91,7 +91,7 @@ def test_non_blocking_rom_plant_carries_to_first_order_then_serves_the_solve(tin
         first, _ = plant.tip_pose(p)
         served_in = time.perf_counter() - t0
         np.testing.assert_allclose(first, rest.pose.position_mm + rest.dpos_du @ p, atol=2e-3)
-        deadline = time.monotonic() + 20.0
+        deadline = time.monotonic() + 120.0  # until the first solve is in (20 s on the 8-node element)
         while plant.stats()["solves"] < 2 and time.monotonic() < deadline:
             time.sleep(0.01)
         pos, _ = plant.tip_pose(p)
@@ -148,26 +148,40 @@ def test_online_jacobian_is_the_projected_reduced_sensitivity_and_matches_finite
 @pytest.mark.slow  # the solver process's start (imports, numba, the model): ~10 s
 def test_budgeted_online_jacobian_serves_the_solve_at_its_own_pressures_or_the_newest_older_one(tiny):
     """The real-time online Jacobian: with a budget the solve fits in, every step gets the
-    reduced sensitivities at its own pressures (those of independent solves from rest);
-    with a zero budget the step never waits, gets the newest older result, and the stats
-    count those steps as stale with their lag in kPa."""
+    reduced sensitivities at its own pressures: those of the same warm sequence solved
+    here (to round-off), and those of independent solves from rest to 2e-3 of the largest
+    entry. The latter differ by the Newton tolerance's effect on the last iterate's
+    tangent: 1e-4 held on the 8-node element; on the 20-node one measured 4.4e-4 here and
+    up to 1.8e-4 on the 5-level lattice of test_local, where the two states differ by
+    1e-8 mm, and 1e-9 with the solver tolerances tightened to 1e-9 mm / 1e-12 (so the
+    cause is the stopping point, not the model). With a zero budget the step never waits,
+    gets the newest older result, and the stats count those steps as stale with their lag
+    in kPa."""
     from softnav.control.online import BudgetedRomSensitivities
 
     cfg, _, rom_path, rom = tiny
     cfg_json = Config.model_validate(cfg.model_dump()).model_dump_json()
-    with BudgetedRomSensitivities(cfg_json, str(rom_path), budget_s=5.0) as online:
+    # a budget every solve fits in: 5 s on the 8-node element; on the 20-node one a cold
+    # solve in a new box took > 5 s on the shared machine (load 12), hence 60 s (the step
+    # returns as soon as its solve is in, so the budget costs nothing when it is fast)
+    with BudgetedRomSensitivities(cfg_json, str(rom_path), budget_s=60.0) as online:
+        warm = rom.newton(cfg.solver)  # the solver process's sequence: rest, then each step
+        assert warm.solve(np.zeros(3)).converged
         for p in PATH_KPA[1:]:
             dpos, daxis = online(p)
+            same = warm.solve(p, with_sensitivity=True)
+            np.testing.assert_allclose(dpos, same.dpos_du, rtol=0, atol=1e-8 * np.abs(same.dpos_du).max())
+            np.testing.assert_allclose(daxis, same.daxis_du, rtol=0, atol=1e-8 * np.abs(same.daxis_du).max())
             ref = _cold(rom, cfg.solver, p)
-            np.testing.assert_allclose(dpos, ref.dpos_du, rtol=0, atol=1e-4 * np.abs(ref.dpos_du).max())
-            np.testing.assert_allclose(daxis, ref.daxis_du, rtol=0, atol=1e-4 * np.abs(ref.daxis_du).max())
+            np.testing.assert_allclose(dpos, ref.dpos_du, rtol=0, atol=2e-3 * np.abs(ref.dpos_du).max())
+            np.testing.assert_allclose(daxis, ref.daxis_du, rtol=0, atol=2e-3 * np.abs(ref.daxis_du).max())
         st = online.stats()
         assert st["fresh_fraction"] == 1.0 and st["solves"] == 4 and st["failures"] == 0
     with BudgetedRomSensitivities(cfg_json, str(rom_path), budget_s=0.0) as online:
         t0 = time.perf_counter()
         assert online(PATH_KPA[1]) is None  # nothing solved yet, and no waiting for it
         waited = time.perf_counter() - t0
-        deadline = time.monotonic() + 20.0
+        deadline = time.monotonic() + 120.0  # until the first solve is in (20 s on the 8-node element)
         while online.stats()["solves"] < 1 and time.monotonic() < deadline:
             online._collect(0.05)
         dpos, _ = online(PATH_KPA[2])  # the solve at PATH_KPA[1], handed to a step at PATH_KPA[2]
