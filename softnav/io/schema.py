@@ -43,7 +43,7 @@ from softnav.mesh.build import Mesh
 #: Root attribute ``schema_version`` of every file; a reader refuses any other. Bumped with
 #: every change to a file's layout or to the meaning of a stored value (CHANGELOG.md); part
 #: of every pipeline stage's cache key (softnav.stages.cache).
-SCHEMA_VERSION = 3
+SCHEMA_VERSION = 4
 
 # ----------------------------------------------------------------------------- mesh.h5
 # layout: docs/schema.md, "mesh.h5"
