@@ -45,23 +45,47 @@ def _same(a, b, skip=("solve_seconds",)):
             np.testing.assert_array_equal(x, y, err_msg=name)
 
 
+#: The sweep's mechanics (copies, continuation, resume, retries, held-out points) on a coarse
+#: variant of the ci robot: 3 axial layers and 1 cap layer of the 20-node element (the ci
+#: mesh has 8 + 2) and a 3 x 3 grid (0, 27.5, 55 kPa). What is tested holds for any mesh
+#: and grid; the ci and paper meshes' physics are verified in tests/verification.
+N = 3
+STEP = 27.5
+
+
+def _coarse_data() -> dict:
+    data = yaml.safe_load(CI.read_text())
+    data["name"] = "ci_coarse"
+    data["robot"]["divisions"].update({"axial_layers": 3, "cap_layers": 1})
+    data["sweep"].update({"points_per_axis": N, "holdout_points": 3})
+    return data
+
+
 @pytest.fixture(scope="module")
-def ci_sweep(tmp_path_factory):
+def coarse(tmp_path_factory):
+    """The coarse config's file (the CLI tests run it in subprocesses)."""
+    path = tmp_path_factory.mktemp("config") / "ci_coarse.yaml"
+    path.write_text(yaml.safe_dump(_coarse_data()))
+    return path
+
+
+@pytest.fixture(scope="module")
+def ci_sweep(coarse, tmp_path_factory):
     out = tmp_path_factory.mktemp("sweep") / "sweep.h5"
-    summary = SWEEP.run(load_config(CI), {}, out, RunContext(workers=2, resume=False))
+    summary = SWEEP.run(load_config(coarse), {}, out, RunContext(workers=2, resume=False))
     return out, summary
 
 
 @pytest.fixture(scope="module")
-def ci_model():
-    cfg = load_config(CI)
+def ci_model(coarse):
+    cfg = load_config(coarse)
     return Model.build(build_mesh(cfg.robot), cfg.robot, cfg.solver)
 
 
 def test_sweep_file_layout(ci_sweep):
     out, summary = ci_sweep
     d = read_sweep(out)
-    n = 5
+    n = N
     # unique pressure vectors with at most two neighbouring chambers non-zero:
     # rest + 3 single-chamber axes x (n-1) + 3 chamber pairs x (n-1)^2
     assert d.n_samples == 1 + 3 * (n - 1) + 3 * (n - 1) ** 2
@@ -86,7 +110,7 @@ def test_grid_points_equal_solves_from_rest(ci_sweep, ci_model):
     a hundredth of the 0.01 mm the lookup needs."""
     d = read_sweep(ci_sweep[0])
     s = d.samples
-    for p in ([55.0, 55.0, 0.0], [41.25, 13.75, 0.0]):
+    for p in ([55.0, 55.0, 0.0], [55.0, 27.5, 0.0]):
         m = int(np.flatnonzero((s["pressure_kpa"] == p).all(axis=1) & ~s["derived"])[0])
         ref = solve_from_rest(ci_model, p)
         assert ref.converged
@@ -98,7 +122,7 @@ def test_symmetry_copy_equals_direct_solve(ci_sweep, ci_model):
     """A derived sample (chamber 3 pressurised, rotated from a solved chamber-1 point)
     equals solving that pressure directly: the mesh is exactly 3-fold symmetric."""
     s = read_sweep(ci_sweep[0]).samples
-    p = [0.0, 13.75, 41.25]
+    p = [0.0, 27.5, 55.0]
     m = int(np.flatnonzero((s["pressure_kpa"] == p).all(axis=1))[0])
     assert s["derived"][m] and s["rotation_steps"][m] in (1, 2)
     ref = solve_from_rest(ci_model, p, with_sensitivity=True)
@@ -115,10 +139,10 @@ def test_mirror_copy_equals_direct_solve(ci_sweep, ci_model):
     by the sweep) and so is the physics (gravity along the axis)."""
     d = read_sweep(ci_sweep[0], displacements=True)
     s = d.samples
-    p = [13.75, 41.25, 0.0]
+    p = [27.5, 55.0, 0.0]
     m = int(np.flatnonzero((s["pressure_kpa"] == p).all(axis=1))[0])
     assert s["derived"][m] and s["mirrored"][m] and s["rotation_steps"][m] == 0
-    assert s["pressure_kpa"][s["source_index"][m]].tolist() == [41.25, 13.75, 0.0]
+    assert s["pressure_kpa"][s["source_index"][m]].tolist() == [55.0, 27.5, 0.0]
     ref = solve_from_rest(ci_model, p, with_sensitivity=True)
     np.testing.assert_allclose(s["tip_position_mm"][m], ref.pose.position_mm, atol=1e-4)
     np.testing.assert_allclose(s["tip_axis"][m], ref.pose.axis, atol=1e-6)
@@ -136,7 +160,7 @@ def test_mirror_copy_equals_direct_solve(ci_sweep, ci_model):
     np.testing.assert_allclose(d.displacement_mm[m], ci_model.u, atol=2e-4)  # float32 storage
 
 
-def test_sensitivities_match_finite_differences(ci_sweep, ci_model):
+def test_sensitivities_match_finite_differences(ci_sweep, ci_model, coarse):
     """Stored d(tip)/du (one back-substitution per chamber on the converged tangent)
     against differences of two independent solves.
 
@@ -147,9 +171,9 @@ def test_sensitivities_match_finite_differences(ci_sweep, ci_model):
     derivative of the converged (slack) state, so it is checked with a step small enough
     to stay on that side, 0.002 kPa, solved to 1e-8 mm."""
     s = read_sweep(ci_sweep[0]).samples
-    p0 = np.array([27.5, 13.75, 0.0])
+    p0 = np.array([55.0, 27.5, 0.0])
     m = int(np.flatnonzero((s["pressure_kpa"] == p0).all(axis=1))[0])
-    cfg = load_config(CI)
+    cfg = load_config(coarse)
     tight = Model.build(build_mesh(cfg.robot), cfg.robot, cfg.solver.model_copy(update={"tol_displacement_mm": 1e-8}))
     for k, h, model in ((1, 0.25, ci_model), (2, 0.002, tight)):
         e = np.zeros(3)
@@ -164,17 +188,17 @@ def test_sensitivities_match_finite_differences(ci_sweep, ci_model):
         np.testing.assert_allclose(s["daxis_du"][m][:, k], fd_axis, atol=tol * 1e-2, rtol=tol * 5)
 
 
-def test_tip_compliance_of_solved_rotated_and_mirrored_rows_equals_direct_solves(ci_sweep):
+def test_tip_compliance_of_solved_rotated_and_mirrored_rows_equals_direct_solves(ci_sweep, coarse):
     """Every sample carries the exact tip compliance (the solve's zero tip force); a
     rotated copy's (R C R^T) and a mirrored one's (M C M) equal a direct solve's."""
     from softnav.fem.loads import TipLoad
 
-    cfg = load_config(CI)
+    cfg = load_config(coarse)
     model = Model.build(build_mesh(cfg.robot), cfg.robot, cfg.solver)
     model.terms.append(TipLoad(model, (0.0, 0.0, 0.0)))
     s = read_sweep(ci_sweep[0]).samples
     assert np.isfinite(s["dpos_df"][s["converged"]]).all() and np.isfinite(s["daxis_df"][s["converged"]]).all()
-    for p in ([41.25, 13.75, 0.0], [0.0, 13.75, 41.25], [13.75, 41.25, 0.0]):  # solved, rotated, mirrored
+    for p in ([55.0, 27.5, 0.0], [0.0, 27.5, 55.0], [27.5, 55.0, 0.0]):  # solved, rotated, mirrored
         m = int(np.flatnonzero((s["pressure_kpa"] == p).all(axis=1))[0])
         ref = solve_from_rest(model, p, with_sensitivity=True)
         C = ref.dpos_df
@@ -182,12 +206,12 @@ def test_tip_compliance_of_solved_rotated_and_mirrored_rows_equals_direct_solves
         np.testing.assert_allclose(s["daxis_df"][m], ref.daxis_df, atol=2e-4 * np.abs(ref.daxis_df).max())
 
 
-def test_rest_chamber_volume_is_the_meshed_prism(ci_sweep):
+def test_rest_chamber_volume_is_the_meshed_prism(ci_sweep, coarse):
     """At rest the chamber volume is the volume of the meshed prism, whose section is the
     ns-gon of the corner nodes plus ns parabolic segments through the midside nodes
     (Archimedes: 2/3 of chord x height each): (ns/2) sin(2t) r^2 + ns (4/3) r^2 sin(t)
     (1 - cos(t)), t = pi/ns, times L - cap."""
-    cfg = load_config(CI)
+    cfg = load_config(coarse)
     g, ns = cfg.robot.geometry, cfg.robot.divisions.chamber_segments
     s = read_sweep(ci_sweep[0]).samples
     rest = int(np.flatnonzero((s["pressure_kpa"] == 0).all(axis=1))[0])
@@ -204,8 +228,8 @@ def test_rest_chamber_volume_is_the_meshed_prism(ci_sweep):
     assert s["chamber_volume_mm3"][full][0] > 1.1 * exact  # the inflated chamber grows
 
 
-@pytest.mark.slow  # a two-process Dask cluster's start and the whole ci sweep on it
-def test_dask_cluster_equals_local_run(ci_sweep, tmp_path):
+@pytest.mark.slow  # a two-process Dask cluster's start and the whole sweep on it
+def test_dask_cluster_equals_local_run(ci_sweep, coarse, tmp_path):
     distributed = pytest.importorskip("distributed")
     env = {v: "1" for v in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")}
     old = {k: os.environ.get(k) for k in env}
@@ -215,7 +239,7 @@ def test_dask_cluster_equals_local_run(ci_sweep, tmp_path):
             n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1", dashboard_address=None
         ) as cluster:
             out = tmp_path / "dask.h5"
-            summary = SWEEP.run(load_config(CI), {}, out, RunContext(scheduler=cluster.scheduler_address, resume=False))
+            summary = SWEEP.run(load_config(coarse), {}, out, RunContext(scheduler=cluster.scheduler_address, resume=False))
     finally:
         for k, v in old.items():
             os.environ.pop(k) if v is None else os.environ.__setitem__(k, v)
@@ -223,14 +247,15 @@ def test_dask_cluster_equals_local_run(ci_sweep, tmp_path):
     _same(read_sweep(out), read_sweep(ci_sweep[0]))
 
 
-@pytest.mark.slow  # four `softnav sweep` processes (imports, workers, the ci sweep resumed to its end)
-def test_killed_sweep_resumes_to_the_same_file(ci_sweep, tmp_path):
+@pytest.mark.slow  # four `softnav sweep` processes (imports, workers, the sweep resumed to its end)
+def test_killed_sweep_resumes_to_the_same_file(ci_sweep, coarse, tmp_path):
     """SIGKILL (and one Ctrl-C) at random moments, then --resume: at most the points in
     flight are recomputed and the final file equals the uninterrupted run's."""
     out = tmp_path / "killed.h5"
     parts = out.with_name(out.name + ".parts")
-    cmd = [sys.executable, "-m", "softnav", "sweep", str(CI), "-o", str(out), "--workers", "2"]
+    cmd = [sys.executable, "-m", "softnav", "sweep", str(coarse), "-o", str(out), "--workers", "2"]
     rng = np.random.default_rng(7)
+    journaled = N * (N + 1) // 2 + 3  # the solved grid points and the held-out ones
     seen = []
     for _attempt, sig in enumerate((signal.SIGKILL, signal.SIGINT, signal.SIGKILL)):
         before = len(list(parts.glob("p*.npz"))) if parts.exists() else 0
@@ -250,10 +275,10 @@ def test_killed_sweep_resumes_to_the_same_file(ci_sweep, tmp_path):
         proc.wait(timeout=60)
         if sig == signal.SIGINT and proc.returncode is not None and proc.returncode != 0:
             assert proc.returncode == 130, proc.stderr.read().decode()[-2000:]
-        seen.append(len(list(parts.glob("p*.npz"))) if parts.exists() else 15)
+        seen.append(len(list(parts.glob("p*.npz"))) if parts.exists() else journaled)
         if out.exists():
             break
-    assert any(n < 15 for n in seen), f"never interrupted mid-sweep: {seen}"  # 15 solved points
+    assert any(n < journaled for n in seen), f"never interrupted mid-sweep: {seen}"
     finished_early = out.exists()  # the last attempt completed before its signal landed
     final = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert final.returncode == 0, final.stderr[-2000:]
@@ -266,21 +291,21 @@ def test_killed_sweep_resumes_to_the_same_file(ci_sweep, tmp_path):
     _same(read_sweep(out), read_sweep(ci_sweep[0]))
 
 
-def test_resume_against_other_config_or_mesh_is_refused(ci_sweep, tmp_path):
+def test_resume_against_other_config_or_mesh_is_refused(ci_sweep, coarse, tmp_path):
     out = tmp_path / "sweep.h5"
     shutil.copy(ci_sweep[0], out)
-    data = yaml.safe_load(CI.read_text())
+    data = _coarse_data()
     data["robot"]["material"]["shear_modulus_mpa"] = 0.05
     other = tmp_path / "other.yaml"
     other.write_text(yaml.safe_dump(data))
     with pytest.raises(InputError, match="different config"):
         SWEEP.run(load_config(other), {}, out, RunContext(workers=0))
-    data["robot"]["divisions"]["axial_layers"] = 9
+    data["robot"]["divisions"]["axial_layers"] = 4
     other.write_text(yaml.safe_dump(data))
     with pytest.raises(InputError, match="different mesh"):
         SWEEP.run(load_config(other), {}, out, RunContext(workers=0))
     # the same config is recognised as up to date, nothing recomputed
-    assert SWEEP.run(load_config(CI), {}, out, RunContext(workers=0)).up_to_date
+    assert SWEEP.run(load_config(coarse), {}, out, RunContext(workers=0)).up_to_date
 
 
 def test_damaged_file_is_detected(ci_sweep, tmp_path):
@@ -331,12 +356,12 @@ def test_unreachable_scheduler_is_one_clear_error():
     assert time.time() - t0 < 30
 
 
-def test_retry_ladder_and_failed_points(ci_sweep, tmp_path, monkeypatch):
+def test_retry_ladder_and_failed_points(ci_sweep, coarse, tmp_path, monkeypatch):
     """A point whose continuation fails is retried (alternate neighbour, then from rest)
     and still gives the equilibrium; a point that fails every attempt is stored as not
     converged, with NaN poses and its residual, and the sweep reports it. On the 3-level grid
     (0, 27.5, 55 kPa) without held-out points (the ladder is the grid's), checked against the
-    ci sweep's solves at the same pressures."""
+    grid sweep's solves at the same pressures."""
     from dataclasses import replace
 
     from softnav.sweep import worker
@@ -356,8 +381,8 @@ def test_retry_ladder_and_failed_points(ci_sweep, tmp_path, monkeypatch):
 
     monkeypatch.setattr(worker, "_attempt", flaky)
     out = tmp_path / "retry.h5"
-    cfg = load_config(CI)
-    cfg = cfg.model_copy(update={"sweep": cfg.sweep.model_copy(update={"points_per_axis": 3, "holdout_points": 0})})
+    cfg = load_config(coarse)
+    cfg = cfg.model_copy(update={"sweep": cfg.sweep.model_copy(update={"holdout_points": 0})})
     summary = SWEEP.run(cfg, {}, out, RunContext(workers=0, resume=False))
     s, ref = read_sweep(out).samples, read_sweep(ci_sweep[0]).samples
 
@@ -382,13 +407,13 @@ def test_retry_ladder_and_failed_points(ci_sweep, tmp_path, monkeypatch):
     )
 
 
-def test_a_sweep_without_copies_solves_every_sector(tmp_path):
+def test_a_sweep_without_copies_solves_every_sector(coarse, tmp_path):
     """symmetry_copies false (a calibrated model with unequal chamber gains): the sweep stage
     solves the sectors (0, 1), (1, 2), (2, 0) itself, so the table still covers every chamber
     pair, and the directly solved points of chambers 2 and 3 are those of chamber 1 turned by
-    120 and 240 deg about the axis (the ci mesh is 3-fold symmetric). No held-out points: the
+    120 and 240 deg about the axis (the mesh is 3-fold symmetric). No held-out points: the
     sectors are the grid's."""
-    cfg = load_config(CI)
+    cfg = load_config(coarse)
     sweep = cfg.sweep.model_copy(update={"levels_kpa": (0.0, 27.5), "symmetry_copies": False, "holdout_points": 0})
     cfg = cfg.model_copy(update={"sweep": sweep})
     summary = SWEEP.run(cfg, {}, tmp_path / "sectors.h5", RunContext(workers=0, resume=False))
@@ -420,8 +445,7 @@ def test_a_sweep_without_copies_solves_every_sector(tmp_path):
 # ------------------------------------------------------------------ held-out table error
 
 
-@pytest.mark.slow  # a solve from rest and the CLI's table solve on the ci sweep
-def test_holdout_points_are_fem_solves_and_their_error_is_stored(ci_sweep, ci_model):
+def test_holdout_points_are_fem_solves_and_their_error_is_stored(ci_sweep, ci_model, coarse):
     """The sweep's held-out pressures (sweep.holdout_points, seeded, on the face of the swept
     chambers) are FEM solves: one equals an independent solve from rest; the stored table
     error is the distance of the table's prediction (`softnav solve --table`) from that
@@ -432,16 +456,17 @@ def test_holdout_points_are_fem_solves_and_their_error_is_stored(ci_sweep, ci_mo
 
     out, _ = ci_sweep
     d = read_sweep(out)
-    h, cfg = d.holdout, load_config(CI)
-    assert len(h["pressure_kpa"]) == cfg.sweep.holdout_points == 12 and h["converged"].all()
+    h, cfg = d.holdout, load_config(coarse)
+    k = cfg.sweep.holdout_points
+    assert len(h["pressure_kpa"]) == k == 3 and h["converged"].all()
     P = h["pressure_kpa"]
     assert np.all(P[:, 2] == 0) and np.all((P >= 0) & (P <= 55.0)) and np.all(P[:, 0] >= P[:, 1])
-    assert len({tuple(p) for p in np.round(P, 6)}) == 12
+    assert len({tuple(p) for p in np.round(P, 6)}) == k
     i = int(np.argmax(h["table_position_error_mm"]))  # the worst point
     ref = solve_from_rest(ci_model, P[i])
     np.testing.assert_allclose(h["tip_position_mm"][i], ref.pose.position_mm, atol=1e-4)
     p_arg = ",".join(repr(float(v)) for v in P[i])
-    res = CliRunner().invoke(app, ["solve", str(CI), "--pressure", p_arg, "--table", str(out), "--json"])
+    res = CliRunner().invoke(app, ["solve", str(coarse), "--pressure", p_arg, "--table", str(out), "--json"])
     assert res.exit_code == 0, res.output
     table = json.loads(res.output)
     err = np.linalg.norm(np.array(table["tip_position_mm"]) - ref.pose.position_mm)
@@ -454,11 +479,11 @@ def test_holdout_points_are_fem_solves_and_their_error_is_stored(ci_sweep, ci_mo
     # near a chamber's zero pressure, where its wrap goes taut; elsewhere < 0.001 mm)
     assert 0 < e.max() < 0.15 and 0 < h["table_axis_error_deg"].max() < 0.25
     line = ci_sweep[1].line()
-    assert f"table held-out error max {e.max():.3f} mm / {h['table_axis_error_deg'].max():.3f} deg (12 points)" in line
+    assert f"table held-out error max {e.max():.3f} mm / {h['table_axis_error_deg'].max():.3f} deg ({k} points)" in line
 
 
 @pytest.mark.slow  # a FEM solve from rest through the CLI
-def test_solve_table_agrees_with_solve(ci_sweep):
+def test_solve_table_agrees_with_solve(ci_sweep, coarse):
     """`softnav solve --table` against `softnav solve` at a pressure off the grid on a face
     the sweep did not solve (chambers 3 and 1: its rotation copies): the same JSON keys
     (model "table"), the pose within the table's measured held-out error, the sensitivities
@@ -472,7 +497,7 @@ def test_solve_table_agrees_with_solve(ci_sweep):
     from softnav.cli import app
 
     out, _ = ci_sweep
-    args = ["solve", str(CI), "--pressure", "30,0,17", "--json"]
+    args = ["solve", str(coarse), "--pressure", "30,0,17", "--json"]
     fem = json.loads(CliRunner().invoke(app, args).output)
     res = CliRunner().invoke(app, [*args, "--table", str(out)])
     assert res.exit_code == 0, res.output
