@@ -1,14 +1,16 @@
 """Quasi-static Newton-Raphson with load increments, automatic cut-back, tip pose and
 exact pose sensitivities.
 
-Convergence (tolerances in ``Solver``): an increment converges when, at the current
-state, the residual norm on the free dofs is below ``tol_force`` (N) times max(1, |f_ext|)
-AND the Newton correction computed there is below ``tol_displacement_mm``; that last
-correction is applied, so with quadratic convergence the remaining error is ~C |du|^2
-(measured C ~ 0.8-5 /mm: <= ~5e-5 mm with the default 3e-3 mm, far below the 0.01 mm the
-sweep needs; see ``softnav.config.Solver``). A diverging or stalling
-increment is undone and halved; a point that still fails is returned with
-``converged=False`` and its residual, never as a result.
+Convergence (tolerances in ``Solver``): the last increment (the requested load) converges
+when, at the current state, the residual norm on the free dofs is below ``tol_force`` (N)
+times max(1, |f_ext|) AND the Newton correction computed there is below
+``tol_displacement_mm``; that last correction is applied, so with quadratic convergence
+the remaining error is ~C |du|^2 (measured C ~ 0.8-5 /mm: <= ~5e-5 mm with the default
+3e-3 mm, far below the 0.01 mm the sweep needs; see ``softnav.config.Solver``). The
+intermediate increments only supply the start of the next one and are accepted loosely
+(``Newton.INTERMEDIATE_RTOL``). A diverging or stalling increment is undone and halved; a
+point that still fails is returned with ``converged=False`` and its residual, never as a
+result.
 """
 
 from __future__ import annotations
@@ -80,7 +82,45 @@ class Newton:
     120 mm robot is at half its self-weight buckling length) changes by a large relative
     amount between iterates, so chord steps from a stale tangent overshoot along it; on
     the paper grid near 0 kPa they needed 25-27 iterations per point against 3-5.
+
+    Why an increment takes many iterations (measured on the ci robot, 8739 dofs, from rest
+    to [27.5, 0, 0] kPa in 8 increments, 768 fibre points): at every converged state ~400
+    fibres are taut with strains of only 1e-8..1e-5 (the wrap is nearly inextensible:
+    E A_f is ~5e4 times the wall's shear stiffness), ~350 are slack and a few lie in the
+    1e-8 slack ramp. (1) The first iteration of an increment (the exact tangent, so the
+    tangent predictor) keeps the taut fibres' *linearised* strain change below ~4e-6, but
+    the fibre directions rotate with the bending (|d t_perp| up to 0.034), so the second-
+    order stretch |d t_perp|^2 / 2 overstretches them by up to ~5.7e-4 (and ~30-60 barely
+    slack fibres become taut the same way): the residual jumps from ~0.27 N to ~40 N. Not
+    involved: the linearised pressure update (``Model.advance``; pressures consistent to
+    ~3e-2 MPa after the step, the solid's residual share stays ~4 N), and the fibres'
+    geometric stiffness (carrying a linearised fibre tension for it, as the cell pressure
+    is carried: 72 -> 70 iterations). The next iteration removes the overstretch
+    (40 -> ~2 N). (2) The remaining 4-6 iterations are the active set: the correction lands
+    many taut fibres at strains of +-1e-7, 70-160 of them on the slack side; without their
+    stiffness in the next tangent the step (|du| ~2-3 mm against ~0.5) overstretches
+    30-60 of them again (residual back to 4-30 N), and the taut/slack flips die out
+    only over 4-6 iterations (10-20 for a continuation point of the coarse sweep).
+    Measured and rejected (from rest to [27.5, 0, 0] kPa): taking near-slack fibres as
+    taut in the tangent of the first iteration (72 -> 71) or, with hysteresis, of later
+    ones (105; always, a stall: a stiffness ~5e4 times too high converges at a rate ~1);
+    a trust region on the largest fibre strain change (1e-3: 82, 2e-4: 244); a line
+    search on the potential's slope r . du (stalls in the first increment); residual-
+    norm backtracking (88-270). What works is not to pay (2) in every increment: the
+    intermediate increments, whose states only start the next increment, are accepted as
+    soon as the Newton correction is below ``INTERMEDIATE_RTOL`` of the increment's
+    displacement (typically after the overshoot's correction, 2 iterations), and the
+    increments grow by 1.5x as before; only the last one converges to the tolerances.
+    The result is the same equilibrium (tip positions within 1e-10 mm of converging every
+    increment): from rest to [27.5, 0, 0] / [55, 0, 0] / [30, 30, 30] kPa 25 / 37 / 17
+    iterations against 72 / 85 / 32 (4.7 / 7.9 / 3.4 s against 16.2 / 16.9 / 5.9 s).
+    A relative tolerance of 0.01 gives 27 / 44 / 19, a one-iteration intermediate
+    increment 23 / 80 / 14.
     """
+
+    #: An intermediate load increment is accepted when its Newton correction is below
+    #: this fraction of the displacement accumulated in the increment (no force test).
+    INTERMEDIATE_RTOL = 0.05
 
     def __init__(self, model: Model, backend: str | None = None):
         self.model = model
@@ -91,20 +131,23 @@ class Newton:
         self.gscale = 0.0
         self.linear = DirectSolver(backend, symmetric=model.symmetric)
 
-    def _iterate(self, p_mpa, gscale):
+    def _iterate(self, p_mpa, gscale, final: bool = True):
         """Newton iterations at a fixed load. A diverging iterate (J <= 0 in some cell) is
         detected as a non-finite residual and cut back by the caller, so numpy's
         floating-point warnings are silenced here."""
         with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
-            return self._iterate_raw(p_mpa, gscale)
+            return self._iterate_raw(p_mpa, gscale, final)
 
-    def _iterate_raw(self, p_mpa, gscale):
+    def _iterate_raw(self, p_mpa, gscale, final: bool = True):
         """Converged when, at the current state u_n, the residual is below ``tol_force``
         and the Newton correction du_n = -K(u_n)^-1 r(u_n) is below ``tol_displacement_mm``;
         du_n is then applied, so the remaining error is second order in |du_n| (quadratic
         convergence). The factorisation of K(u_n) is kept for the sensitivities
-        (``factorised_near_solution``): u_n differs from the returned state by |du_n|."""
+        (``factorised_near_solution``): u_n differs from the returned state by |du_n|.
+        Not ``final`` (an intermediate load increment): accepted once
+        |du_n| < INTERMEDIATE_RTOL |u_n - u_0| (u_0 the increment's start), du_n applied."""
         m, s = self.model, self.model.solver
+        u0 = m.u.copy() if not final else None
         fext = np.linalg.norm(np.asarray(p_mpa)) + gscale
         rtol = s.tol_force * max(1.0, fext * 1e3)
         self.factorised_near_solution = False
@@ -127,6 +170,9 @@ class Newton:
             un = float(np.linalg.norm(du))
             if not np.isfinite(un) or un > 1e3 * m.size_mm:
                 return False, it + 1, rn
+            if u0 is not None and it > 0 and un < self.INTERMEDIATE_RTOL * float(np.linalg.norm(m.u - u0)):
+                m.advance(du)
+                return True, it + 1, rn
             m.advance(du)
             if un < s.tol_displacement_mm and rn < rtol:
                 self.factorised_near_solution = True  # self.linear holds K(u_n)
@@ -148,7 +194,7 @@ class Newton:
             lam_try = lam + dlam
             p = (p_start + lam_try * (p_target - p_start)) * 1e-3
             g = g_start + lam_try * (1.0 - g_start)
-            ok, it, residual = self._iterate(p, g)
+            ok, it, residual = self._iterate(p, g, final=lam_try >= 1.0 - 1e-12)
             total_it += it
             if ok:
                 lam, n_done = lam_try, n_done + 1
