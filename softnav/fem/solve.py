@@ -111,16 +111,36 @@ class Newton:
     soon as the Newton correction is below ``INTERMEDIATE_RTOL`` of the increment's
     displacement (typically after the overshoot's correction, 2 iterations), and the
     increments grow by 1.5x as before; only the last one converges to the tolerances.
-    The result is the same equilibrium (tip positions within 1e-10 mm of converging every
-    increment): from rest to [27.5, 0, 0] / [55, 0, 0] / [30, 30, 30] kPa 25 / 37 / 17
-    iterations against 72 / 85 / 32 (4.7 / 7.9 / 3.4 s against 16.2 / 16.9 / 5.9 s).
-    A relative tolerance of 0.01 gives 27 / 44 / 19, a one-iteration intermediate
-    increment 23 / 80 / 14.
+    And the first iteration of every increment takes its tangent at the load of the state
+    it starts from (its residual at the new load): the tangent predictor of the load path,
+    as the sweep's continuation uses, where the tangent at the new load carries the
+    follower-pressure stiffness of a pressure the state is not yet inflated by (one extra
+    residual-only assembly per increment). The result is the same equilibrium (tip
+    positions within 1e-10 mm of converging every increment): from rest to [27.5, 0, 0] /
+    [55, 0, 0] / [30, 30, 30] kPa 25 / 29 / 16 iterations against 72 / 85 / 32 (5.0 / 5.4 /
+    3.2 s against 16.2 / 16.9 / 5.9 s). The intermediate acceptance alone gives 25 / 37 /
+    17, the start-load tangent alone 59 iterations at [27.5, 0, 0]; a relative tolerance of
+    0.01 instead of 0.05 27 / 44 / 19, a one-iteration intermediate increment 23 / 80 / 14,
+    no 1.5x growth of the increments 29 / 30 / 21. Also measured and rejected: the energy
+    line search (Armijo on the potential, with the pressure's work p V_chamber): 70 -> 442
+    iterations on the coarse sweep's continuation points; a primal-dual active set on the
+    fibres (active by the carried, linearised tension): 68-70 against 70; reusing the last
+    factorisation for the first iteration of an increment (58 iterations / 51
+    factorisations at [27.5, 0, 0] with every increment converged, a failure with the
+    intermediate acceptance: that factorisation is of the overshoot state).
+
+    A continuation point of the coarse sweep (27.5 kPa steps; ``softnav.sweep.worker``)
+    is one increment and keeps its 10-20 iterations: the tangent predictor inflates the
+    newly pressurised chamber, whose wrap is slack (strains down to -4e-2) in the start
+    state, to hoop strains of up to 0.2, and the corrections then creep along one
+    direction (successive corrections parallel, cos 0.93-0.99, ~0.7x shorter each).
+    Splitting the step into 2 or 4 intermediate increments: 75-92 against 70 iterations.
     """
 
     #: An intermediate load increment is accepted when its Newton correction is below
     #: this fraction of the displacement accumulated in the increment (no force test).
     INTERMEDIATE_RTOL = 0.05
+    GROWTH = 1.5
 
     def __init__(self, model: Model, backend: str | None = None):
         self.model = model
@@ -131,21 +151,24 @@ class Newton:
         self.gscale = 0.0
         self.linear = DirectSolver(backend, symmetric=model.symmetric)
 
-    def _iterate(self, p_mpa, gscale, final: bool = True):
+    def _iterate(self, p_mpa, gscale, final: bool = True, start_load=None):
         """Newton iterations at a fixed load. A diverging iterate (J <= 0 in some cell) is
         detected as a non-finite residual and cut back by the caller, so numpy's
         floating-point warnings are silenced here."""
         with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
-            return self._iterate_raw(p_mpa, gscale, final)
+            return self._iterate_raw(p_mpa, gscale, final, start_load)
 
-    def _iterate_raw(self, p_mpa, gscale, final: bool = True):
+    def _iterate_raw(self, p_mpa, gscale, final: bool = True, start_load=None):
         """Converged when, at the current state u_n, the residual is below ``tol_force``
         and the Newton correction du_n = -K(u_n)^-1 r(u_n) is below ``tol_displacement_mm``;
         du_n is then applied, so the remaining error is second order in |du_n| (quadratic
         convergence). The factorisation of K(u_n) is kept for the sensitivities
         (``factorised_near_solution``): u_n differs from the returned state by |du_n|.
         Not ``final`` (an intermediate load increment): accepted once
-        |du_n| < INTERMEDIATE_RTOL |u_n - u_0| (u_0 the increment's start), du_n applied."""
+        |du_n| < INTERMEDIATE_RTOL |u_n - u_0| (u_0 the increment's start), du_n applied.
+        ``start_load`` (p_mpa, gscale) of the state the increment starts from: the first
+        iteration's tangent is assembled at that load (its residual at the new one), the
+        tangent predictor of the load path (see the class docstring)."""
         m, s = self.model, self.model.solver
         u0 = m.u.copy() if not final else None
         fext = np.linalg.norm(np.asarray(p_mpa)) + gscale
@@ -153,7 +176,12 @@ class Newton:
         self.factorised_near_solution = False
         for it in range(s.max_newton):
             t0 = time.perf_counter()
-            r, K, _loads = m.residual(p_mpa, gscale)
+            if it == 0 and start_load is not None:
+                _, K, _loads = m.residual(*start_load)
+                r, _, _loads = m.residual(p_mpa, gscale, tangent=False)  # same u: same _v, _g
+                self.counts["assemblies"] += 1
+            else:
+                r, K, _loads = m.residual(p_mpa, gscale)
             t1 = time.perf_counter()
             self.timing["assembly_s"] += t1 - t0
             self.counts["assemblies"] += 1
@@ -188,18 +216,20 @@ class Newton:
         n_inc = increments or s.increments
         lam, dlam = 0.0, 1.0 / n_inc
         total_it, n_done, residual = 0, 0, 0.0
+        start_load = (p_start * 1e-3, g_start)  # the load of the last accepted state
         while lam < 1.0 - 1e-12:
             dlam = min(dlam, 1.0 - lam)
             ck = m.checkpoint()
             lam_try = lam + dlam
             p = (p_start + lam_try * (p_target - p_start)) * 1e-3
             g = g_start + lam_try * (1.0 - g_start)
-            ok, it, residual = self._iterate(p, g, final=lam_try >= 1.0 - 1e-12)
+            ok, it, residual = self._iterate(p, g, final=lam_try >= 1.0 - 1e-12, start_load=start_load)
             total_it += it
             if ok:
                 lam, n_done = lam_try, n_done + 1
+                start_load = (p, g)
                 if it <= 4:
-                    dlam *= 1.5
+                    dlam *= self.GROWTH
             else:
                 m.restore(ck)
                 dlam *= 0.5
