@@ -87,15 +87,15 @@ class Newton:
     to [27.5, 0, 0] kPa in 8 increments, 768 fibre points): at every converged state ~400
     fibres are taut with strains of only 1e-8..1e-5 (the wrap is nearly inextensible:
     E A_f is ~5e4 times the wall's shear stiffness), ~350 are slack and a few lie in the
-    1e-8 slack ramp. (1) The first iteration of an increment (the exact tangent, so the
-    tangent predictor) keeps the taut fibres' *linearised* strain change below ~4e-6, but
+    1e-8 slack ramp. (1) The first iteration of an increment (plain Newton, the exact
+    tangent at the new load) keeps the taut fibres' *linearised* strain change below ~4e-6, but
     the fibre directions rotate with the bending (|d t_perp| up to 0.034), so the second-
     order stretch |d t_perp|^2 / 2 overstretches them by up to ~5.7e-4 (and ~30-60 barely
-    slack fibres become taut the same way): the residual jumps from ~0.27 N to ~40 N. Not
-    involved: the linearised pressure update (``Model.advance``; pressures consistent to
-    ~3e-2 MPa after the step, the solid's residual share stays ~4 N), and the fibres'
-    geometric stiffness (carrying a linearised fibre tension for it, as the cell pressure
-    is carried: 72 -> 70 iterations). The next iteration removes the overstretch
+    slack fibres become taut the same way): the residual jumps from ~0.27 N to ~40 N, all
+    but ~4 N of it in the fibres. Not involved: the linearised pressure update
+    (``Model.advance``; with the exact cell pressures after every step 74 iterations
+    against 72), and the fibres' geometric stiffness (carrying a linearised fibre tension
+    for it, as the cell pressure is carried: 72 -> 70 iterations). The next iteration removes the overstretch
     (40 -> ~2 N). (2) The remaining 4-6 iterations are the active set: the correction lands
     many taut fibres at strains of +-1e-7, 70-160 of them on the slack side; without their
     stiffness in the next tangent the step (|du| ~2-3 mm against ~0.5) overstretches
@@ -115,8 +115,9 @@ class Newton:
     it starts from (its residual at the new load): the tangent predictor of the load path,
     as the sweep's continuation uses, where the tangent at the new load carries the
     follower-pressure stiffness of a pressure the state is not yet inflated by (one extra
-    residual-only assembly per increment). The result is the same equilibrium (tip
-    positions within 1e-10 mm of converging every increment): from rest to [27.5, 0, 0] /
+    residual-only assembly per increment). The result is the same equilibrium (against
+    converging every increment, tip positions within 2e-11 mm and d(tip)/du within 2e-7
+    relative on the ci robot, 2e-9 mm on the coarse sweep): from rest to [27.5, 0, 0] /
     [55, 0, 0] / [30, 30, 30] kPa 25 / 29 / 16 iterations against 72 / 85 / 32 (5.0 / 5.4 /
     3.2 s against 16.2 / 16.9 / 5.9 s). The intermediate acceptance alone gives 25 / 37 /
     17, the start-load tangent alone 59 iterations at [27.5, 0, 0]; a relative tolerance of
@@ -127,19 +128,24 @@ class Newton:
     fibres (active by the carried, linearised tension): 68-70 against 70; reusing the last
     factorisation for the first iteration of an increment (58 iterations / 51
     factorisations at [27.5, 0, 0] with every increment converged, a failure with the
-    intermediate acceptance: that factorisation is of the overshoot state).
+    intermediate acceptance: that factorisation is of the overshoot state); one extra
+    chord step per factorisation (Shamanskii; the residual grows after nearly all of them,
+    so they are undone: 25 -> 25 iterations, 30 -> 47 assemblies).
 
     A continuation point of the coarse sweep (27.5 kPa steps; ``softnav.sweep.worker``)
     is one increment and keeps its 10-20 iterations: the tangent predictor inflates the
     newly pressurised chamber, whose wrap is slack (strains down to -4e-2) in the start
     state, to hoop strains of up to 0.2, and the corrections then creep along one
     direction (successive corrections parallel, cos 0.93-0.99, ~0.7x shorter each).
-    Splitting the step into 2 or 4 intermediate increments: 75-92 against 70 iterations.
+    Splitting the step into 2 or 4 intermediate increments: 75-92 against 69 iterations
+    (5 continuation points); a taut tangent for the slack fibres in the predictor: 70-75;
+    an oracle tangent with the solution's taut fibres: no convergence in 40.
     """
 
     #: An intermediate load increment is accepted when its Newton correction is below
     #: this fraction of the displacement accumulated in the increment (no force test).
     INTERMEDIATE_RTOL = 0.05
+    #: The next increment is this much larger after one that converged in <= 4 iterations.
     GROWTH = 1.5
 
     def __init__(self, model: Model, backend: str | None = None):
