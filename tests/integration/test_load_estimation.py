@@ -5,10 +5,10 @@ a calibrated model (the simulated robot keeps its own pump, hysteresis and track
 A 20 mN lateral force from t = 3 s, two loops of the ci figure-eight at 50 Hz, fake clock.
 
 The issue's targets: the estimate's RMS <= 4 mN before the load and its error RMS <= 4 mN
-from 1 s after it, while the run tracks (measured RMS <= 2.5 mm). Measured: 3.55 and 3.91
+from 1 s after it, while the run tracks (measured RMS <= 2.5 mm). Measured: 3.34 and 3.87
 mN, 1.42 mm. With the ci plant's 10 % stiffer body instead (plant.shear_modulus_scale 1.1,
-an uncalibrated model) the model's error is read as a force: 13.2 and 12.8 mN
-(docs/controller.md, "Load estimation")."""
+an uncalibrated model) the model's error is read as a force: 12.1 and 12.4 mN
+(`python benchmarks/bench_load_estimate.py`, docs/controller.md, "Load estimation")."""
 
 from __future__ import annotations
 
