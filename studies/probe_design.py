@@ -10,7 +10,8 @@ parameters (each step adds the candidate that most increases log det of the info
 matrix, the matrix determinant lemma), and with an independent test design (Sobol seed
 7, ``--test`` points). Both calibration probes are calibrated (softnav.calibrate.fit) and
 their models predict the test probe's measured tip positions. Prints one table and one
-JSON line (the figures of docs/calibration.md, "The probe's design").
+JSON line, and writes OUT/summary.json (the figures of docs/calibration.md, "The probe's
+design": results/reference/studies/probe_design/summary.json).
 """
 
 from __future__ import annotations
@@ -111,6 +112,8 @@ def main() -> None:
             f"{name:10} {r['test_rms_mm']:12.3f} {r['held_out_mm']:12.3f} {r['std'].get('shear_modulus_mpa', 0):10.2e}"
             f" {r['std'].get('rotation_x_deg', 0):10.3f} {r['rotation_error_deg'] or 0:8.3f}"
         )
+    summary = {"config": a.config, "candidates": a.candidates, "test_points": a.test, "designs": rows}
+    (out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
     print(json.dumps(rows))
 
 

@@ -294,6 +294,42 @@ def test_readme_tick_table_is_the_committed_benchmark():
             assert cells == [f"{bench[key][f'{stat}_{v}_ms']:.1f} ms" for v in variants], (label, what)
 
 
+def test_load_estimate_table_is_the_committed_benchmark():
+    source = "results/reference/benchmarks/load_estimate.json"
+    runs = json.loads((ROOT / source).read_text())["runs"]
+    rows = _table_after(_text(ROOT / "docs/controller.md"), f"bench: {source}")
+    for label, key in (
+        ("the model's own FEM sweep", "calibrated"),
+        ("the ci plant, 10 %", "stiffer"),
+        ("the model's own, axial", "axial"),
+    ):
+        r = runs[key]
+        expected = [
+            f"{r['before_rms_mn']:.2f} mN",
+            f"{r['after_error_rms_mn']:.2f} mN",
+            f"{r['tracking_rms_mm']:.2f} mm",
+        ]
+        assert _row(rows, label)[1:] == expected, label
+
+
+def test_probe_design_table_is_the_committed_study():
+    source = "results/reference/studies/probe_design/summary.json"
+    designs = json.loads((ROOT / source).read_text())["designs"]
+    rows = _table_after(_text(ROOT / "docs/calibration.md"), f"study: {source}")
+    for name, r in designs.items():
+        s = r["std"]
+        expected = [
+            f"{r['test_rms_mm']:.3f} mm",
+            f"{s['shear_modulus_mpa']:.4f} MPa",
+            f"{max(s[f'gain_{k}'] for k in (1, 2, 3)):.4f}",
+            f"{max(s[f'offset_{k}_kpa'] for k in (1, 2, 3)):.2f} kPa",
+            f"{s['rotation_x_deg']:.2f} / {s['rotation_y_deg']:.2f} deg",
+            f"{s['translation_x_mm']:.2f} / {s['translation_y_mm']:.2f} mm",
+            f"{r['rotation_error_deg']:.2f} deg",
+        ]
+        assert _row(rows, name)[1:] == expected, name
+
+
 def _interaction_cells(r: dict) -> list[str]:
     """A row of the interaction tables from its study.csv row."""
 
