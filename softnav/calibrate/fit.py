@@ -173,10 +173,13 @@ def rig_truth(text: str, path="probe.h5") -> dict | None:
         )
         if mu0:  # the name calibration.json gives it: Neo-Hooke's mu, the other laws' mu0
             out["shear_modulus_mpa"] = out["initial_shear_modulus_mpa"] = float(mu0)
-    # the pump's sensor zero errors (reading = gain p + offset): the model's chamber k is
-    # loaded by g_k (p_measured - b_k), so the offsets b_k it should find are the sensors'
-    for k, b in enumerate(rec.get("sensor_offset_kpa") or ()):
-        out[f"offset_{k + 1}_kpa"] = float(b)
+    # the pump's sensor zero errors (reading = gain p + offset - zero, the zero its last TARE
+    # took): the model's chamber k is loaded by g_k (p_measured - b_k), so the offsets b_k it
+    # should find are what the sensors read at atmosphere, the offset less the tare's zero
+    offsets = rec.get("sensor_offset_kpa") or ()
+    zero = rec.get("sensor_zero_kpa") or [0.0] * len(offsets)
+    for k, (b, z) in enumerate(zip(offsets, zero)):
+        out[f"offset_{k + 1}_kpa"] = float(b) - float(z)
     g = (rec.get("robot") or {}).get("geometry")
     if g:  # each chamber's absolute geometry (GEOM_KEYS), fabrication deviations included
         from softnav.calibrate.params import GEOM_KEYS, geometry_vector

@@ -164,7 +164,9 @@ class ProbeStage(Stage):
             "pressure_ceiling_kpa": u_max,  # u_max less the sensors' tolerance: the design's top
             "n_chambers": n,
             "truth_sha256": truth_sha,
-            "true_deviations_json": _truth_json(cfg) if robot is not None else "",
+            "true_deviations_json": _truth_json(cfg, getattr(robot.pump, "sensor_zero_kpa", None))
+            if robot is not None
+            else "",
             **tracker.stats(),
             **(run.publisher.finish() if run.publisher is not None else {}),
         }
@@ -228,7 +230,13 @@ class ProbeStage(Stage):
         return summary
 
 
-def _truth_json(cfg: Config) -> str:
+def _truth_json(cfg: Config, sensor_zero_kpa=None) -> str:
+    """The rig's truth record, with the zero (n,) kPa the probe's TARE took from the simulated
+    pump's sensors (``sensor_zero_kpa``): what they read at atmosphere afterwards is their
+    offset less it."""
     from softnav.plant.deviations import truth_record
 
-    return json.dumps(truth_record(cfg), sort_keys=True)
+    rec = truth_record(cfg)
+    if sensor_zero_kpa is not None:
+        rec["sensor_zero_kpa"] = [float(v) for v in sensor_zero_kpa]
+    return json.dumps(rec, sort_keys=True)

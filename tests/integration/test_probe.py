@@ -106,6 +106,14 @@ def test_probe_truth_relates_to_the_measurements_by_the_rig(run_output):
     # true = command / gain: the gain error remains (0.75 kPa at 50 kPa for 1.5 %)
     assert np.allclose(P["true_pressure_kpa"], P["command_kpa"] / gain, atol=0.04)
     assert np.allclose(P["pressure_kpa"], P["command_kpa"], atol=0.1)  # sensor noise 0.05 kPa, averaged
+    # so the offsets the calibration should find (its truth) are the tare's residuals, not
+    # the sensors' drawn offsets
+    from softnav.calibrate.fit import rig_truth
+
+    _, offset = D.sensor_calibration(dev, 3)
+    truth = rig_truth(data.attrs["true_deviations_json"])
+    residual = np.array([truth[f"offset_{k + 1}_kpa"] for k in range(3)])
+    assert np.abs(residual).max() < 0.04 and np.abs(offset).max() > 0.2
     # the tracker reads the coil, c along the axis, in its frame: p_T = R (x + c a) + t
     R = D.rotation(dev.registration_rotation_deg)
     x, a = P["true_tip_position_mm"], P["true_tip_axis"]
