@@ -120,6 +120,13 @@ class RomPlant:
             process = (Config.model_validate(cfg.model_dump()).model_dump_json(), str(rom_path))
         return cls(rom, cfg.solver, pv, tolerance_kpa, process)
 
+    @property
+    def samples(self) -> dict:
+        """The truth sweep's samples (those of ``pv``, the plant the P-V curve comes from): the
+        tip compliance through which ``plant.tip_load`` moves this plant's free pose
+        (:func:`softnav.plant.loads.loaded_plant`)."""
+        return getattr(self.pv, "samples", {})
+
     # ---- RobotPlant
     def tip_pose(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Tip position (3,) mm and unit axis (3,) at chamber pressures ``p`` (N,) kPa."""

@@ -76,6 +76,34 @@ def test_rom_plant_pose_is_the_reduced_solution_from_rest_along_a_warm_sequence(
     np.testing.assert_allclose(plant.volume_from_pressure(PATH_KPA[2]), LinearPlant().volume_from_pressure(PATH_KPA[2]))
 
 
+@pytest.mark.slow  # the tiny model's sweep and reduced model (module fixture)
+def test_a_tip_load_moves_the_rom_plant_by_the_truth_sweeps_compliance(tiny):
+    """plant.tip_load on the rom plant (softnav.plant.loads.loaded_plant): the reduced model
+    keeps solving the free pose and the load moves it through the exact tip compliance of
+    the truth sweep the plant was built on (its P-V plant's samples), as on the table plant;
+    here checked at a sample of that sweep, where the compliance is the sample's own."""
+    from softnav.io.schema import read_sweep
+    from softnav.plant.fem_plant import FemPlant
+    from softnav.plant.loads import LoadedPlant, loaded_plant
+    from softnav.plant.rom_plant import RomPlant
+
+    cfg, sweep, _, rom = tiny
+    truth = FemPlant.from_file(sweep)
+    s = read_sweep(sweep).samples
+    m = int(np.flatnonzero((s["pressure_kpa"] == [27.5, 0.0, 0.0]).all(axis=1))[0])
+    f = np.array([0.0, 0.02, 0.0])
+    raw = _tiny_raw()
+    raw["plant"] = dict(raw["plant"], model="rom", tip_load={"force_n": f.tolist(), "start_s": 0.0})
+    free = RomPlant(rom, cfg.solver, truth, tolerance_kpa=0.0)
+    loaded = loaded_plant(Config.model_validate(raw), RomPlant(rom, cfg.solver, truth, tolerance_kpa=0.0), lambda: 1.0)
+    assert isinstance(loaded, LoadedPlant)
+    x0, _ = free.tip_pose(s["pressure_kpa"][m])
+    x, _ = loaded.tip_pose(s["pressure_kpa"][m])
+    np.testing.assert_allclose(x - x0, s["dpos_df"][m] @ f, atol=1e-9)
+    assert np.linalg.norm(x - x0) > 0.5  # 20 mN moves the ci tip ~1 mm
+    assert loaded.stats()["solves"] >= 1  # the reduced model solved, the load on top
+
+
 @pytest.mark.slow  # the solver process's start (imports, numba, the model): 20 s at load 6
 def test_non_blocking_rom_plant_carries_to_first_order_then_serves_the_solve(tiny):
     """Real-time mode: ``tip_pose`` never waits; it returns the last solved pose carried by
