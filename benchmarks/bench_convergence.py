@@ -1,6 +1,6 @@
 """The discretisation error of a config's mesh: its tip against the mesh with every division doubled.
 
-    python benchmarks/bench_convergence.py CONFIG [--pressure 27.5,0,0] [--levels 1 2] [--order P]
+    python benchmarks/bench_convergence.py CONFIG [--pressure 27.5,0,0] [--levels 1 2] [--order P] [--plant]
 
 The robot of CONFIG (a path, or ``ci`` / ``paper`` for configs/NAME.yaml) is solved from
 rest at PRESSURE (kPa; default [u_max/2, 0, ..., 0]) with the config's gravity, on its own
@@ -8,9 +8,11 @@ mesh (level 1) and on meshes with every ``robot.divisions`` count times the leve
 (level 2: every division doubled; ``chamber_segments`` 8 -> 16 keeps its multiple of 8).
 Level 1 is solved from rest, the finer levels by Newton at the full load from level 1's
 solution interpolated onto their mesh (``--check``: also from rest, to show it is the same
-equilibrium). Printed per level: dofs, the tip displacement |x_tip - X_tip| (mm), the
-bending angle (deg), Newton iterations and seconds; then the change of level 1 against level 2 (the
-acceptance figure: <= 2 % for a shipped config) and the Richardson estimate of the
+equilibrium; where that start lies outside Newton's basin, from rest: said in "from").
+``--plant``: the simulated robot of CONFIG (``plant.robot``) instead of its model.
+Printed per level: dofs, the tip displacement |x_tip - X_tip| (mm), the bending angle (deg),
+Newton iterations and seconds; then the change of level 1 against level 2 (the acceptance
+figure: <= 2 % for a shipped config) and the Richardson estimate of the
 level-1 error, e_1 = |f_1 - f_2| 2^p / (2^p - 1), with the order p observed from three
 levels when given (``--levels 1 2 3``) or ``--order`` (default 1.6: the order
 tests/verification/test_convergence.py observes for the 20-node element in bending).
@@ -76,6 +78,9 @@ def tip(cfg, p, start=None) -> dict:
         newton = Newton(model)
         newton.p_kpa, newton.gscale = np.asarray(p, float), 1.0
         res = newton.solve(p, increments=1)
+        if not res.converged:  # the interpolated start outside Newton's basin: from rest
+            model = Model.build(mesh, cfg.robot, cfg.solver)
+            res, start = solve_from_rest(model, p), None
     if not res.converged:
         raise SystemExit(f"level with {model.ndof} dofs did not converge: {res.message}")
     X = mesh.points[mesh.tip_nodes].mean(0)
@@ -132,8 +137,15 @@ def main(argv=None) -> dict:
     ap.add_argument(
         "--check", action="store_true", help="also solve the finer levels from rest (the same equilibrium?)"
     )
+    ap.add_argument(
+        "--plant", action="store_true", help="the simulated robot (plant.robot) instead of the model's robot"
+    )
     a = ap.parse_args(argv)
     cfg = load(a.config)
+    if a.plant:
+        if cfg.plant.robot is None:
+            raise SystemExit(f"{a.config}: no plant.robot")
+        cfg = cfg.model_copy(update={"robot": cfg.plant.robot, "name": f"{cfg.name}_plant"})
     n = cfg.robot.geometry.n_chambers
     p = [cfg.robot.u_max_kpa / 2] + [0.0] * (n - 1) if a.pressure is None else [float(v) for v in a.pressure.split(",")]
     rows = []

@@ -69,10 +69,12 @@ plant:
       outer_radius_mm: 11.0
       length_mm: 60.0
       tip_cap_mm: 6.0
+    # finer than the model (8 / 8 / 2), as a real robot is finer than any model of it: the
+    # model's discretisation error is in every figure (docs/probe.md "The truth's mesh")
     divisions:
       chamber_segments: 8
-      axial_layers: 8
-      cap_layers: 2
+      axial_layers: 12
+      cap_layers: 3
     material:
       # Ecoflex 00-50 as Yeoh (Elsayed et al., Soft Robotics 1(4), 2014: C10 0.019, C20 9e-4,
       # C30 -4.75e-6 MPa; C20, C30 to re-check against the paper) from a batch 8 % stiffer in
@@ -93,8 +95,10 @@ plant:
   # drawn sensor errors reach 1.10 kPa (chamber 1: gain 0.985, offset -0.29 kPa); pump and
   # host hold readings <= u_max - 1.5 kPa, so the true pressure stays <= u_max
   sensor_tolerance_kpa: 1.5
-  # the truth is solved on every sector (no symmetry copies): 3 x 7 x 7 points
-  points_per_axis: 7
+  # the truth is solved on every sector (no symmetry copies), 3 x 4 x 4 points and the
+  # common-mode layers; read through the sweep's tricubic Hermite interpolant, whose
+  # held-out error the truth sweep stores (docs/probe.md "The truth sweep")
+  points_per_axis: 4
   # common-mode layers (every chamber pressurised; docs/probe.md "The truth sweep"): the
   # two-chamber grids alone reach such states by a first-order rule, measured on the ci
   # robot up to 4.5 mm / 8 deg off a direct FEM solve; with 5 levels 0.20 mm / 0.34 deg

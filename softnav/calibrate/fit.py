@@ -26,6 +26,7 @@ initial value) and stage 2 repeated, until none does.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import time
 from collections.abc import Callable
@@ -34,7 +35,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from softnav.calibrate import rigid
-from softnav.calibrate.forward import Forward, Prediction
+from softnav.calibrate.forward import Forward, ParallelForward, Prediction
 from softnav.calibrate.hysteresis import BandFit, fit_band, fit_band_pairs
 from softnav.calibrate.noise import NoiseModel, fit_noise
 from softnav.calibrate.params import DEG, Layout
@@ -42,6 +43,8 @@ from softnav.config import Config, RegistrationPrior
 from softnav.errors import InputError
 
 log = logging.getLogger(__name__)
+
+AnyForward = Forward | ParallelForward
 
 #: relative change of the cost and of x at which the fit stops: on the ci and paper data
 #: the last evaluations at scipy's 1e-8 changed the fit RMS in the fourth digit only
@@ -260,7 +263,7 @@ class Calibration:
 class _Problem:
     """Residual and Jacobian of the fit points, cached by x."""
 
-    def __init__(self, layout: Layout, fwd: Forward, data: ProbeSet, fit_idx, cfg: Config, progress):
+    def __init__(self, layout: Layout, fwd: AnyForward, data: ProbeSet, fit_idx, cfg: Config, progress):
         self.layout, self.fwd, self.data, self.idx = layout, fwd, data, fit_idx
         self.sp = cfg.calibrate.position_sigma_mm
         self.sa = cfg.calibrate.axis_sigma_deg * DEG
@@ -351,7 +354,14 @@ def calibrate(
 ) -> Calibration:
     """Fit the free parameters of ``cfg.calibrate`` to ``data``; see the module docstring.
     ``discrepancy`` False: stage 2 with white noise at the stage-1 Birge ratio (the noise
-    model before the model-form term; kept to measure what the term changes)."""
+    model before the model-form term; kept to measure what the term changes). The probe
+    points are solved by a :class:`softnav.calibrate.forward.ParallelForward`."""
+    with contextlib.ExitStack() as stack:
+        forward = lambda: stack.enter_context(ParallelForward(cfg, data.pressure_kpa))
+        return _calibrate(cfg, data, progress, discrepancy, forward)
+
+
+def _calibrate(cfg: Config, data: ProbeSet, progress, discrepancy: bool, forward) -> Calibration:
     t0 = time.perf_counter()
     c = cfg.calibrate
     L = Layout.from_config(cfg)
@@ -362,7 +372,7 @@ def calibrate(
             f"probe: {len(fit_idx)} fit points (of {len(data.pressure_kpa)} usable, holdout_fraction = "
             f"{c.holdout_fraction}) for {L.size} free parameters: need at least {need} (calibrate.min_points)"
         )
-    fwd = Forward(cfg, data.pressure_kpa)
+    fwd = forward()
     x0 = np.zeros(L.size)
     if progress:
         progress(f"calibrate: solving the nominal model at {len(data.pressure_kpa)} probe points")
@@ -630,7 +640,7 @@ def prob_budget(c) -> int:
     return min(c.max_evaluations, 8)
 
 
-def hysteresis_band(cfg: Config, fwd: Forward, data: ProbeSet, P: np.ndarray, after: Prediction, fit_idx, hold_idx):
+def hysteresis_band(cfg: Config, fwd: AnyForward, data: ProbeSet, P: np.ndarray, after: Prediction, fit_idx, hold_idx):
     """The play band fitted to the fit points given the calibrated model P
     (:mod:`softnav.calibrate.hysteresis`), and the held-out position RMS (mm) of the model
     without and with the fitted band's effective pressures. The pressure sensitivities of

@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from dataclasses import fields as dataclass_fields
 from typing import overload
 
 import numpy as np
@@ -56,7 +57,7 @@ from softnav.mesh.build import build_mesh
 
 log = logging.getLogger(__name__)
 
-__all__ = ["Forward", "Prediction", "SensitivePrediction"]
+__all__ = ["Forward", "ParallelForward", "Prediction", "SensitivePrediction"]
 
 #: step of the Kabsch fit's central difference (in the scaled coordinate x)
 POSE_STEP = 1e-3
@@ -163,6 +164,9 @@ class Forward:
         self.geometry = geometry_vector(cfg.robot.geometry)  # (N, 4) of self.model
         self.p = np.asarray(pressure_kpa, float)
         self.states: list = [None] * len(self.p)
+        # per point: (FEM entries j, P[j] at its state, dU/dP[j] there) for the predictor
+        self._tangents: list = [None] * len(self.p)
+        self._P = np.zeros(0)
         self.newton = Newton(self.model)
         self.linear = self.newton.linear
         self.solves = 0
@@ -185,6 +189,7 @@ class Forward:
         if model.u.shape != self.model.u.shape or not np.array_equal(model.conn, self.model.conn):
             raise ConfigError("calibrate.geometry: the mesh changed topology with the chamber geometry")
         self.model, self.geometry = model, np.array(G, float)
+        self._tangents = [None] * len(self.p)  # of the old reference
         self.newton = Newton(self.model)
         self.linear = self.newton.linear
 
@@ -237,10 +242,24 @@ class Forward:
             newton.p_kpa, newton.gscale = np.asarray(p_kpa, float).copy(), 1.0
         return newton
 
+    def _predicted(self, i: int) -> Newton:
+        """The Newton solver set to start at point i's last equilibrium moved by the
+        parameter predictor dU/dP (P - P_state) (the tangent the point's last sensitivity
+        solve left, :meth:`_sensitivity`), where one is held."""
+        newton = self._newton_from(self.states[i], self.p[i])
+        t = self._tangents[i]
+        if t is not None:
+            which, P0, dU = t
+            dP = self._P[which] - P0
+            if np.any(dP):
+                m = self.model
+                m.set_displacement(m.u + (dU @ dP).reshape(m.u.shape))
+        return newton
+
     def _solve_point(self, i: int) -> bool:
         res = None
-        if self.states[i] is not None:  # Newton at the same load from the last equilibrium
-            res = self._newton_from(self.states[i], self.p[i]).solve(self.p[i], increments=1)
+        if self.states[i] is not None:  # Newton at the new parameters from the last equilibrium
+            res = self._predicted(i).solve(self.p[i], increments=1)
             if not res.converged:
                 res = self._newton_from(self.states[i], self.p[i]).solve(self.p[i], increments=4)
         else:
@@ -283,17 +302,18 @@ class Forward:
         gs = geometry_start(m.mesh.n_chambers)
         fem, geo = which[which < gs], which[which >= gs]
         _, K, loads = m.residual(self.p[i] * 1e-3, 1.0)
-        dR = residual_derivatives(m, self.p[i], loads, fem) @ dPdx_fem[fem]
+        dRP = residual_derivatives(m, self.p[i], loads, fem)  # (ndof, len(fem))
         nx = dPdx_fem.shape[1]
         dc, da = np.zeros((3, nx)), np.zeros((3, nx))
         if len(geo):
             dRg, dcg, dag = self._shape_derivatives(i, shape_models)
-            dR = dR + dRg @ dPdx_fem[geo]
+            dRP = np.hstack([dRP, dRg])
             dc += dcg @ dPdx_fem[geo]
             da += dag @ dPdx_fem[geo]
         self.linear.factorize(K)
-        dU = -self.linear.solve(dR)  # (ndof, nx)
-        dU = dU.reshape(m.ndof, -1)
+        dUP = -self.linear.solve(dRP).reshape(m.ndof, -1)  # dU/dP of the FEM entries
+        self._tangents[i] = (which, self._P[which].copy(), dUP)
+        dU = dUP @ dPdx_fem[which]  # (ndof, nx)
         for k in range(nx):
             du = dU[:, k].reshape(-1, 3)
             if not np.any(du):
@@ -325,6 +345,7 @@ class Forward:
         gs, nfem = geometry_start(n), fem_size(n)
         self._set_geometry(np.asarray(P[gs:nfem], float).reshape(n, 4))
         set_fem_parameters(self.model, P)
+        self._P = np.asarray(P[:nfem], float).copy()
         idx = np.arange(len(self.p)) if points is None else np.asarray(points)
         M = len(idx)
         c, a, ok = np.full((M, 3), np.nan), np.full((M, 3), np.nan), np.zeros(M, bool)
@@ -377,3 +398,117 @@ class Forward:
             dpos[m] += Dp @ dPdx_reg
             dax[m] += Da @ dPdx_reg
         return dpos, dax
+
+
+#: processes of :class:`ParallelForward`: fixed, not the machine's core count, so that the
+#: calibration is the same bit for bit everywhere (a point's first solve continues from
+#: the nearest point its own process has solved, so the split of the points is part of
+#: the result)
+WORKERS = 2
+
+
+def _forward_process(conn, config_json: str, pressure_kpa: np.ndarray) -> None:
+    """A :class:`ParallelForward` process: a :class:`Forward` of all points that solves
+    the ones it is sent, keeping their equilibria and tangents between evaluations."""
+    fwd = Forward(Config.model_validate_json(config_json), pressure_kpa)
+    conn.send("ready")
+    while True:
+        try:
+            msg = conn.recv()
+        except (EOFError, OSError):
+            return
+        if msg is None:
+            return
+        P, dPdx, points, with_shapes = msg
+        try:
+            conn.send(("ok", fwd.evaluate(P, dPdx, points, with_shapes=with_shapes)))
+        except Exception as e:  # sent to the parent, which raises it
+            conn.send(("error", e))
+
+
+class ParallelForward:
+    """:class:`Forward` over :data:`WORKERS` processes: process k owns the points i with
+    i % WORKERS == k (so each point's warm start stays in its process), and
+    :meth:`evaluate` solves both halves at once and joins them in the order asked for.
+    On the ci probe (80 points, 20-node mesh) one evaluation takes half the serial time.
+    Use as a context manager (the processes stop at exit)."""
+
+    def __init__(self, cfg: Config, pressure_kpa: np.ndarray, timeout_s: float = 120.0):
+        from softnav.sweep.executors import start_solver_process
+
+        self.p = np.asarray(pressure_kpa, float)
+        self._procs = []
+        try:
+            for k in range(WORKERS):
+                proc, conn, _ = start_solver_process(
+                    _forward_process,
+                    (cfg.model_dump_json(), self.p),
+                    f"softnav-calibrate-{k}",
+                    "the calibration's solver process",
+                    timeout_s,
+                )
+                self._procs.append((proc, conn))
+        except BaseException:
+            self.close()
+            raise
+
+    def __enter__(self) -> "ParallelForward":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Stop the processes."""
+        from softnav.sweep.executors import stop_solver_process
+
+        for proc, conn in self._procs:
+            stop_solver_process(proc, conn)
+        self._procs = []
+
+    def evaluate(self, P, dPdx=None, points=None, with_shapes: bool = False, progress=None):
+        """:meth:`Forward.evaluate` (``progress`` is called once, when all are solved)."""
+        idx = np.arange(len(self.p)) if points is None else np.asarray(points, int)
+        parts = [np.flatnonzero(idx % WORKERS == k) for k in range(WORKERS)]
+        for (_, conn), rows in zip(self._procs, parts, strict=True):
+            conn.send((P, dPdx, idx[rows], with_shapes))
+        results = []
+        for proc, conn in self._procs:
+            try:
+                status, value = conn.recv()
+            except EOFError:
+                raise RuntimeError(f"the calibration's solver process exited (exit code {proc.exitcode})") from None
+            if status == "error":
+                raise value
+            results.append(value)
+        if progress is not None:
+            progress(f"calibrate: {len(idx)}/{len(idx)} points solved")
+        return _join(results, parts, len(idx))
+
+
+def _join(results: list, parts: list, M: int):
+    """One prediction of M rows from the workers' predictions of rows ``parts``."""
+    first = results[0]
+    out: dict[str, np.ndarray | None] = {}
+    for f in dataclass_fields(first):
+        vals = [getattr(r, f.name) for r in results]
+        if any(v is None for v in vals):
+            if f.name == "backbone_mm" and any(v is not None for v in vals):
+                vals = [v for v in vals if v is not None]
+            else:
+                out[f.name] = None
+                continue
+        if f.name == "backbone_mm":
+            L = max(v.shape[1] for v in vals)
+            full = np.full((M, L, 3), np.nan)
+            for v, rows in zip([getattr(r, f.name) for r in results], parts, strict=True):
+                if v is not None:
+                    full[rows, : v.shape[1]] = v
+            out[f.name] = full
+            continue
+        v0 = vals[0]
+        full = np.zeros((M, *v0.shape[1:]), v0.dtype)
+        for v, rows in zip(vals, parts, strict=True):
+            full[rows] = v
+        out[f.name] = full
+    return type(first)(**out)

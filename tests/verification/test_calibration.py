@@ -167,3 +167,29 @@ def test_calibration_recovers_known_deviations(ci_config, synthetic_probe, tmp_p
     assert cal.robot.material.shear_modulus_mpa == pytest.approx(mu["value"])
     assert cal.robot.chamber_gains is not None and cal.sweep.symmetry_copies is False
     assert (out / "fig7_calibration.png").stat().st_size > 10_000 and (out / "fig7_calibration.pdf").exists()
+
+
+@pytest.mark.slow
+def test_the_parallel_forward_solves_what_the_serial_one_does(ci_config):
+    """The calibration's two solver processes (each owning every other point, with its
+    warm starts and parameter predictor) against one serial Forward: the same predictions
+    and sensitivities to the solver's tolerance, at the start and after a parameter step."""
+    from softnav.calibrate.forward import ParallelForward
+
+    cfg = _tight(ci_config, pressure_offsets=True)
+    p = np.array([[40.0, 10.0, 25.0], [5.0, 30.0, 0.0], [20.0, 0.0, 45.0], [30.0, 30.0, 10.0]])
+    L = Layout.from_config(cfg)
+    serial = Forward(cfg, p)
+    tips = []
+    with ParallelForward(cfg, p) as par:
+        for x in (np.zeros(L.size), 0.05 * np.arange(1, L.size + 1) / L.size):
+            a = serial.evaluate(L.P(x), L.dP_dx(x), [3, 0, 2, 1])
+            b = par.evaluate(L.P(x), L.dP_dx(x), [3, 0, 2, 1])
+            assert a.converged.all() and b.converged.all()
+            assert np.abs(a.position_mm - b.position_mm).max() < 1e-6
+            assert np.abs(a.axis - b.axis).max() < 1e-8
+            scale = np.abs(a.dpos).max(axis=(0, 1)) + 1e-9
+            assert (np.abs(a.dpos - b.dpos).max(axis=(0, 1)) / scale).max() < 1e-5
+            tips.append(b.position_mm)
+    # the parameter step moved the tips: the second evaluation is no copy of the first
+    assert np.abs(tips[1] - tips[0]).max() > 0.05
