@@ -32,6 +32,11 @@ solver:
   # Hanging ([0, 0, 1]) halves the bending at u_max (docs/model.md, Geometry)
   gravity_direction: [0.0, 0.0, -1.0]
   gravity_m_s2: 9.81
+sweep:
+  # 13 levels per chamber, graded towards 0 kPa; the lookup's targets come from the
+  # sweep's Hermite interpolant (below). Measured on 2 workers: 91 points solved in
+  # 371 s, held-out error 0.010 mm / 0.0042 deg (docs/sweep.md "The table and its error")
+  levels_kpa: [0.0, 1.0, 2.5, 4.5, 7.0, 10.0, 14.0, 19.0, 25.0, 32.0, 40.0, 47.5, 55.0]
 # The controller's table: the paper's 31 x 31 targets per face, sampled from the sweep's
 # Hermite interpolant whatever grid the sweep solves (docs/sweep.md "The table and its error")
 lookup:

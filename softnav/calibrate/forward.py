@@ -2,8 +2,11 @@
 
 For each probe point i (measured pressures p_i) the model is solved at the current
 physical parameters, warm-started from the point's own converged state at the previous
-evaluation (Newton at the same load from a nearby equilibrium: 2-4 iterations instead of
-the ~50 of a ramp from rest; from rest only when that fails). At the converged state u*
+evaluation moved by the parameter predictor dU/dP (P - P_prev) (the point's tangent from
+its last sensitivity solve; Newton at the same load from a nearby equilibrium: 2-4
+iterations instead of the ~25 of a ramp from rest; from rest only when that fails;
+measured on the ci probe, 20 points over four evaluations of a fit: 69-76 Newton
+iterations per evaluation with the predictor, 86-93 without). At the converged state u*
 
     R(u*, theta) = 0  =>  K dU/dtheta_j = -dR/dtheta_j,
 

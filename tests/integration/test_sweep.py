@@ -357,6 +357,7 @@ def test_unreachable_scheduler_is_one_clear_error():
     assert time.time() - t0 < 30
 
 
+@pytest.mark.slow  # the fast lane's budget on the 20-node element
 def test_retry_ladder_and_failed_points(ci_sweep, coarse, tmp_path, monkeypatch):
     """A point whose continuation fails is retried (alternate neighbour, then from rest)
     and still gives the equilibrium; a point that fails every attempt is stored as not

@@ -25,8 +25,8 @@ def _tight(cfg, **cal):
     return cfg.model_copy(update={"solver": solver, "calibrate": cfg.calibrate.model_copy(update=cal)})
 
 
-# The fast lane differences one chamber-geometry column of each kind (each column: two
-# robots re-meshed and solved); the slow lane every column.
+# One chamber-geometry column of each kind (each column: two robots re-meshed and
+# solved), and every column; both in the slow lane (the fast lane's budget).
 SHAPE_ONE_PER_KIND = (
     "chamber_2_inner_radius_mm",  # chamber 2: near the slack switch at these pressures
     "chamber_1_wall_mm",
@@ -35,6 +35,7 @@ SHAPE_ONE_PER_KIND = (
 )
 
 
+@pytest.mark.slow  # the fast lane's budget on the 20-node element
 def test_sensitivities_match_central_differences_of_whole_solves(ci_config):
     cfg = _tight(
         ci_config,
@@ -82,7 +83,10 @@ def test_sensitivities_match_central_differences_of_whole_solves(ci_config):
 
 @pytest.mark.parametrize(
     "chosen",
-    [pytest.param(SHAPE_ONE_PER_KIND, id="one_per_kind"), pytest.param(None, id="all", marks=pytest.mark.slow)],
+    [
+        pytest.param(SHAPE_ONE_PER_KIND, id="one_per_kind", marks=pytest.mark.slow),
+        pytest.param(None, id="all", marks=pytest.mark.slow),
+    ],
 )
 def test_shape_sensitivities_match_central_differences_of_whole_solves(ci_config, chosen):
     """The chamber-geometry columns (semi-analytic shape derivative: the residual

@@ -38,6 +38,7 @@ def single_chamber(ci_model):
     return [solve_from_rest(ci_model, np.roll([30.0, 0, 0], k)) for k in range(3)]
 
 
+@pytest.mark.slow  # the fast lane's budget on the 20-node element
 def test_single_chamber_solves_are_rotations(single_chamber):
     res = single_chamber
     assert all(r.converged for r in res)
@@ -46,6 +47,7 @@ def test_single_chamber_solves_are_rotations(single_chamber):
         assert np.allclose(res[k].pose.axis, rot(k) @ res[0].pose.axis, atol=1e-8)
 
 
+@pytest.mark.slow  # the fast lane's budget on the 20-node element
 def test_bends_away_from_pressurised_chamber(single_chamber):
     for k, r in enumerate(single_chamber):
         chamber_dir = rot(k)[:2, 0]

@@ -70,6 +70,7 @@ def _steer(res):
     return math.degrees(math.atan2(res.pose.axis[1], res.pose.axis[0]))
 
 
+@pytest.mark.slow  # the fast lane's budget on the 20-node element
 def test_single_chamber_bends_in_its_mirror_plane(ci_model):
     """The section is mirror-symmetric about the plane through the axis and chamber k's
     centre; so is the wrap (closed transverse rings), so chamber k alone must bend the
