@@ -52,10 +52,13 @@ def test_async_sensitivities_equal_a_direct_solve(ci_config):
 
 @pytest.mark.slow
 def test_closed_loop_with_the_async_fem_jacobian(files, ci_config):
-    cfg = _cfg(ci_config, 150, jacobian="fem_async")
+    # 11 s at 50 Hz on two loops: the first result is a solve from rest on the 20-node mesh
+    # (25 Newton iterations, ~5 s on a busy 2-core machine) after the process's start
+    cfg = _cfg(ci_config, 550, jacobian="fem_async")
+    cfg = cfg.model_copy(update={"trajectory": cfg.trajectory.model_copy(update={"loops": 2})})
     out = files / "fem_async.h5"
     info = TRACK.run(cfg, {"lookup": files / "lookup.h5", "truth": files / "truth.h5"}, out, RunContext())
-    assert info.status == "completed" and info.steps == 150
+    assert info.status == "completed" and info.steps == 550
     data = schema.read_track(out)
     s, u_max = data.steps, cfg.robot.u_max_kpa
     assert np.all(s["command_kpa"] >= 0) and np.all(s["command_kpa"] <= u_max)
