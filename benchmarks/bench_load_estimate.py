@@ -3,13 +3,18 @@
     python benchmarks/bench_load_estimate.py [--work DIR]
 
 The ci figure-eight (two loops at 50 Hz, fake clock) with ``controller.load_estimation``
-and a 20 mN lateral tip force from t = 3 s (``plant.tip_load``), three runs on the ci
+and a 20 mN lateral tip force from t = 3 s (``plant.tip_load``), four runs on the ci
 model's own table (its FEM sweep with the exact tip compliance, run into ``--work``,
 default a temporary folder; an existing file is reused):
 
-* ``calibrated``: the simulated robot is the model's own FEM sweep (a calibrated model);
+* ``calibrated``: the simulated robot is the model's own FEM sweep and the model carries
+  the body's play band the ci calibration fitted (``calibrate.hysteresis_kpa``, read from
+  results/reference/ci/report/stats.json: 0.477 kPa against the rig's 0.5), a calibrated
+  model;
+* ``no_band``: the same without the play band (the estimator reads the model at the
+  measured pressures): the cause switched off;
 * ``stiffer``: the ci plant, its body 10 % stiffer (``plant.shear_modulus_scale`` 1.1, an
-  uncalibrated model);
+  uncalibrated model, no band);
 * ``axial`` (the baseline, measured in the same run): the calibrated case with the filter
   carrying the force along the tip axis as well (a 10 mN prior on every component, the
   random walk across the axis only, no projection), the design softnav.control.load_estimate
@@ -32,14 +37,22 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 OUT = ROOT / "results" / "reference" / "benchmarks" / "load_estimate.json"
+CI_STATS = ROOT / "results" / "reference" / "ci" / "report" / "stats.json"
+
+
+def calibrated_band_kpa() -> float:
+    """The play band (kPa) the ci reference calibration fitted."""
+    stats = json.loads(CI_STATS.read_text())
+    return float(stats["calibration"]["parameters"]["hysteresis_band_kpa"]["value"])
 
 
 def axial_step(self, u, position_mm, axis, dt):
     """LoadEstimator.step carrying the axial component (the rejected design, the baseline)."""
     from softnav.control.load_estimate import FORCE_RATE_N_SQRT_S, PRIOR_N, ForceEstimate
 
-    x0, n0 = self.model(u)
-    C, D = self.compliance(u)
+    q = self.body_pressure(np.asarray(u, float))
+    x0, n0 = self.model(q)
+    C, D = self.compliance(q)
     H = np.vstack([C, D])
     a = n0 / np.linalg.norm(n0)
     lateral = np.eye(3) - np.outer(a, a)
@@ -72,6 +85,8 @@ def run(work: Path, name: str, sweep: Path, lookup: Path) -> dict:
     d["plant"]["tip_load"] = {"force_n": [0.0, 0.02, 0.0], "start_s": 3.0}
     d["trajectory"]["loops"] = 2
     d["track"]["realtime"] = False
+    if name in ("calibrated", "axial"):
+        d["calibrate"] = dict(d.get("calibrate", {}), hysteresis_kpa=calibrated_band_kpa())
     cfg = Config.model_validate(d)
     out = work / f"track_{name}.h5"
     inputs = {"lookup": lookup} if name == "stiffer" else {"lookup": lookup, "truth": sweep}
@@ -110,7 +125,7 @@ def main() -> None:
     sweep, lookup = work / "sweep.h5", work / "lookup.h5"
     SWEEP.run(cfg, {}, sweep, RunContext(workers=2, resume=True, progress=False))
     LOOKUP.run(cfg, {"sweep": sweep}, lookup, RunContext(progress=False))
-    rows = {name: run(work, name, sweep, lookup) for name in ("calibrated", "stiffer", "axial")}
+    rows = {name: run(work, name, sweep, lookup) for name in ("calibrated", "no_band", "stiffer", "axial")}
     print(f"{'simulated robot':12} {'before mN':>10} {'after mN':>10} {'tracking mm':>12}")
     for name, r in rows.items():
         print(f"{name:12} {r['before_rms_mn']:10.2f} {r['after_error_rms_mn']:10.2f} {r['tracking_rms_mm']:12.2f}")

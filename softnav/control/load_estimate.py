@@ -7,6 +7,16 @@ on the tip moves it, to first order, by the exact FEM compliance interpolated at
 H(u) f + v, H = [dpos_df; daxis_df] (6 x 3), v the tracker's noise plus the model's
 calibrated uncertainty, R = diag(s_x^2 I_3, s_n^2 I_3).
 
+The body's pressure. A silicone body lags its chamber pressure by a play band
+(:mod:`softnav.plant.hysteresis`; ``calibrate.hysteresis_kpa``, which the calibration
+fits, e.g. 0.477 +- 0.024 kPa against the ci rig's 0.5). The model is read at the play
+operator's output q = clip(q_prev, u - r, u + r) of the measured pressures (r the half
+band), the pressure that bends the body, not at u itself: measured on the ci loop (the
+first row of docs/controller.md's "Load estimation" table), the plant's 0.5 kPa band read
+at u is the largest error of the estimate (its RMS before the load 2.98 mN with the band
+in the plant, 1.11 mN with the plant's band switched off, 2.59 mN with the tracker's
+noise switched off instead).
+
 Process. A random walk across the tip axis a, f_k = f_{k-1} + w, w ~ N(0, q^2 dt P_lat),
 q = ``FORCE_RATE_N_SQRT_S``, P_lat = I - a a^T. The force along the axis is not estimated:
 it barely moves a soft robot's tip (the ci robot: 1 mm/N along its axis against 53 mm/N
@@ -90,14 +100,28 @@ class LoadEstimator:
         uncertainty combined.
     k : int
         Samples blended by the compliance interpolation.
+    band_kpa : float
+        The body's play band (full width, kPa; module docstring), 0 for none.
     """
 
-    def __init__(self, model, table: SampleTable, position_sigma_mm: float, axis_sigma_rad: float, k: int = 4):
+    def __init__(
+        self,
+        model,
+        table: SampleTable,
+        position_sigma_mm: float,
+        axis_sigma_rad: float,
+        k: int = 4,
+        band_kpa: float = 0.0,
+    ):
         if not table.has_compliance:
             raise ValueError("load estimation needs a table with the tip compliance (dpos_df, daxis_df)")
         if not (position_sigma_mm > 0 and axis_sigma_rad > 0):
             raise ValueError(f"sigmas must be > 0, got {position_sigma_mm}, {axis_sigma_rad}")
+        if not (np.isfinite(band_kpa) and band_kpa >= 0):
+            raise ValueError(f"band_kpa must be finite and >= 0, got {band_kpa}")
         self.model, self.table, self.k = model, table, int(k)
+        self.half_band = 0.5 * float(band_kpa)
+        self.q: np.ndarray | None = None  # the body's pressure (the play's state), kPa
         self.R = np.diag([position_sigma_mm**2] * 3 + [axis_sigma_rad**2] * 3)
         self.f = np.zeros(3)
         self.P = PRIOR_N**2 * (np.eye(3) - np.diag([0.0, 0.0, 1.0]))  # across the straight robot's axis
@@ -106,10 +130,19 @@ class LoadEstimator:
         """(dpos_df (3, 3), daxis_df (3, 3)) of the model at ``u``."""
         return interpolate_compliance(self.table, u, self.k)
 
+    def body_pressure(self, u: np.ndarray) -> np.ndarray:
+        """The play operator's output (n,) kPa at measured pressures ``u`` (its state moves;
+        from a vented body at the first call)."""
+        prev = np.zeros_like(u) if self.q is None else self.q
+        self.q = np.clip(prev, u - self.half_band, u + self.half_band)
+        return self.q
+
     def step(self, u: np.ndarray, position_mm: np.ndarray, axis: np.ndarray, dt: float) -> ForceEstimate:
         """One reading: the pose (base frame) at measured pressures ``u``, ``dt`` s after the last."""
-        x0, n0 = self.model(u)
-        C, D = self.compliance(u)
+        u = np.asarray(u, float)
+        q = self.body_pressure(u)
+        x0, n0 = self.model(q)
+        C, D = self.compliance(q)
         H = np.vstack([C, D])
         a = n0 / np.linalg.norm(n0)
         lateral = np.eye(3) - np.outer(a, a)

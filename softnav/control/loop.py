@@ -240,7 +240,8 @@ class ClosedLoop:
     def _load_estimator(self, cfg: Config, controller: Controller):
         """controller.load_estimation: the tip force's Kalman filter on the table's model, its
         measurement sigmas the calibrated tracker noise (calibrate.position_sigma_mm,
-        axis_sigma_deg); the monitor's forward map becomes the pose under the estimate."""
+        axis_sigma_deg), its body pressure through the calibrated play band
+        (calibrate.hysteresis_kpa); the monitor's forward map becomes the pose under the estimate."""
         if not cfg.controller.load_estimation:
             return None
         from softnav.control.load_estimate import LoadedModelPose, LoadEstimator
@@ -248,7 +249,8 @@ class ClosedLoop:
 
         free = ModelPose(controller.table)
         sig_x, sig_n = cfg.calibrate.position_sigma_mm, math.radians(cfg.calibrate.axis_sigma_deg)
-        est = LoadEstimator(free, controller.table, sig_x, sig_n, controller.params.sensitivity_k)
+        band = cfg.calibrate.hysteresis_kpa
+        est = LoadEstimator(free, controller.table, sig_x, sig_n, controller.params.sensitivity_k, band)
         if self.monitor.model is not None:
             self.monitor.model = LoadedModelPose(free, est)
         if self.feedback is not None:  # open loop: the controller acts on the pose under the load

@@ -5,14 +5,17 @@ a calibrated model (the simulated robot keeps its own pump, hysteresis and track
 A 20 mN lateral force from t = 3 s, two loops of the ci figure-eight at 50 Hz, fake clock.
 
 The issue's targets: the estimate's RMS <= 4 mN before the load and its error RMS <= 4 mN
-from 1 s after it, while the run tracks (measured RMS <= 2.5 mm). Measured on the Q1/P0
-element: 3.34 and 3.87 mN, 1.42 mm; on the 20-node element the error after the onset is
-4.10 mN (the second target not met). With the ci plant's 10 % stiffer body instead (plant.shear_modulus_scale 1.1,
-an uncalibrated model) the model's error is read as a force: 12.1 and 12.4 mN
+from 1 s after it, while the run tracks (measured RMS <= 2.5 mm). The model carries the
+play band the ci calibration fitted (calibrate.hysteresis_kpa 0.477 kPa, the rig's 0.5;
+results/reference/ci/report/stats.json). Measured on the 20-node element: 2.07 and
+2.57 mN, 1.40 mm; without the band 3.56 and 4.10 mN (the plant's hysteresis read as a
+force). With the ci plant's 10 % stiffer body instead (plant.shear_modulus_scale 1.1, an
+uncalibrated model) the model's error is read as a force: 12.6 and 12.9 mN
 (`python benchmarks/bench_load_estimate.py`, docs/controller.md, "Load estimation")."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -42,6 +45,10 @@ def test_lateral_tip_load_is_estimated_while_tracking(tmp_path, ci_sweep):
     d["plant"]["tip_load"] = {"force_n": [0.0, 0.02, 0.0], "start_s": 3.0}
     d["trajectory"]["loops"] = 2
     d["track"]["realtime"] = False
+    stats = json.loads((ROOT / "results" / "reference" / "ci" / "report" / "stats.json").read_text())
+    band = stats["calibration"]["parameters"]["hysteresis_band_kpa"]["value"]
+    assert abs(band - 0.5) < 0.05  # the calibration's fit of the rig's band
+    d["calibrate"] = dict(d.get("calibrate", {}), hysteresis_kpa=band)
     loaded = Config.model_validate(d)
     out = tmp_path / "track.h5"
     inputs = {"lookup": tmp_path / "lookup.h5", "truth": ci_sweep}
@@ -61,10 +68,7 @@ def test_lateral_tip_load_is_estimated_while_tracking(tmp_path, ci_sweep):
         return float(np.sqrt(np.mean(np.sum(x**2, axis=1))))
 
     assert rms(est[before]) <= 0.004
-    # the issue's 4 mN, held on the Q1/P0 element (3.87 mN); on the 20-node element the
-    # estimate reads the 20 mN load 15-20 % low (4.10 mN error RMS): not met, bounded here at
-    # its measured size so that it cannot grow unnoticed (issue 29)
-    assert rms(est[after] - true[after]) <= 0.0045
+    assert rms(est[after] - true[after]) <= 0.004
     cov = s["force_covariance_n2"]
     assert cov.shape == (len(t), 3, 3) and np.all(np.linalg.eigvalsh(cov) > -1e-12)
     tracking = np.array([st != "approach" for st in s["status"]])

@@ -300,8 +300,9 @@ def test_load_estimate_table_is_the_committed_benchmark():
     rows = _table_after(_text(ROOT / "docs/controller.md"), f"bench: {source}")
     for label, key in (
         ("the model's own FEM sweep", "calibrated"),
+        ("the same, the band not modelled", "no_band"),
         ("the ci plant, 10 %", "stiffer"),
-        ("the model's own, axial", "axial"),
+        ("the calibrated model, axial", "axial"),
     ):
         r = runs[key]
         expected = [

@@ -174,3 +174,36 @@ def test_a_push_already_above_the_limit_backs_off_as_far_as_the_box_allows():
     a = np.array([0.0, 0.0, 0.01])  # N/kPa: chamber 3 alone pushes the wall
     res = solve_ik(J, np.full(3, 10.0), dy, params, inequality=(a, -1.0))  # 1 N over: out of reach
     assert res.du[2] == pytest.approx(-2.0, abs=1e-6)  # the whole trust region away from the wall
+
+
+def test_the_body_pressure_is_the_play_bands_output_so_hysteresis_is_not_read_as_a_force():
+    """A body that bends with the play operator's output (the simulated robot's
+    softnav.plant.hysteresis.PlayHysteresis, 0.5 kPa band) at 0.1 mm/kPa along x, no load,
+    exact readings, the pressure swept up and down: the estimator reading the model at the
+    measured pressures sees the band's lag (0.025 mm along x, the axis unmoved) as a force,
+    near the weighted least-squares force of that reading; with the band it reads none."""
+    from softnav.plant.hysteresis import PlayHysteresis
+
+    table = cantilever_table()
+    C, D = table.dpos_df[0], table.daxis_df[0]
+    g = np.array([0.1, 0.0, 0.0])  # mm/kPa, chamber 1 bends along x
+
+    def model(u):
+        return np.array([0.0, 0.0, L]) + g * u[0], np.array([0.0, 0.0, 1.0])
+
+    peak = {}
+    for band in (0.0, 0.5):
+        body = PlayHysteresis(3, 0.5)
+        est = LoadEstimator(model, table, SIG_X, SIG_N, band_kpa=band)
+        forces = []
+        for k in range(400):
+            u = np.array([10.0 + 8.0 * math.sin(2 * math.pi * k / 100), 0.0, 0.0])
+            x, n = model(body.update(u))
+            forces.append(est.step(u, x, n, DT).force_n)
+        peak[band] = float(np.max(np.abs(np.array(forces)[200:, 0])))
+    H = np.vstack([C, D])[:, :2]
+    W = np.diag([SIG_X**-2] * 3 + [SIG_N**-2] * 3)
+    lag = np.concatenate([g * 0.25, np.zeros(3)])
+    f_ls = np.linalg.solve(H.T @ W @ H, H.T @ W @ lag)[0]  # ~0.07 mN: the axis holds it down
+    assert peak[0.0] > 0.5 * abs(f_ls), (peak, f_ls)
+    assert peak[0.5] < 1e-9, peak
