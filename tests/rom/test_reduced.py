@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from _projected import assert_projected_full_model
 
 from softnav.fem.model import Model
 from softnav.fem.solve import Newton
@@ -55,17 +56,7 @@ def test_reduced_residual_and_tangent_are_the_projected_full_ones(fem):
     Phi = _basis(model, states)
     rom = ReducedModel(model, Phi, RomSample.full(model))
     q = Phi.T @ states[-1].ravel() + 0.01 * np.random.default_rng(1).normal(size=Phi.shape[1])
-    R, K, L = rom.residual(q, P_STAR)
-    # the full model at u = Phi q with its consistent cell pressures (set_displacement)
-    model.set_displacement((Phi @ q).reshape(-1, 3))
-    r, Kf, loads = model.residual(P_STAR * 1e-3, 1.0)
-    active = model.active
-    Pa = Phi[active]
-    np.testing.assert_allclose(R, Pa.T @ r[active], rtol=0, atol=1e-9 * np.abs(R).max())
-    Kp = Pa.T @ (Kf[active][:, active] @ Pa)
-    np.testing.assert_allclose(K, Kp, rtol=0, atol=1e-9 * np.abs(Kp).max())
-    np.testing.assert_allclose(L, Phi.T @ np.column_stack(loads), rtol=0, atol=1e-10 * np.abs(L).max())
-    model.set_displacement(np.zeros_like(model.u))
+    assert_projected_full_model(rom, model, q, P_STAR, 1e-9)
 
 
 def test_hyper_reduced_tangent_is_the_derivative_of_its_residual(fem):

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from _projected import assert_projected_full_model
 
 from softnav.config import Config
 from softnav.fem.model import Model
@@ -55,21 +56,14 @@ def _check_full_sampling(model: Model) -> None:
     u0, Phi = _state_and_basis(model)
     rom = ReducedModel(model, Phi, RomSample.full(model), offset=u0)
     q = np.random.default_rng(1).normal(size=Phi.shape[1]) * 0.05
-    R, K, L = rom.residual(q, P_KPA)
-    model.set_displacement((u0 + Phi @ q).reshape(-1, 3))
-    # the state exercises the fibres' both branches (else the test could not see them)
-    from softnav.fem.kernels import fibre_strain
 
-    e = fibre_strain(model.mesh.points[model.fibre_conn] + model.u[model.fibre_conn], model.fibre_B)
-    assert (e > 1e-6).sum() > 10 and (e < 0).sum() > 10
-    r, Kf, loads = model.residual(P_KPA * 1e-3, 1.0)
-    a = model.active
-    Pa = Phi[a]
-    np.testing.assert_allclose(R, Pa.T @ r[a], rtol=0, atol=1e-11 * np.abs(R).max())
-    Kp = Pa.T @ (Kf[a][:, a] @ Pa)
-    np.testing.assert_allclose(K, Kp, rtol=0, atol=1e-11 * np.abs(Kp).max())
-    np.testing.assert_allclose(L, Phi.T @ np.column_stack(loads), rtol=0, atol=1e-12 * np.abs(L).max())
-    model.set_displacement(np.zeros_like(model.u))
+    def exercises_both_fibre_branches(model):  # else the test could not see them
+        from softnav.fem.kernels import fibre_strain
+
+        e = fibre_strain(model.mesh.points[model.fibre_conn] + model.u[model.fibre_conn], model.fibre_B)
+        assert (e > 1e-6).sum() > 10 and (e < 0).sum() > 10
+
+    assert_projected_full_model(rom, model, q, P_KPA, 1e-11, exercises_both_fibre_branches)
 
 
 def test_full_sampling_is_the_projected_full_model(tiny):
