@@ -139,7 +139,11 @@ class Newton:
     direction (successive corrections parallel, cos 0.93-0.99, ~0.7x shorter each).
     Splitting the step into 2 or 4 intermediate increments: 75-92 against 69 iterations
     (5 continuation points); a taut tangent for the slack fibres in the predictor: 70-75;
-    an oracle tangent with the solution's taut fibres: no convergence in 40.
+    an oracle tangent with the solution's taut fibres: no convergence in 40; Aitken
+    extrapolation of a creeping correction (applied as du / (1 - r) when it is parallel to
+    the last one, cosine above c, and r = |du| / |du_prev| in a band): on the ci sweep's 15
+    solved points 166 iterations plain, 286 with c = 0.9 and r in (0.3, 0.9), 168 with
+    c = 0.98 and r in (0.5, 0.85).
     """
 
     #: An intermediate load increment is accepted when its Newton correction is below
