@@ -87,7 +87,29 @@ class AsyncFemSensitivities:
         self._busy = False
         self._updates, self._failures, self._solve_s = 0, 0, 0.0
         self._lag: list[float] = []
+        self._prime_s = 0.0
         self._t0 = time.perf_counter()
+
+    def prime(self, u: np.ndarray, timeout_s: float = 120.0) -> None:
+        """Solve ``u`` (N,) kPa, the run's start, before the loop and wait for it: the process
+        then holds that equilibrium and the loop's first request is a warm one-increment solve
+        instead of a solve from rest (on the 20-node ci mesh: 25 Newton iterations, ~5 s idle
+        and more than the 11 s of tests/integration/test_async_fem.py's closed loop on a busy
+        machine). Its result is not served (the loop's first steps take the table's
+        sensitivities until a result at its own pressures arrives) nor counted in ``updates``."""
+        self._collect()
+        t0 = time.perf_counter()
+        if not self._busy:
+            self._conn.send(np.asarray(u, float).tolist())
+        self._busy = True
+        if not self._conn.poll(timeout_s):
+            raise RuntimeError(f"fem_async: the FEM process gave no result within {timeout_s} s")
+        kind, payload = self._conn.recv()
+        self._busy = False
+        if kind != "result":
+            self._failures += 1
+            log.warning("fem_async: the FEM did not converge at %s kPa (%s)", payload[0].tolist(), payload[1])
+        self._prime_s = time.perf_counter() - t0
 
     def __call__(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
         """Post ``u`` (N,) kPa to the FEM process; the newest finished sensitivities, or None."""
@@ -115,8 +137,9 @@ class AsyncFemSensitivities:
                 log.warning("fem_async: the FEM did not converge at %s kPa (%s)", payload[0].tolist(), payload[1])
 
     def stats(self) -> dict[str, Any]:
-        """Updates, their rate (Hz over the provider's life), mean solve time, failures, and
-        the mean distance in kPa between a Jacobian's pressures and the pressures it served."""
+        """Updates, their rate (Hz over the provider's life), mean solve time, failures, the
+        mean distance in kPa between a Jacobian's pressures and the pressures it served, and
+        the seconds :meth:`prime` waited."""
         wall = max(time.perf_counter() - self._t0, 1e-9)
         return {
             "updates": self._updates,
@@ -124,6 +147,7 @@ class AsyncFemSensitivities:
             "mean_solve_s": self._solve_s / max(self._updates, 1),
             "failures": self._failures,
             "mean_lag_kpa": float(np.mean(self._lag)) if self._lag else float("nan"),
+            "prime_s": self._prime_s,
         }
 
     def close(self) -> None:

@@ -487,6 +487,7 @@ def live_jacobian(cfg: Config, controller, inputs: Mapping[str, Path], stack, re
         from softnav.control.async_fem import AsyncFemSensitivities
 
         fem = stack.enter_context(AsyncFemSensitivities(cfg))
+        fem.prime(np.zeros(cfg.robot.geometry.n_chambers))  # the vented robot, before the device ticks
         controller.sensitivities = fem
         parts.append(lambda: {f"fem_async_{k}": v for k, v in fem.stats().items()})
     if cfg.controller.jacobian == "online":

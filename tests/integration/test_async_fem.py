@@ -52,8 +52,10 @@ def test_async_sensitivities_equal_a_direct_solve(ci_config):
 
 @pytest.mark.slow
 def test_closed_loop_with_the_async_fem_jacobian(files, ci_config):
-    # 11 s at 50 Hz on two loops: the first result is a solve from rest on the 20-node mesh
-    # (25 Newton iterations, ~5 s on a busy 2-core machine) after the process's start
+    # 11 s at 50 Hz on two loops. The FEM process solves the vented robot before the run
+    # (fem.prime, its result not served); the loop's first request is then a warm
+    # one-increment solve. Without the prime the first result was a solve from rest on the
+    # 20-node mesh (25 Newton iterations, ~5 s idle), and on a busy machine none came in 11 s.
     cfg = _cfg(ci_config, 550, jacobian="fem_async")
     cfg = cfg.model_copy(update={"trajectory": cfg.trajectory.model_copy(update={"loops": 2})})
     out = files / "fem_async.h5"
@@ -63,5 +65,5 @@ def test_closed_loop_with_the_async_fem_jacobian(files, ci_config):
     s, u_max = data.steps, cfg.robot.u_max_kpa
     assert np.all(s["command_kpa"] >= 0) and np.all(s["command_kpa"] <= u_max)
     assert data.attrs["fem_async_updates"] >= 1 and data.attrs["fem_async_failures"] == 0
-    assert np.isfinite(data.attrs["fem_async_mean_lag_kpa"])
+    assert np.isfinite(data.attrs["fem_async_mean_lag_kpa"]) and data.attrs["fem_async_prime_s"] > 0
     assert set(s["status"]) <= {"ok", "fallback_ls"}
