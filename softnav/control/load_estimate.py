@@ -13,8 +13,8 @@ fits, e.g. 0.477 +- 0.024 kPa against the ci rig's 0.5). The model is read at th
 operator's output q = clip(q_prev, u - r, u + r) of the measured pressures (r the half
 band), the pressure that bends the body, not at u itself: measured on the ci loop (the
 first row of docs/controller.md's "Load estimation" table), the plant's 0.5 kPa band read
-at u is the largest error of the estimate (its RMS before the load 2.98 mN with the band
-in the plant, 1.11 mN with the plant's band switched off, 2.59 mN with the tracker's
+at u is the largest error of the estimate (its RMS before the load 3.56 mN with the band
+in the plant, 2.05 mN with the plant's band switched off, 2.75 mN with the tracker's
 noise switched off instead).
 
 Process. A random walk across the tip axis a, f_k = f_{k-1} + w, w ~ N(0, q^2 dt P_lat),
@@ -54,6 +54,7 @@ import numpy as np
 
 from softnav.control.jacobian import interpolate_compliance
 from softnav.lookup.table import SampleTable
+from softnav.plant.hysteresis import play
 
 __all__ = [
     "CONTACT_ANGLE_DEG",
@@ -133,8 +134,7 @@ class LoadEstimator:
     def body_pressure(self, u: np.ndarray) -> np.ndarray:
         """The play operator's output (n,) kPa at measured pressures ``u`` (its state moves;
         from a vented body at the first call)."""
-        prev = np.zeros_like(u) if self.q is None else self.q
-        self.q = np.clip(prev, u - self.half_band, u + self.half_band)
+        self.q = play(np.zeros_like(u) if self.q is None else self.q, u, self.half_band)
         return self.q
 
     def step(self, u: np.ndarray, position_mm: np.ndarray, axis: np.ndarray, dt: float) -> ForceEstimate:
