@@ -1,6 +1,6 @@
 """Sweep throughput: softnav's sweep against the plain from-rest loop, same grid points.
 
-    python benchmarks/bench_sweep.py [--levels 8] [--plain 6] [--full]
+    python benchmarks/bench_sweep.py [--levels 8] [--plain 6] [--full] [--json FILE]
 
 * softnav: `softnav.sweep.engine.run_sweep` (the sweep stage's engine: continuation chains, PARDISO, 2 spawned
   workers x 1 thread) on the paper robot over the first LEVELS x LEVELS points of the
@@ -13,9 +13,12 @@
 * thread split: the same subset with 1 worker x 2 threads and 2 workers x 1 thread.
 * memory: peak RSS of the parent and of the workers for a 4 x 4 and a LEVELS x LEVELS
   subset: flat, because results stream to the journal and the file.
-* --full: also the whole paper grid (961 points; ~2 min on 2 cores; the target is 120 s).
+* --full: also the default paper sweep (configs/paper.yaml: 13 graded levels, 169 grid
+  points, 91 solved and the rest mirror images, plus its 12 held-out points; the target is
+  120 s on 2 cores).
 
-Prints a table and one JSON line.
+Prints a table and one JSON line, which --json also writes to FILE (the figures docs/sweep.md
+cites are results/reference/benchmarks/sweep.json, from ``--full --plain 2``).
 """
 
 from __future__ import annotations
@@ -100,7 +103,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--levels", type=int, default=8, help="levels per axis of the subset (default 8: 64 points)")
     ap.add_argument("--plain", type=int, default=6, help="points timed with the plain loop (default 6)")
-    ap.add_argument("--full", action="store_true", help="also sweep the full 961-point paper grid")
+    ap.add_argument("--full", action="store_true", help="also run the default paper sweep (configs/paper.yaml)")
+    ap.add_argument("--json", type=Path, default=None, help="also write the JSON line to this file")
     args = ap.parse_args()
 
     sub = paper_config(args.levels)
@@ -159,7 +163,10 @@ def main() -> None:
             full_peak_rss_parent_mb=full["peak_rss_parent_mb"],
             full_peak_rss_worker_mb=full["peak_rss_worker_mb"],
         )
-    print(json.dumps(out))
+    line = json.dumps(out, sort_keys=True)
+    print(line)
+    if args.json is not None:
+        args.json.write_text(line + "\n")
 
 
 if __name__ == "__main__":

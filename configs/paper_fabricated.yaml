@@ -36,8 +36,8 @@ solver:
 sweep:
   # 13 levels per chamber, graded towards 0 kPa, where an unpressurised chamber's wrap goes
   # from slack to taut; the lookup samples the sweep's Hermite interpolant. 91 points
-  # (the 31 x 31 grid: 496) solved in 371 s on 2 workers, table error max 0.016 mm /
-  # 0.007 deg at the 12 held-out points (docs/sweep.md "The table and its error")
+  # (the 31 x 31 grid: 496) solved in 309 s on 2 workers, table error max 0.010 mm /
+  # 0.004 deg at the 12 held-out points (docs/sweep.md "The table and its error")
   levels_kpa: [0.0, 1.0, 2.5, 4.5, 7.0, 10.0, 14.0, 19.0, 25.0, 32.0, 40.0, 47.5, 55.0]
 controller:
   # The exact FEM sensitivities (the sweep stores them) instead of the paper's Jacobian fitted

@@ -2,4 +2,4 @@
 
 #: semantic version, bumped with every change that changes a result (CHANGELOG.md); part of
 #: every pipeline stage's cache key, so a new release re-runs what it may change
-__version__ = "0.7.0"
+__version__ = "0.8.0"

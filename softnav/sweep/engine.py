@@ -296,16 +296,10 @@ class _ChainPlan:
             start = starts[0] if starts else None
         if start is not None and start in failed:
             start = None
-        prev = None
-        if kind == "spine" and i > 1 and index[(i - 2, 0)] not in failed:
-            prev = index[(i - 2, 0)]
-        elif kind == "row" and pts and pts[0][1] >= 2 and index[(i, pts[0][1] - 2)] not in failed:
-            prev = index[(i, pts[0][1] - 2)]  # resumed mid-row: same predictor as uninterrupted
         return {
             "config_json": self.config_json,
             "journal_dir": str(self.journal.dir),
             "start_index": start,
-            "prev_index": prev,
             "store_displacement": self.store_disp,
             "points": [
                 {"index": index[q], "pressure_kpa": self.P[index[q]], "alternate": self._alternate(*q)} for q in pts
@@ -375,7 +369,6 @@ def holdout_tasks(plan: _ChainPlan, H: np.ndarray) -> list[dict]:
                 "config_json": plan.config_json,
                 "journal_dir": str(plan.journal.dir),
                 "start_index": start,
-                "prev_index": None,
                 "store_displacement": False,
                 "points": [{"index": index, "pressure_kpa": p, "alternate": None}],
             }

@@ -8,10 +8,14 @@ it (with its PARDISO symbolic analysis) for all later tasks.
 
 Continuation (why): from a converged neighbour at pressure p0 the start guess is the
 tangent predictor u0 = u(p0) + dU/du (p - p0) (dU/du comes free from the neighbour's
-sensitivity solve), plus a second-order correction along the row from the change of
-dU/du between the two previous points. On the paper robot (1.83 kPa grid steps) Newton
-then needs 3-4 iterations including the converged-tangent check, against ~65 (8 load
-increments) from rest; both reach the same equilibrium to 1e-12 mm (tests).
+sensitivity solve); on the default paper robot [10, 0, 0] kPa from rest takes 29 Newton
+iterations (8 load increments), a point from its neighbour 10.4 on average (the paper
+sweep's 91 points); both reach the same equilibrium (tests). A second-order term along the row, from the change
+of dU/du between the two previous points, was used on grids finer than 4 kPa (on the
+Q1 paper grid it saved 1 of 5 iterations) and is gone since the 20-node element: on the
+paper sweep it took 1110 Newton iterations against 949 without it (407 s against 317 s),
+and 10 of its points took 11-22 s against at most 9 s: the solve from the predicted state
+failed and was repeated from the other neighbour (docs/sweep.md, "Speed").
 """
 
 from __future__ import annotations
@@ -21,8 +25,6 @@ import time
 import numpy as np
 
 _MODELS: dict = {}
-#: Grid steps up to which the second-order (curvature) predictor is used.
-FINE_STEP_KPA = 4.0
 
 
 def _model(config_json: str):
@@ -49,30 +51,12 @@ def _restore(model, start: dict) -> None:
     model.set_displacement(start["u"])
 
 
-def _predict(model, start, prev, p) -> None:
-    """Start guess from the converged ``start``: the tangent predictor dU/du (p - p0), plus
-    a second-order term (dU(p0) - dU(p_prev)) / |p0 - p_prev| * |p - p0|^2 / 2 along the
-    chain when the previous point lies on the same line (rows of the grid) and the term
-    is small against the first-order one."""
-    p0 = np.asarray(start["pressure_kpa"], float)
-    dp = p - p0
-    step = start["dU"] @ dp
-    if prev is not None and prev.get("dU") is not None:
-        d0 = p0 - np.asarray(prev["pressure_kpa"], float)
-        h, hp = float(np.linalg.norm(d0)), float(np.linalg.norm(dp))
-        if h > 0 and hp > 0 and abs(float(d0 @ dp)) > 0.999 * h * hp:
-            curvature = (start["dU"] - prev["dU"]) @ (d0 / h) / h  # d2U/ds2 along the line, (ndof,)
-            second = 0.5 * curvature * hp * hp
-            # trust it only while it is a correction (fine grids); on coarse grids the
-            # finite-difference curvature is poor and the first-order guess is safer
-            # measured: on the paper grid (1.8 kPa steps) it saves 1 of 5 iterations; on
-            # the ci grid (14 kPa steps) it costs up to 10x more, hence both conditions
-            if h <= FINE_STEP_KPA and np.linalg.norm(second) < 0.1 * np.linalg.norm(start["dU"] @ dp):
-                step = step + second
-    model.advance(step)  # linearised pressure update along the predictor, as a Newton step
+def _predict(model, start, p) -> None:
+    """Start guess from the converged ``start``: the tangent predictor dU/du (p - p0)."""
+    model.advance(start["dU"] @ (p - np.asarray(start["pressure_kpa"], float)))  # a linearised Newton step
 
 
-def _attempt(model, cfg, newton, p, start, prev=None, increments=None, predictor=True):
+def _attempt(model, cfg, newton, p, start, increments=None, predictor=True):
     """Newton (with cut-back) for ``p`` from the converged ``start`` (None: from rest)."""
     if start is None:
         from softnav.fem.solve import reset_to_rest
@@ -83,7 +67,7 @@ def _attempt(model, cfg, newton, p, start, prev=None, increments=None, predictor
     _restore(model, start)
     newton.p_kpa, newton.gscale = np.asarray(start["pressure_kpa"], float).copy(), 1.0
     if predictor:
-        _predict(model, start, prev, p)
+        _predict(model, start, p)
     return newton.solve(p, increments=increments or 1, with_sensitivity=True)
 
 
@@ -143,8 +127,7 @@ def solve_chain(task: dict) -> list[dict]:
     """Solve a chain of grid points in order, each from the previous converged one.
 
     task: config_json, journal_dir, points [{index, pressure_kpa, alternate}], start_index
-    (journaled point the chain starts from, or None = from rest), prev_index (the point
-    before it on the same line, optional), store_displacement.
+    (journaled point the chain starts from, or None = from rest), store_displacement.
     Every finished point is journaled at once (atomic rename), so a kill loses only the
     point in progress. Retry ladder for a point that fails from its predecessor: the
     alternate neighbour (journaled, 4 increments, no predictor), then from rest. A point
@@ -156,15 +139,13 @@ def solve_chain(task: dict) -> list[dict]:
     model, cfg, newton = _model(task["config_json"])
     journal = Journal(directory=task["journal_dir"])
     start = journal.state(task["start_index"]) if task.get("start_index") is not None else None
-    # the converged point before `start` on the same line (second-order predictor)
-    prev = journal.state(task["prev_index"]) if task.get("prev_index") is not None else None
     summaries = []
     for pt in task["points"]:
         t0 = time.perf_counter()
         newton.timing = dict.fromkeys(newton.timing, 0.0)
         p = np.asarray(pt["pressure_kpa"], float)
         label = "predecessor" if start is not None else "rest"
-        res, attempts = _attempt(model, cfg, newton, p, start, prev), 1
+        res, attempts = _attempt(model, cfg, newton, p, start), 1
         if not res.converged and start is not None:
             alt = pt.get("alternate")
             alt_state = journal.state(alt) if alt is not None and journal.path(alt).exists() else None
@@ -179,7 +160,7 @@ def solve_chain(task: dict) -> list[dict]:
         out = _result(model, res, pt["index"], p, task, attempts, label, t0)
         if res.converged:
             out["state"]["dU"] = newton.dU_dp.copy()
-            prev, start = start, out["state"]
+            start = out["state"]
         journal.write(out)
         summaries.append(
             {
