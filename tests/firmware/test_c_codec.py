@@ -298,10 +298,13 @@ def _random_message(rng: np.random.Generator) -> P.Message:
     ][kind]()
 
 
-N_RANDOM = 100_000
+#: random frames each way: 20,000 in the fast lane (each of the 15 message types ~1,300
+#: times), 100,000 in the slow lane (the same seeds: the fast lane's frames come first)
+N_RANDOM = [20_000, pytest.param(100_000, marks=pytest.mark.slow)]
 
 
-def test_python_to_c_random_frames(harness):
+@pytest.mark.parametrize("n_random", N_RANDOM)
+def test_python_to_c_random_frames(harness, n_random):
     rng = np.random.default_rng(20261216)
     key = rng.bytes(16)
     harness.cmd("K " + key.hex())
@@ -313,15 +316,15 @@ def test_python_to_c_random_frames(harness):
             int(rng.integers(0, 2**16)),
             key if rng.random() < 0.5 else None,  # signed, or a frame outside a session
         )
-        for _ in range(N_RANDOM)
+        for _ in range(n_random)
     ]
     stream = b"".join(P.encode_frame(f) for f in frames)
     got: list[dict] = []
-    cuts = np.sort(rng.integers(0, len(stream), N_RANDOM // 20))  # random chunking of the stream
+    cuts = np.sort(rng.integers(0, len(stream), n_random // 20))  # random chunking of the stream
     for a, b in zip(np.r_[0, cuts], np.r_[cuts, len(stream)]):
         if b > a:
             got += parse_c_output(harness.cmd("P " + stream[a:b].hex()))
-    assert len(got) == N_RANDOM
+    assert len(got) == n_random
     for sent, back in zip(frames, got):
         assert back["frame"] == sent
         assert back["mac"] == P.frame_tag(sent, key)  # the C MAC of every frame equals Python's
@@ -330,9 +333,10 @@ def test_python_to_c_random_frames(harness):
         assert back["again"] == P.encode_frame(sent)
 
 
-def test_c_to_python_random_frames(harness):
-    lines = harness.cmd(f"G 12345 {N_RANDOM}")
-    assert len(lines) == N_RANDOM
+@pytest.mark.parametrize("n_random", N_RANDOM)
+def test_c_to_python_random_frames(harness, n_random):
+    lines = harness.cmd(f"G 12345 {n_random}")
+    assert len(lines) == n_random
     seen = set()
     for line in lines:
         _, hexa, msg_id, *fields = line.split()
