@@ -1,6 +1,7 @@
 """The discretisation error of a config's mesh: its tip against the mesh with every division doubled.
 
     python benchmarks/bench_convergence.py CONFIG [--pressure 27.5,0,0] [--levels 1 2] [--order P] [--plant]
+    python benchmarks/bench_convergence.py CONFIG --plant --axial 17,4 26,6
 
 The robot of CONFIG (a path, or ``ci`` / ``paper`` for configs/NAME.yaml) is solved from
 rest at PRESSURE (kPa; default [u_max/2, 0, ..., 0]) with the config's gravity, on its own
@@ -10,6 +11,9 @@ Level 1 is solved from rest, the finer levels by Newton at the full load from le
 solution interpolated onto their mesh (``--check``: also from rest, to show it is the same
 equilibrium; where that start lies outside Newton's basin, from rest: said in "from").
 ``--plant``: the simulated robot of CONFIG (``plant.robot``) instead of its model.
+``--axial A,C ...``: instead of levels, meshes with A axial and C cap layers (the other
+divisions the config's), e.g. a simulated robot on its model's axial divisions and on its
+own; the refinement ratio of the first two is A_2 / A_1, and the Richardson estimate uses it.
 Printed per level: dofs, the tip displacement |x_tip - X_tip| (mm), the bending angle (deg),
 Newton iterations and seconds; then the change of level 1 against level 2 (the acceptance
 figure: <= 2 % for a shipped config) and the Richardson estimate of the
@@ -47,6 +51,15 @@ def refined(cfg, level: int):
     d = cfg.model_dump(mode="json")
     for key in DIVISIONS:
         d["robot"]["divisions"][key] *= level
+    return Config.model_validate(d)
+
+
+def with_axial(cfg, axial: int, cap: int):
+    """``cfg`` with ``axial`` axial and ``cap`` cap layers."""
+    from softnav.config import Config
+
+    d = cfg.model_dump(mode="json")
+    d["robot"]["divisions"].update(axial_layers=axial, cap_layers=cap)
     return Config.model_validate(d)
 
 
@@ -140,6 +153,9 @@ def main(argv=None) -> dict:
     ap.add_argument(
         "--plant", action="store_true", help="the simulated robot (plant.robot) instead of the model's robot"
     )
+    ap.add_argument(
+        "--axial", nargs="+", default=None, help="meshes A,C (axial, cap layers) instead of --levels, e.g. 17,4 26,6"
+    )
     a = ap.parse_args(argv)
     cfg = load(a.config)
     if a.plant:
@@ -152,8 +168,11 @@ def main(argv=None) -> dict:
     print(f"{cfg.name}: pressure {p} kPa, gravity {cfg.solver.gravity_m_s2} m/s^2 along {cfg.solver.gravity_direction}")
     print(f"{'level':>5}{'dofs':>8}{'|tip| mm':>12}{'bend deg':>10}{'Newton':>8}{'s':>8}")
     start = None
-    for s in a.levels:
-        r = dict(level=s, **tip(refined(cfg, s), p, start))
+    meshes = [(s, refined(cfg, s)) for s in a.levels]
+    if a.axial:
+        meshes = [(spec, with_axial(cfg, *(int(x) for x in spec.split(",")))) for spec in a.axial]
+    for s, mesh_cfg in meshes:
+        r = dict(level=s, **tip(mesh_cfg, p, start))
         if start is None:
             start = r["_state"]
         del r["_state"]
@@ -173,7 +192,27 @@ def main(argv=None) -> dict:
         if not math.isfinite(order):
             order = float(np.polyfit(np.log(h), np.log(np.abs(np.array(f[:3]) - f[2]) + 1e-300), 1)[0])
     out = {"config": cfg.name, "pressure_kpa": p, "levels": rows, "order": order}
-    if len(f) >= 2 and a.levels[:2] == [1, 2]:
+    if a.axial and len(f) >= 2:
+        ratio = meshes[1][1].robot.divisions.axial_layers / meshes[0][1].robot.divisions.axial_layers
+        change = abs(f[0] - f[1]) / abs(f[1])
+        err1 = abs(f[0] - f[1]) * ratio**order / (ratio**order - 1)
+        err2 = err1 / ratio**order
+        out.update(
+            ratio=ratio,
+            change=change,
+            richardson_error_mm=err1,
+            richardson_error_rel=err1 / abs(f[1]),
+            richardson_error_2_mm=err2,
+            richardson_error_2_rel=err2 / abs(f[1]),
+            richardson_change_2_vs_own_2x_rel=err2 * (1 - 2.0**-order) / abs(f[1]),
+        )
+        print(f"mesh 1 vs mesh 2 (ratio {ratio:.3f}): {100 * change:.2f} %")
+        print(
+            f"Richardson (order {order:.2f}): mesh 1 {100 * err1 / abs(f[1]):.2f} % short of the limit, "
+            f"mesh 2 {100 * err2 / abs(f[1]):.2f} %, and mesh 2 against its own 2x "
+            f"{100 * out['richardson_change_2_vs_own_2x_rel']:.2f} %"
+        )
+    elif len(f) >= 2 and a.levels[:2] == [1, 2]:
         change = abs(f[0] - f[1]) / abs(f[1])
         err1 = abs(f[0] - f[1]) * 2**order / (2**order - 1)
         out.update(change_vs_2x=change, richardson_error_mm=err1, richardson_error_rel=err1 / abs(f[1]))

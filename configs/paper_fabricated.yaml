@@ -67,12 +67,14 @@ plant:
       length_mm: 120.0
       tip_cap_mm: 6.0
     divisions:
+      # finer than the model's 8 / 17 / 4, as a real robot is finer than any model of it
+      # (docs/probe.md "The truth's mesh")
       chamber_segments: 8
       wall_layers: 1
       web_layers: 1
       core_layers: 1
-      axial_layers: 17
-      cap_layers: 4
+      axial_layers: 26
+      cap_layers: 6
     material:
       # Ecoflex 00-50 as Yeoh (Elsayed et al., Soft Robotics 1(4), 2014: C10 0.019, C20 9e-4,
       # C30 -4.75e-6 MPa; C20, C30 to re-check against the paper) from a batch 8 % stiffer in
@@ -93,9 +95,10 @@ plant:
   # drawn sensor errors reach 1.10 kPa (chamber 1: gain 0.985, offset -0.29 kPa); pump and
   # host hold readings <= u_max - 1.5 kPa, so the true pressure stays <= u_max
   sensor_tolerance_kpa: 1.5
-  # every sector solved (no symmetry copies): 3 x 13 x 13 = 507 points, about half the
-  # model's 31 x 31 sweep (interpolation error of this grid: docs/probe.md)
-  points_per_axis: 13
+  # every sector solved (no symmetry copies) on a uniform grid of 5 levels, with the common-
+  # mode layers below 177 points on the finer mesh, 2185 s on 2 cores; the truth table's
+  # held-out error 0.12 mm RMS, 0.34 mm max (docs/probe.md "The truth grid's interpolation error")
+  points_per_axis: 5
   # common-mode layers (every chamber pressurised; docs/probe.md "The truth sweep"): the
   # two-chamber grids alone reach such states by a first-order rule, measured on the ci
   # robot up to 4.5 mm / 8 deg off a direct FEM solve; with 5 levels 0.20 mm / 0.34 deg

@@ -119,7 +119,10 @@ def truth_robot(cfg: Config) -> Robot:
 def truth_config(cfg: Config) -> Config:
     """The config of the absolute simulated robot's truth sweep: ``robot`` = :func:`truth_robot`,
     gravity along the tilted mount (``R_mount^T g``: the body sees gravity in its own frame),
-    no symmetry copies, ``plant.points_per_axis`` grid points if set."""
+    no symmetry copies, and, if ``plant.points_per_axis`` is set, a uniform grid of that
+    many levels over [0, u_max] whatever levels the model's sweep solves (its graded
+    ``sweep.levels_kpa`` are the model's table's, and the truth's common-mode layers need a
+    uniform grid: :func:`common_layers`)."""
     robot = truth_robot(cfg)
     solver = cfg.solver
     if cfg.plant.deviations is not None:
@@ -128,7 +131,7 @@ def truth_config(cfg: Config) -> Config:
     # the truth's layers are plant.common_levels; the model's sweep.common_levels is not the truth's
     sweep: dict[str, object] = {"symmetry_copies": False, "common_levels": None}
     if cfg.plant.points_per_axis is not None:
-        sweep["points_per_axis"] = cfg.plant.points_per_axis
+        sweep.update(points_per_axis=cfg.plant.points_per_axis, levels_kpa=None, upper_kpa=None)
     return cfg.model_copy(update={"robot": robot, "solver": solver, "sweep": cfg.sweep.model_copy(update=sweep)})
 
 

@@ -328,6 +328,25 @@ def test_a_recalibrated_model_keeps_the_truth_and_probe_keys():
     assert TRUTH.key_sections(old_recal) != TRUTH.key_sections(old)
 
 
+def test_a_model_on_graded_levels_gets_a_uniform_truth_grid_with_its_layers():
+    """configs/paper_fabricated.yaml: the model's sweep solves graded levels_kpa, the truth
+    plant.points_per_axis uniform levels with plant.common_levels layers. The truth config
+    used to keep the model's levels_kpa, so its layers refused it (the paper pipeline's truth
+    stage stopped on a ConfigError)."""
+    from softnav.sweep.grid import grid_levels
+
+    cfg = load_config(ROOT / "configs" / "paper_fabricated.yaml")
+    assert cfg.sweep.levels_kpa is not None and cfg.plant.common_levels is not None
+    truth = D.truth_config(cfg)
+    n, umax = cfg.plant.points_per_axis, cfg.robot.u_max_kpa
+    np.testing.assert_array_equal(grid_levels(truth), np.linspace(0.0, umax, n))
+    parts = D.sector_configs(truth, cfg.plant.common_levels)
+    assert len(parts) == 3 * (cfg.plant.common_levels - 1)  # every sector on every layer but the top point
+    top = parts[-1].sweep  # the last layer: c = u_max (L - 2) / (L - 1), its extent what is left
+    assert top.common_kpa == pytest.approx(umax * (cfg.plant.common_levels - 2) / (cfg.plant.common_levels - 1))
+    assert top.common_kpa + top.upper_kpa == pytest.approx(umax)
+
+
 @pytest.mark.slow
 def test_fem_truth_of_the_fabricated_robot_solves_every_sector(tmp_path):
     """The real FEM truth sweep on a 3 x 3 grid per sector (27 solves, ~20-40 s)."""
