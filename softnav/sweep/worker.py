@@ -10,10 +10,10 @@ Continuation (why): from a converged neighbour at pressure p0 the start guess is
 tangent predictor u0 = u(p0) + dU/du (p - p0) (dU/du comes free from the neighbour's
 sensitivity solve); on the default paper robot [10, 0, 0] kPa from rest takes 29 Newton
 iterations (8 load increments), a point from its neighbour 10.4 on average (the paper
-sweep's 91 points); both reach the same equilibrium (tests). A second-order term along the row, from the change
-of dU/du between the two previous points, was used on grids finer than 4 kPa (on the
-Q1 paper grid it saved 1 of 5 iterations) and is gone since the 20-node element: on the
-paper sweep it took 1110 Newton iterations against 949 without it (407 s against 317 s),
+sweep's 91 points); both reach the same equilibrium (tests). A second-order term along
+the row, from the change of dU/du between the two previous points, was used on grids finer
+than 4 kPa until commit a3b5ef4 (on the Q1 paper grid it saved 1 of 5 iterations); on the
+20-node paper sweep it took 1110 Newton iterations against 949 without it (407 s against 317 s),
 and 10 of its points took 11-22 s against at most 9 s: the solve from the predicted state
 failed and was repeated from the other neighbour (docs/sweep.md, "Speed").
 """
