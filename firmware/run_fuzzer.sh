@@ -28,5 +28,10 @@ while read -r _ hex; do
     printf '%s' "$hex" | xxd -r -p >>"$work/corpus/v$i"
     i=$((i + 1))
 done <"$here/test_vectors.txt"
-"$work/fuzz_parser" -max_total_time="$seconds" -max_len=4096 -artifact_prefix="$out/" "$work/corpus" 2>&1 | tail -n 8
+# No RSS limit (-rss_limit_mb=0), a 2048 MB limit on any single allocation instead: libFuzzer
+# reads its RSS as getrusage's ru_maxrss, which Linux carries across fork and exec, so started
+# from a big process (a pytest worker after the ROM tests, 2533 MB) it stopped at once on
+# "out-of-memory" with 24 MB live. The codec and the driver allocate nothing (static buffers).
+"$work/fuzz_parser" -max_total_time="$seconds" -max_len=4096 -rss_limit_mb=0 -malloc_limit_mb=2048 \
+    -artifact_prefix="$out/" "$work/corpus" 2>&1 | tail -n 8
 echo "libFuzzer: ${seconds} s of firmware/fuzz_parser.c, no failure"

@@ -469,9 +469,10 @@ def test_libfuzzer_parser_bounded_run(tmp_path):
     corpus.mkdir()
     for i, data in enumerate(_vectors().values()):
         (corpus / f"v{i}").write_bytes(bytes([255, 7]) + data)
-    run = subprocess.run(
-        [str(exe), "-max_total_time=10", "-max_len=4096", str(corpus)], capture_output=True, text=True, timeout=120
-    )
+    # no RSS limit, a 2048 MB one on single allocations: libFuzzer's RSS is the ru_maxrss this
+    # pytest worker hands down across fork and exec (firmware/run_fuzzer.sh says why)
+    args = ["-max_total_time=10", "-max_len=4096", "-rss_limit_mb=0", "-malloc_limit_mb=2048"]
+    run = subprocess.run([str(exe), *args, str(corpus)], capture_output=True, text=True, timeout=120)
     assert run.returncode == 0, run.stderr[-2000:]
 
 
