@@ -177,7 +177,7 @@ def main(argv=None) -> dict:
             start = r["_state"]
         del r["_state"]
         if a.check and r["from"] != "rest":
-            rest = tip(refined(cfg, s), p)
+            rest = tip(mesh_cfg, p)
             r["from_rest_tip_mm"], r["from_rest_newton"] = rest["tip_mm"], rest["newton"]
         rows.append(r)
         print(
